@@ -1,0 +1,5 @@
+import sys
+
+from dynslam.cli import main
+
+sys.exit(main())

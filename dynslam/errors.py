@@ -1,0 +1,37 @@
+"""The one exception family of dynslam.
+
+Library code raises these; only the CLI prints them (one line, exit status 1).
+Messages say what was expected and where (file, line, config key).
+"""
+
+from __future__ import annotations
+
+
+class DynSlamError(Exception):
+    """Base class of every error dynslam raises on purpose."""
+
+
+class InputError(DynSlamError):
+    """A file or folder given to dynslam is missing, malformed or inconsistent."""
+
+    def __init__(self, path, message: str, line: int | None = None):
+        self.path = str(path)
+        self.line = line
+        where = f"{self.path}:{line}" if line is not None else self.path
+        super().__init__(f"{where}: {message}")
+
+
+class ConfigError(DynSlamError):
+    """A configuration key is unknown or its value is out of range."""
+
+
+class OutputError(DynSlamError):
+    """The output folder cannot be used (not writable, or not a dynslam run)."""
+
+
+class TrackingError(DynSlamError):
+    """Tracking could not produce a pose where one is required."""
+
+
+class EvaluationError(DynSlamError):
+    """Trajectories cannot be evaluated (too few poses, no matching timestamps)."""

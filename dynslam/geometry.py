@@ -1,0 +1,252 @@
+"""SE(3)/SO(3) helpers, quaternions, twists, Umeyama alignment and pose interpolation.
+
+Twist order is rotation first, xi = (w, v), with T = exp(xi) (see dynslam.types).
+Quaternions here are (x, y, z, w), as TUM files store them; conversion from files happens in io.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def hat(w: np.ndarray) -> np.ndarray:
+    """3x3 skew-symmetric matrix of a 3-vector: hat(w) @ p == cross(w, p)."""
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula: rotation matrix of the rotation vector w (radians)."""
+    w = np.asarray(w, dtype=np.float64)
+    theta = float(np.linalg.norm(w))
+    W = hat(w)
+    if theta < 1e-8:
+        return np.eye(3) + W + 0.5 * W @ W
+    return np.eye(3) + np.sin(theta) / theta * W + (1.0 - np.cos(theta)) / theta**2 * W @ W
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (radians) of a rotation matrix; robust near 0 and pi."""
+    R = np.asarray(R, dtype=np.float64)
+    cos_theta = np.clip((np.trace(R) - 1.0) * 0.5, -1.0, 1.0)
+    theta = float(np.arccos(cos_theta))
+    if theta < 1e-6:
+        v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+        return 0.5 * v
+    if np.pi - theta < 1e-4:
+        # Near pi: take the axis from the symmetric part, sign from the antisymmetric part.
+        B = 0.5 * (R + np.eye(3))
+        axis = np.sqrt(np.clip(np.diag(B), 0.0, None))
+        k = int(np.argmax(axis))
+        axis = B[k] / max(axis[k], 1e-12)
+        axis /= np.linalg.norm(axis)
+        v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+        if np.dot(axis, v) < 0:
+            axis = -axis
+        return axis * theta
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return theta / (2.0 * np.sin(theta)) * v
+
+
+def _so3_left_jacobian(w: np.ndarray) -> np.ndarray:
+    theta = float(np.linalg.norm(w))
+    W = hat(w)
+    if theta < 1e-8:
+        return np.eye(3) + 0.5 * W + W @ W / 6.0
+    return (
+        np.eye(3)
+        + (1.0 - np.cos(theta)) / theta**2 * W
+        + (theta - np.sin(theta)) / theta**3 * W @ W
+    )
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """4x4 transform of the twist xi = (w, v) (rotation first)."""
+    xi = np.asarray(xi, dtype=np.float64).reshape(6)
+    w, v = xi[:3], xi[3:]
+    T = np.eye(4)
+    T[:3, :3] = so3_exp(w)
+    T[:3, 3] = _so3_left_jacobian(w) @ v
+    return T
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """Twist (w, v) of a 4x4 transform; inverse of se3_exp."""
+    T = np.asarray(T, dtype=np.float64)
+    w = so3_log(T[:3, :3])
+    v = np.linalg.solve(_so3_left_jacobian(w), T[:3, 3])
+    return np.concatenate([w, v])
+
+
+def inverse(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4x4 transform."""
+    T = np.asarray(T, dtype=np.float64)
+    Ti = np.eye(4)
+    R = T[:3, :3]
+    Ti[:3, :3] = R.T
+    Ti[:3, 3] = -R.T @ T[:3, 3]
+    return Ti
+
+
+def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(t).reshape(3)
+    return T
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 transform to (N, 3) points."""
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """6x6 adjoint of T for rotation-first twists: exp(Ad_T xi) = T exp(xi) T^-1."""
+    R, t = T[:3, :3], T[:3, 3]
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[3:, 3:] = R
+    A[3:, :3] = hat(t) @ R
+    return A
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    """Angle (radians) of a rotation matrix, in [0, pi]."""
+    return float(np.arccos(np.clip((np.trace(R) - 1.0) * 0.5, -1.0, 1.0)))
+
+
+def orthonormalize(R: np.ndarray) -> np.ndarray:
+    """Closest rotation matrix (in the Frobenius sense) to a nearly orthonormal matrix."""
+    U, _, Vt = np.linalg.svd(R)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+# ---- quaternions (x, y, z, w) -------------------------------------------------------------
+
+def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a quaternion (x, y, z, w); the quaternion is normalised first.
+
+    Accepts (4,) or (N, 4); returns (3, 3) or (N, 3, 3).
+    """
+    q = np.asarray(q, dtype=np.float64)
+    single = q.ndim == 1
+    q = q.reshape(-1, 4)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    R = np.empty((q.shape[0], 3, 3))
+    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    R[:, 0, 1] = 2 * (x * y - z * w)
+    R[:, 0, 2] = 2 * (x * z + y * w)
+    R[:, 1, 0] = 2 * (x * y + z * w)
+    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    R[:, 1, 2] = 2 * (y * z - x * w)
+    R[:, 2, 0] = 2 * (x * z - y * w)
+    R[:, 2, 1] = 2 * (y * z + x * w)
+    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return R[0] if single else R
+
+
+def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
+    """Quaternion (x, y, z, w) with w >= 0 of a rotation matrix (Shepperd's method).
+
+    Accepts (3, 3) or (N, 3, 3); returns (4,) or (N, 4).
+    """
+    R = np.asarray(R, dtype=np.float64)
+    single = R.ndim == 2
+    R = R.reshape(-1, 3, 3)
+    out = np.empty((R.shape[0], 4))
+    for n, M in enumerate(R):
+        tr = M[0, 0] + M[1, 1] + M[2, 2]
+        if tr > 0:
+            s = np.sqrt(tr + 1.0) * 2
+            w, x, y, z = 0.25 * s, (M[2, 1] - M[1, 2]) / s, (M[0, 2] - M[2, 0]) / s, (M[1, 0] - M[0, 1]) / s
+        elif M[0, 0] > M[1, 1] and M[0, 0] > M[2, 2]:
+            s = np.sqrt(1.0 + M[0, 0] - M[1, 1] - M[2, 2]) * 2
+            w, x, y, z = (M[2, 1] - M[1, 2]) / s, 0.25 * s, (M[0, 1] + M[1, 0]) / s, (M[0, 2] + M[2, 0]) / s
+        elif M[1, 1] > M[2, 2]:
+            s = np.sqrt(1.0 + M[1, 1] - M[0, 0] - M[2, 2]) * 2
+            w, x, y, z = (M[0, 2] - M[2, 0]) / s, (M[0, 1] + M[1, 0]) / s, 0.25 * s, (M[1, 2] + M[2, 1]) / s
+        else:
+            s = np.sqrt(1.0 + M[2, 2] - M[0, 0] - M[1, 1]) * 2
+            w, x, y, z = (M[1, 0] - M[0, 1]) / s, (M[0, 2] + M[2, 0]) / s, (M[1, 2] + M[2, 1]) / s, 0.25 * s
+        q = np.array([x, y, z, w])
+        q /= np.linalg.norm(q)
+        out[n] = -q if q[3] < 0 else q
+    return out[0] if single else out
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, alpha: float) -> np.ndarray:
+    """Spherical linear interpolation between unit quaternions (x, y, z, w)."""
+    q0 = np.asarray(q0, dtype=np.float64) / np.linalg.norm(q0)
+    q1 = np.asarray(q1, dtype=np.float64) / np.linalg.norm(q1)
+    dot = float(np.dot(q0, q1))
+    if dot < 0.0:  # take the short way round
+        q1, dot = -q1, -dot
+    if dot > 0.9995:
+        q = q0 + alpha * (q1 - q0)
+        return q / np.linalg.norm(q)
+    theta = np.arccos(dot)
+    return (np.sin((1 - alpha) * theta) * q0 + np.sin(alpha * theta) * q1) / np.sin(theta)
+
+
+def interpolate_poses(timestamps: np.ndarray, poses: np.ndarray, query: np.ndarray,
+                      max_gap: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Poses at query times: linear in translation, SLERP in rotation.
+
+    timestamps (N,) strictly increasing, poses (N, 4, 4), query (M,).
+    Returns (poses (M, 4, 4), valid (M,) bool). A query outside [t0, tN-1], or between two
+    samples further apart than ``max_gap`` seconds, is invalid (its pose is identity).
+    """
+    timestamps = np.asarray(timestamps, dtype=np.float64)
+    query = np.asarray(query, dtype=np.float64).reshape(-1)
+    out = np.tile(np.eye(4), (query.shape[0], 1, 1))
+    valid = np.zeros(query.shape[0], dtype=bool)
+    if timestamps.shape[0] == 0:
+        return out, valid
+    quats = matrix_to_quat_xyzw(poses[:, :3, :3])
+    hi = np.searchsorted(timestamps, query, side="left")
+    for m, (t, h) in enumerate(zip(query, hi)):
+        if h < timestamps.shape[0] and timestamps[h] == t:
+            out[m] = poses[h]
+            valid[m] = True
+            continue
+        if h == 0 or h >= timestamps.shape[0]:
+            continue
+        lo = h - 1
+        gap = timestamps[h] - timestamps[lo]
+        if max_gap is not None and gap > max_gap:
+            continue
+        a = (t - timestamps[lo]) / gap
+        out[m, :3, :3] = quat_xyzw_to_matrix(slerp(quats[lo], quats[h], a))
+        out[m, :3, 3] = (1 - a) * poses[lo, :3, 3] + a * poses[h, :3, 3]
+        valid[m] = True
+    return out, valid
+
+
+# ---- alignment ----------------------------------------------------------------------------
+
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False):
+    """Least-squares similarity transform dst ~ s R src + t.
+
+    S. Umeyama, "Least-squares estimation of transformation parameters between two point
+    patterns", IEEE TPAMI 13(4), 1991. src, dst are (N, 3). Returns (R, t, s).
+    """
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3:
+        raise ValueError("umeyama needs two (N, 3) arrays of the same shape")
+    n = src.shape[0]
+    mu_src = src.mean(axis=0)  # eq. (34)
+    mu_dst = dst.mean(axis=0)  # eq. (35)
+    src_c = src - mu_src
+    dst_c = dst - mu_dst
+    var_src = np.sum(src_c**2) / n  # eq. (36)
+    cov = dst_c.T @ src_c / n  # eq. (38)
+    U, D, Vt = np.linalg.svd(cov)
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:  # eq. (39)
+        S[2, 2] = -1.0
+    R = U @ S @ Vt  # eq. (40)
+    s = float(np.trace(np.diag(D) @ S) / var_src) if with_scale else 1.0  # eq. (42)
+    t = mu_dst - s * R @ mu_src  # eq. (41)
+    return R, t, s

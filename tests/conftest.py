@@ -1,0 +1,48 @@
+"""Shared fixtures.
+
+Shared data (real TUM frames, evo reference trajectories, models, people cut-outs) is read
+from ONE path setting: the environment variable DYNSLAM_SHARED_DATA, default ../shared/data
+beside the checkout. Under CI (CI=true) missing shared data fails the test; elsewhere it skips
+with the reason.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+SHARED_DATA = Path(os.environ.get("DYNSLAM_SHARED_DATA", REPO.parent / "shared" / "data")).resolve()
+
+# Two cores are easily oversubscribed: keep each test process single-threaded in numerics.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def _in_ci() -> bool:
+    return os.environ.get("CI", "").lower() in ("1", "true", "yes")
+
+
+def shared_path(*parts: str) -> Path:
+    """Path inside the shared data; missing data fails under CI and skips elsewhere."""
+    path = SHARED_DATA.joinpath(*parts)
+    if not path.exists():
+        message = f"shared data not found: {path} (set DYNSLAM_SHARED_DATA)"
+        if _in_ci():
+            pytest.fail(message)
+        pytest.skip(message)
+    return path
+
+
+@pytest.fixture
+def shared():
+    """Callable fixture: shared('evo_tum_trajectories', 'fr2_desk_ORB.txt') -> Path."""
+    return shared_path
+
+
+@pytest.fixture
+def rng():
+    """A seeded random generator, so every test run draws the same numbers."""
+    return np.random.default_rng(12345)
