@@ -1,0 +1,91 @@
+"""The run folder: what `dynslam run` writes, and the rules for reusing a folder.
+
+A run folder is marked by ``run.json`` (status running / interrupted / complete). dynslam refuses
+to write into an existing folder that holds other files unless told ``--overwrite``, and never
+deletes anything it did not write. Every file is written atomically (dynslam.io.files).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+
+from dynslam import __version__
+from dynslam.errors import OutputError
+from dynslam.io.files import write_json
+
+MARKER = "run.json"
+
+# Files and folders a run writes; --overwrite removes only these.
+RUN_OUTPUTS = (
+    MARKER, "trajectory.txt", "keyframes.txt", "frames.csv", "config.yaml", "timings.json", "metrics.json",
+    "loops.json", "map_mesh.ply", "map_points.ply", "map.png", "report.md", "trajectory.png", "errors.png",
+    "pose_graph.g2o", "masks", "checkpoint",
+)
+
+
+def is_run_folder(path: str) -> bool:
+    return os.path.isfile(os.path.join(path, MARKER))
+
+
+def read_marker(path: str) -> dict:
+    try:
+        with open(os.path.join(path, MARKER), encoding="utf-8") as fh:
+            return json.load(fh)
+    except (OSError, json.JSONDecodeError) as exc:
+        raise OutputError(f"{os.path.join(path, MARKER)}: unreadable run marker ({exc})") from None
+
+
+def prepare_run_folder(path: str, overwrite: bool = False, resume: bool = False) -> None:
+    """Make ``path`` ready for a run, or refuse with a one-line reason.
+
+    - missing or empty folder: created;
+    - a dynslam run folder: resume continues it, overwrite clears the run's own outputs,
+      otherwise refuse (the earlier run's results are not to be lost by accident);
+    - any other non-empty folder: refuse unless overwrite (and then only dynslam's files are
+      replaced; other files are left alone).
+    """
+    path = os.path.abspath(path)
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise OutputError(f"{path}: exists and is not a folder (expected an output folder)")
+    if os.path.isdir(path) and os.listdir(path):
+        if resume:
+            if not is_run_folder(path):
+                raise OutputError(f"{path}: nothing to resume (no {MARKER}; expected a folder written by dynslam run)")
+            return
+        if not overwrite:
+            if is_run_folder(path):
+                raise OutputError(f"{path}: holds an earlier dynslam run (use --resume to continue it or "
+                                  "--overwrite to replace it)")
+            raise OutputError(f"{path}: folder exists and is not a dynslam run (choose another --out or "
+                              "pass --overwrite)")
+        for name in RUN_OUTPUTS:
+            target = os.path.join(path, name)
+            if os.path.isdir(target):
+                shutil.rmtree(target)
+            elif os.path.exists(target):
+                os.unlink(target)
+    elif resume:
+        raise OutputError(f"{path}: nothing to resume (folder missing or empty)")
+    try:
+        os.makedirs(path, exist_ok=True)
+        probe = os.path.join(path, ".dynslam_write_test")
+        with open(probe, "w") as fh:
+            fh.write("")
+        os.unlink(probe)
+    except OSError as exc:
+        raise OutputError(f"{path}: output folder is not writable ({exc.strerror})") from None
+
+
+def write_marker(path: str, status: str, **info) -> None:
+    data = {}
+    if is_run_folder(path):
+        try:
+            data = read_marker(path)
+        except OutputError:
+            data = {}
+    data.update(info)
+    data.update({"dynslam_version": __version__, "status": status, "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+    write_json(os.path.join(path, MARKER), data)

@@ -1,0 +1,67 @@
+"""The run folder rules: never lose earlier results, refuse folders that are not runs."""
+
+import os
+
+import pytest
+
+from dynslam.errors import OutputError
+from dynslam.io.files import write_text
+from dynslam.io.run_folder import is_run_folder, prepare_run_folder, read_marker, write_marker
+
+
+def test_new_folder_is_created(tmp_path):
+    out = tmp_path / "a" / "b"
+    prepare_run_folder(str(out))
+    assert out.is_dir()
+
+
+def test_foreign_folder_is_refused_and_overwrite_keeps_foreign_files(tmp_path):
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(OutputError, match="not a dynslam run"):
+        prepare_run_folder(str(tmp_path))
+    (tmp_path / "trajectory.txt").write_text("old")
+    prepare_run_folder(str(tmp_path), overwrite=True)
+    assert (tmp_path / "notes.txt").read_text() == "mine"
+    assert not (tmp_path / "trajectory.txt").exists()
+
+
+def test_earlier_run_needs_resume_or_overwrite(tmp_path):
+    write_marker(str(tmp_path), "complete", frames=3)
+    assert is_run_folder(str(tmp_path))
+    assert read_marker(str(tmp_path))["frames"] == 3
+    with pytest.raises(OutputError, match="--resume"):
+        prepare_run_folder(str(tmp_path))
+    prepare_run_folder(str(tmp_path), resume=True)  # allowed: continues it
+    prepare_run_folder(str(tmp_path), overwrite=True)
+    assert not is_run_folder(str(tmp_path))
+
+
+def test_resume_needs_a_run(tmp_path):
+    with pytest.raises(OutputError, match="nothing to resume"):
+        prepare_run_folder(str(tmp_path / "missing"), resume=True)
+    (tmp_path / "x").write_text("")
+    with pytest.raises(OutputError, match="nothing to resume"):
+        prepare_run_folder(str(tmp_path), resume=True)
+
+
+def test_unwritable_folder(tmp_path, monkeypatch):
+    # As root, permissions do not stop writes: simulate the OS refusing instead.
+    def refuse(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(os, "makedirs", refuse)
+    with pytest.raises(OutputError, match="not writable"):
+        prepare_run_folder(str(tmp_path / "run"))
+
+
+def test_atomic_write_leaves_old_file_on_failure(tmp_path):
+    from dynslam.io.files import atomic_open
+
+    target = tmp_path / "f.txt"
+    write_text(str(target), "old")
+    with pytest.raises(RuntimeError):
+        with atomic_open(str(target)) as fh:
+            fh.write("half")
+            raise RuntimeError("killed")
+    assert target.read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["f.txt"]
