@@ -25,33 +25,42 @@ def so3_exp(w: np.ndarray) -> np.ndarray:
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
-    """Rotation vector (radians) of a rotation matrix; robust near 0 and pi."""
+    """Rotation vector (radians, angle in [0, pi]) of a rotation matrix; accurate near 0 and pi.
+
+    The angle comes from atan2(sin, cos) rather than arccos(cos), which loses half the digits
+    near 0 and pi. Near pi the axis is taken from the symmetric part of R,
+    (R + R^T) / 2 = cos(theta) I + (1 - cos(theta)) a a^T, and its sign from the antisymmetric
+    part (which vanishes at pi, where both signs give the same rotation).
+    """
     R = np.asarray(R, dtype=np.float64)
-    cos_theta = np.clip((np.trace(R) - 1.0) * 0.5, -1.0, 1.0)
-    theta = float(np.arccos(cos_theta))
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])  # 2 sin(theta) a
+    sin_theta = 0.5 * float(np.linalg.norm(v))
+    cos_theta = 0.5 * (float(np.trace(R)) - 1.0)
+    theta = float(np.arctan2(sin_theta, cos_theta))
     if theta < 1e-6:
-        v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-        return 0.5 * v
-    if np.pi - theta < 1e-4:
-        # Near pi: take the axis from the symmetric part, sign from the antisymmetric part.
-        B = 0.5 * (R + np.eye(3))
-        axis = np.sqrt(np.clip(np.diag(B), 0.0, None))
-        k = int(np.argmax(axis))
-        axis = B[k] / max(axis[k], 1e-12)
-        axis /= np.linalg.norm(axis)
-        v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-        if np.dot(axis, v) < 0:
-            axis = -axis
-        return axis * theta
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    return theta / (2.0 * np.sin(theta)) * v
+        return 0.5 * (1.0 + theta * theta / 6.0) * v  # theta / (2 sin theta) to second order
+    if cos_theta > -0.99:
+        return theta / (2.0 * sin_theta) * v
+    M = (0.5 * (R + R.T) - cos_theta * np.eye(3)) / (1.0 - cos_theta)  # = a a^T
+    k = int(np.argmax(np.diag(M)))
+    axis = M[k] / np.sqrt(max(M[k, k], 1e-300))
+    axis /= np.linalg.norm(axis)
+    if np.dot(axis, v) < 0:
+        axis = -axis
+    return axis * theta
 
 
 def _so3_left_jacobian(w: np.ndarray) -> np.ndarray:
+    """Left Jacobian of SO(3), J(w) = I + (1 - cos t)/t^2 W + (t - sin t)/t^3 W^2 (t = |w|).
+
+    Below 1e-4 rad the closed form cancels catastrophically ((t - sin t) loses ~8 digits), so
+    its Taylor series is used; the truncation error there is below 1e-17.
+    """
     theta = float(np.linalg.norm(w))
     W = hat(w)
-    if theta < 1e-8:
-        return np.eye(3) + 0.5 * W + W @ W / 6.0
+    if theta < 1e-4:
+        t2 = theta * theta
+        return np.eye(3) + (0.5 - t2 / 24.0) * W + (1.0 / 6.0 - t2 / 120.0) * W @ W
     return (
         np.eye(3)
         + (1.0 - np.cos(theta)) / theta**2 * W
@@ -110,8 +119,14 @@ def adjoint(T: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle(R: np.ndarray) -> float:
-    """Angle (radians) of a rotation matrix, in [0, pi]."""
-    return float(np.arccos(np.clip((np.trace(R) - 1.0) * 0.5, -1.0, 1.0)))
+    """Angle (radians) of a rotation matrix, in [0, pi].
+
+    atan2(sin, cos) keeps full precision for small angles, where arccos((tr R - 1) / 2) gives
+    errors of ~1e-8 rad (it matters for per-frame RPE rotations of a few millidegrees).
+    """
+    R = np.asarray(R, dtype=np.float64)
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return float(np.arctan2(0.5 * np.linalg.norm(v), 0.5 * (np.trace(R) - 1.0)))
 
 
 def orthonormalize(R: np.ndarray) -> np.ndarray:
