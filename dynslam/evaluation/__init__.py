@@ -12,7 +12,10 @@ Library use (the pipeline's run report calls these)::
     plot_trajectories(gt, [est1, est2], "paths.png")    # top-down paths over ground truth
     plot_errors(res, "ate_error.png")                   # ATE error over time
 
-Plotting functions are imported lazily (matplotlib loads only when one is used).
+    gt, rows = compare(gt, [est1, est2], align="se3")  # ATE + RPE per estimate
+    write_comparison("out/", gt, rows)                  # table.md, table.csv, paths/xyz/ate_error.png
+
+Plotting and comparison functions are imported lazily (matplotlib loads only when one is used).
 """
 
 from dynslam.evaluation.association import (  # noqa: F401
@@ -37,8 +40,10 @@ _LAZY = {
     "plot_trajectories": "dynslam.evaluation.plots",
     "plot_xyz": "dynslam.evaluation.plots",
     "plot_errors": "dynslam.evaluation.plots",
-    "compare": "dynslam.evaluation.compare",
-    "write_comparison": "dynslam.evaluation.compare",
+    "compare": "dynslam.evaluation.comparison",
+    "write_comparison": "dynslam.evaluation.comparison",
+    "format_markdown": "dynslam.evaluation.comparison",
+    "format_csv": "dynslam.evaluation.comparison",
 }
 
 

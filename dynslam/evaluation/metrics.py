@@ -143,7 +143,7 @@ class RpeResult:
 
 # ---- inputs --------------------------------------------------------------------------------
 
-def _as_trajectory(obj, role: str) -> tuple[Trajectory, str]:
+def as_trajectory(obj, role: str) -> tuple[Trajectory, str]:
     """A Trajectory and the label errors use for it (the file path when read from a file)."""
     if isinstance(obj, Trajectory):
         return obj, obj.name or role
@@ -166,8 +166,8 @@ def _check_length(traj: Trajectory, label: str, what: str = "poses") -> None:
 
 
 def _associate(gt, est, max_diff: float, offset: float) -> tuple[Association, str, str]:
-    gt, gt_label = _as_trajectory(gt, "ground truth")
-    est, est_label = _as_trajectory(est, "estimate")
+    gt, gt_label = as_trajectory(gt, "ground truth")
+    est, est_label = as_trajectory(est, "estimate")
     _check_length(gt, gt_label)
     _check_length(est, est_label)
     assoc = associate_trajectories(gt, est, max_diff, offset, labels=(gt_label, est_label))

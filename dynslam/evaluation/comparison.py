@@ -1,0 +1,157 @@
+"""Comparing several estimates against one ground truth: a table (Markdown, CSV) and the plots.
+
+``compare`` does the numbers (ATE and RPE per estimate, metrics.py); ``format_markdown`` and
+``format_csv`` render them; ``write_comparison`` writes table.md, table.csv and the three PNGs
+(plots.py) into a folder, every file atomically.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from dynslam.evaluation.association import DEFAULT_MAX_DIFF
+from dynslam.evaluation.metrics import AteResult, RpeResult, as_trajectory, ate, rpe
+from dynslam.io.files import write_text
+from dynslam.types import Trajectory
+
+#: Files write_comparison produces, by role.
+OUTPUT_FILES = {"markdown": "table.md", "csv": "table.csv", "paths": "paths.png", "xyz": "xyz.png",
+                "ate_error": "ate_error.png"}
+
+
+@dataclass(frozen=True)
+class ComparisonRow:
+    """ATE and RPE of one estimate. name: legend/table name; source: file path or trajectory name."""
+
+    name: str
+    source: str
+    ate: AteResult
+    rpe: RpeResult
+
+
+def legend_names(labels: Sequence[str]) -> list[str]:
+    """Short unique names for estimates: file stems, with parent folders added where stems repeat.
+
+    ['a/run1/traj.txt', 'a/run2/traj.txt'] -> ['run1/traj', 'run2/traj']; ['x/orb.txt'] -> ['orb'].
+    """
+    parts = [os.path.normpath(os.path.splitext(str(label))[0]).split(os.sep) for label in labels]
+    depth = [1] * len(parts)
+    while True:
+        names = ["/".join(p[-d:]) for p, d in zip(parts, depth)]
+        clashes = {n for n in names if names.count(n) > 1}
+        grow = [k for k, n in enumerate(names) if n in clashes and depth[k] < len(parts[k])]
+        if not grow:
+            break
+        for k in grow:
+            depth[k] += 1
+    # Still equal (the same file given twice): number them.
+    seen: dict[str, int] = {}
+    out = []
+    for n in names:
+        seen[n] = seen.get(n, 0) + 1
+        out.append(n if names.count(n) == 1 else f"{n} #{seen[n]}")
+    return out
+
+
+def compare(gt, estimates: Sequence, *, align: str = "se3", max_diff: float = DEFAULT_MAX_DIFF,
+            offset: float = 0.0, delta: float = 1, delta_unit: str = "frames",
+            names: Sequence[str] | None = None) -> tuple[Trajectory, list[ComparisonRow]]:
+    """ATE and RPE of each estimate against ``gt`` (Trajectory objects or TUM file paths).
+
+    RPE uses the same alignment as ATE (which only matters for sim3: it rescales the estimate).
+    Returns (ground truth as read, rows in the order given). The first estimate that cannot be
+    evaluated raises (EvaluationError / InputError naming its file).
+    """
+    gt_traj, _ = as_trajectory(gt, "ground truth")
+    loaded = [as_trajectory(e, f"estimate {k + 1}") for k, e in enumerate(estimates)]
+    if names is None:
+        names = legend_names([label for _, label in loaded])
+    rows = []
+    for (traj, label), name in zip(loaded, names):
+        traj = traj.with_name(name)
+        a = ate(gt_traj, traj, align=align, max_diff=max_diff, offset=offset)
+        r = rpe(gt_traj, traj, delta=delta, delta_unit=delta_unit, align=align, max_diff=max_diff, offset=offset)
+        rows.append(ComparisonRow(name, label, a, r))
+    return gt_traj, rows
+
+
+_COLUMNS = [
+    # (csv key, markdown header, getter, markdown format)
+    ("name", "estimate", lambda r: r.name, "{}"),
+    ("ate_pairs", "pairs", lambda r: r.ate.pairs, "{}"),
+    ("ate_rmse", "ATE rmse (m)", lambda r: r.ate.rmse, "{:.6f}"),
+    ("ate_mean", "ATE mean", lambda r: r.ate.mean, "{:.6f}"),
+    ("ate_median", "ATE median", lambda r: r.ate.median, "{:.6f}"),
+    ("ate_std", "ATE std", lambda r: r.ate.std, "{:.6f}"),
+    ("ate_min", "ATE min", lambda r: r.ate.min, "{:.6f}"),
+    ("ate_max", "ATE max", lambda r: r.ate.max, "{:.6f}"),
+    ("scale", "scale", lambda r: r.ate.scale, "{:.4f}"),
+    ("rpe_pairs", "RPE pairs", lambda r: r.rpe.pairs, "{}"),
+    ("rpe_trans_rmse", "RPE rmse (m)", lambda r: r.rpe.trans_rmse, "{:.6f}"),
+    ("rpe_trans_mean", "RPE mean (m)", lambda r: r.rpe.trans_mean, "{:.6f}"),
+    ("rpe_trans_median", "RPE median (m)", lambda r: r.rpe.trans_median, "{:.6f}"),
+    ("rpe_trans_max", "RPE max (m)", lambda r: r.rpe.trans_max, "{:.6f}"),
+    ("rpe_rot_rmse_deg", "RPE rmse (deg)", lambda r: r.rpe.rot_rmse_deg, "{:.4f}"),
+    ("rpe_rot_mean_deg", "RPE mean (deg)", lambda r: r.rpe.rot_mean_deg, "{:.4f}"),
+    ("rpe_rot_median_deg", "RPE median (deg)", lambda r: r.rpe.rot_median_deg, "{:.4f}"),
+    ("rpe_rot_max_deg", "RPE max (deg)", lambda r: r.rpe.rot_max_deg, "{:.4f}"),
+    ("file", "file", lambda r: r.source, "`{}`"),
+]
+
+
+def _settings(rows: Sequence[ComparisonRow], max_diff: float) -> str:
+    if not rows:
+        return ""
+    a, r = rows[0].ate, rows[0].rpe
+    unit = "frames" if r.delta_unit == "frames" else "s"
+    delta = f"{int(r.delta)}" if r.delta_unit == "frames" else f"{r.delta:g}"
+    return f"alignment {a.align}, association max_diff {max_diff:g} s, RPE delta {delta} {unit} (consecutive pairs)"
+
+
+def format_markdown(rows: Sequence[ComparisonRow], gt_name: str = "", max_diff: float = DEFAULT_MAX_DIFF) -> str:
+    """A Markdown table of ATE/RPE per estimate with a line saying the settings."""
+    lines = []
+    if gt_name:
+        lines.append(f"Ground truth: `{gt_name}`; {_settings(rows, max_diff)}.")
+    else:
+        lines.append(_settings(rows, max_diff) + ".")
+    lines.append("")
+    lines.append("| " + " | ".join(h for _, h, _, _ in _COLUMNS) + " |")
+    lines.append("|" + "|".join("---" if k in ("name", "file") else "---:" for k, _, _, _ in _COLUMNS) + "|")
+    for row in rows:
+        lines.append("| " + " | ".join(fmt.format(get(row)) for _, _, get, fmt in _COLUMNS) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def format_csv(rows: Sequence[ComparisonRow]) -> str:
+    """CSV with one row per estimate, full precision (repr of the floats)."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow([k for k, _, _, _ in _COLUMNS])
+    for row in rows:
+        writer.writerow([get(row) for _, _, get, _ in _COLUMNS])
+    return buf.getvalue()
+
+
+def write_comparison(out_dir, gt: Trajectory, rows: Sequence[ComparisonRow], *, max_diff: float = DEFAULT_MAX_DIFF,
+                     gt_name: str = "", plane: str = "xy") -> dict[str, str]:
+    """Write table.md, table.csv, paths.png, xyz.png and ate_error.png into ``out_dir``.
+
+    Returns {role: path} (roles as in OUTPUT_FILES). The plots draw the aligned estimates.
+    """
+    from dynslam.evaluation.plots import plot_errors, plot_trajectories, plot_xyz
+
+    out_dir = os.fspath(out_dir)
+    paths = {role: os.path.join(out_dir, name) for role, name in OUTPUT_FILES.items()}
+    write_text(paths["markdown"], format_markdown(rows, gt_name or gt.name, max_diff))
+    write_text(paths["csv"], format_csv(rows))
+    results = [r.ate for r in rows]
+    names = [r.name for r in rows]
+    plot_trajectories(gt, results, paths["paths"], names=names, plane=plane)
+    plot_xyz(gt, results, paths["xyz"], names=names)
+    plot_errors(results, paths["ate_error"], names=names)
+    return paths
