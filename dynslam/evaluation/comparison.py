@@ -66,15 +66,16 @@ def compare(gt, estimates: Sequence, *, align: str = "se3", max_diff: float = DE
     Returns (ground truth as read, rows in the order given). The first estimate that cannot be
     evaluated raises (EvaluationError / InputError naming its file).
     """
-    gt_traj, _ = as_trajectory(gt, "ground truth")
+    gt_traj, gt_label = as_trajectory(gt, "ground truth")
     loaded = [as_trajectory(e, f"estimate {k + 1}") for k, e in enumerate(estimates)]
     if names is None:
         names = legend_names([label for _, label in loaded])
     rows = []
     for (traj, label), name in zip(loaded, names):
         traj = traj.with_name(name)
-        a = ate(gt_traj, traj, align=align, max_diff=max_diff, offset=offset)
-        r = rpe(gt_traj, traj, delta=delta, delta_unit=delta_unit, align=align, max_diff=max_diff, offset=offset)
+        a = ate(gt_traj, traj, align=align, max_diff=max_diff, offset=offset, labels=(gt_label, label))
+        r = rpe(gt_traj, traj, delta=delta, delta_unit=delta_unit, align=align, max_diff=max_diff, offset=offset,
+                labels=(gt_label, label))
         rows.append(ComparisonRow(name, label, a, r))
     return gt_traj, rows
 
@@ -120,10 +121,13 @@ def format_markdown(rows: Sequence[ComparisonRow], gt_name: str = "", max_diff: 
     else:
         lines.append(_settings(rows, max_diff) + ".")
     lines.append("")
-    lines.append("| " + " | ".join(h for _, h, _, _ in _COLUMNS) + " |")
-    lines.append("|" + "|".join("---" if k in ("name", "file") else "---:" for k, _, _, _ in _COLUMNS) + "|")
+    columns = [c for c in _COLUMNS if c[0] != "file"]  # sources are listed under the table
+    lines.append("| " + " | ".join(h for _, h, _, _ in columns) + " |")
+    lines.append("|" + "|".join("---" if k == "name" else "---:" for k, _, _, _ in columns) + "|")
     for row in rows:
-        lines.append("| " + " | ".join(fmt.format(get(row)) for _, _, get, fmt in _COLUMNS) + " |")
+        lines.append("| " + " | ".join(fmt.format(get(row)) for _, _, get, fmt in columns) + " |")
+    lines.append("")
+    lines.extend(f"- {row.name}: `{row.source}`" for row in rows)
     return "\n".join(lines) + "\n"
 
 

@@ -165,9 +165,12 @@ def _check_length(traj: Trajectory, label: str, what: str = "poses") -> None:
         raise EvaluationError(f"{label}: {len(traj)} {what}, at least {MIN_POSES} are needed to evaluate")
 
 
-def _associate(gt, est, max_diff: float, offset: float) -> tuple[Association, str, str]:
+def _associate(gt, est, max_diff: float, offset: float,
+               labels: tuple[str, str] | None) -> tuple[Association, str, str]:
     gt, gt_label = as_trajectory(gt, "ground truth")
     est, est_label = as_trajectory(est, "estimate")
+    if labels is not None:
+        gt_label, est_label = labels
     _check_length(gt, gt_label)
     _check_length(est, est_label)
     assoc = associate_trajectories(gt, est, max_diff, offset, labels=(gt_label, est_label))
@@ -209,16 +212,18 @@ def alignment(gt_positions: np.ndarray, est_positions: np.ndarray, align: str = 
 
 # ---- ATE -----------------------------------------------------------------------------------
 
-def ate(gt, est, align: str = "se3", max_diff: float = DEFAULT_MAX_DIFF, offset: float = 0.0) -> AteResult:
+def ate(gt, est, align: str = "se3", max_diff: float = DEFAULT_MAX_DIFF, offset: float = 0.0, *,
+        labels: tuple[str, str] | None = None) -> AteResult:
     """Absolute trajectory error (translation, metres) of ``est`` against ``gt``.
 
     gt, est: Trajectory or TUM file path. align: "se3" | "sim3" | "none". max_diff (s): timestamp
     tolerance of the association (0.02 s as the TUM tools; evo's default is 0.01). offset (s):
-    added to the estimate's timestamps. Raises EvaluationError for fewer than 3 poses, no (or
-    fewer than 3) matching timestamps, or a degenerate alignment; InputError for bad files.
+    added to the estimate's timestamps. labels: (gt, est) names for error messages (default:
+    the file paths, or the trajectories' names). Raises EvaluationError for fewer than 3 poses,
+    no (or fewer than 3) matching timestamps, or a degenerate alignment; InputError for bad files.
     """
     _check_choice("align", align, ALIGN_CHOICES)
-    assoc, _, est_label = _associate(gt, est, max_diff, offset)
+    assoc, _, est_label = _associate(gt, est, max_diff, offset, labels)
     ref, matched = assoc.gt, assoc.est
     T, s = alignment(ref.positions, matched.positions, align, est_label)
     aligned = matched.transformed(T, s) if align != "none" else matched
@@ -287,17 +292,18 @@ def rotation_angles(R: np.ndarray) -> np.ndarray:
 
 
 def rpe(gt, est, delta: float = 1, delta_unit: str = "frames", align: str = "none",
-        max_diff: float = DEFAULT_MAX_DIFF, offset: float = 0.0) -> RpeResult:
+        max_diff: float = DEFAULT_MAX_DIFF, offset: float = 0.0, *,
+        labels: tuple[str, str] | None = None) -> RpeResult:
     """Relative pose error of ``est`` against ``gt`` over consecutive pairs ``delta`` apart.
 
     The pairs are taken over the matched poses (after association, as evo does). ``align``
     "se3" does not change RPE (a rigid motion of the whole estimate cancels in P_i^-1 P_j);
     "sim3" rescales the estimate, which does. Raises EvaluationError for fewer than 3 poses, no
-    matching timestamps, or a delta that leaves no pair.
+    matching timestamps, or a delta that leaves no pair. Other arguments as ate().
     """
     _check_choice("align", align, ALIGN_CHOICES)
     _check_choice("delta_unit", delta_unit, DELTA_UNITS)
-    assoc, _, est_label = _associate(gt, est, max_diff, offset)
+    assoc, _, est_label = _associate(gt, est, max_diff, offset, labels)
     ref, matched = assoc.gt, assoc.est
     T, s = alignment(ref.positions, matched.positions, align, est_label)
     aligned = matched.transformed(T, s) if align != "none" else matched
