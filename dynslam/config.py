@@ -8,8 +8,12 @@ config is written into every run folder (config.yaml) and can be loaded back.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import datetime
 import difflib
+import math
+import types
 import typing
 from dataclasses import dataclass, field
 
@@ -51,12 +55,63 @@ class DetectionConfig:
 @dataclass
 class MaskingConfig:
     mode: str = _f("motion", "what marks pixels dynamic", choices=("none", "semantic", "motion", "semantic+motion"))
+    box_expand: float = _f(0.1, "detector boxes grow by this fraction of their size on each side before "
+                                "segmentation (boxes are often tight)", min=0.0, max=1.0)
+    depth_band: float = _f(0.3, "pixels within this depth (m) of an object's depth belong to it; further "
+                                "behind is background", min=0.01)
+    margin_px: int = _f(2, "masks are dilated by this many pixels (full resolution)", min=0)
+    grabcut_every: int = _f(10, "refine box masks with GrabCut on every Nth frame (0 = never, 1 = always); "
+                                "other frames use depth segmentation", min=0)
+    grabcut_scale: float = _f(0.3, "GrabCut runs on the box crop resized by this factor", min=0.05, max=1.0)
+    grabcut_iterations: int = _f(2, "GrabCut iterations", min=1)
+    motion_scale: float = _f(0.25, "the motion check compares depths at this fraction of the resolution",
+                             min=0.05, max=1.0)
+    motion_depth_threshold: float = _f(0.04, "a current point this far (m) in front of the reference depth "
+                                             "is moving (plus the quadratic term)", min=0.0)
+    motion_depth_quadratic: float = _f(0.01, "threshold growth with depth squared (m per m^2), like depth noise",
+                                       min=0.0)
+    motion_search_px: int = _f(1, "the reference depth compared is the nearest within this radius (pixels at "
+                                  "motion_scale), so small pose errors do not look like motion", min=0)
+    motion_intensity_threshold: float = _f(0.15, "intensity residual (0..1) that, with half the depth "
+                                                 "residual, also marks motion (0 = depth only)", min=0.0, max=1.0)
+    motion_min_area: float = _f(0.002, "moving regions smaller than this fraction of the image are noise",
+                                min=0.0, max=1.0)
+    motion_grow_max: float = _f(12.0, "a moving seed grown over its depth region may grow at most this many "
+                                      "times its area", min=1.0)
+    carry_frames: int = _f(5, "a region not observed again is carried (warped) for at most this many frames",
+                           min=0)
+    carry_overlap: float = _f(0.3, "a carried region counts as observed again when this fraction of it is "
+                                   "covered by the new observations", min=0.0, max=1.0)
+    carry_dilate_px: int = _f(3, "carried regions grow by this many pixels per frame since last seen", min=0)
 
 
 @dataclass
 class OdometryConfig:
     method: str = _f("dvo", "frame-to-keyframe tracker",
                      choices=("dvo", "open3d-hybrid", "open3d-p2plane", "open3d-intensity", "groundtruth"))
+    levels: int = _f(4, "dvo: image pyramid levels (each halves the resolution)", min=1, max=8)
+    finest_level: int = _f(0, "dvo: finest pyramid level used (0 = full resolution, 1 = half)", min=0, max=7)
+    max_points: int = _f(4000, "dvo: most reference pixels used per pyramid level", min=50)
+    min_gradient: float = _f(0.004, "dvo: reference pixels need an intensity gradient above this "
+                                    "(intensity 0..1 per pixel)", min=0.0)
+    iterations: int = _f(20, "dvo: most Gauss-Newton iterations per pyramid level", min=1)
+    epsilon: float = _f(1e-5, "dvo: a level has converged when the twist increment norm is below this", min=0.0)
+    use_depth: bool = _f(True, "dvo: add the depth residual to the photometric one (IROS 2013)")
+    dof: float = _f(5.0, "dvo: degrees of freedom of the Student-t residual model", min=0.1)
+    scale_iterations: int = _f(3, "dvo: fixed-point steps re-estimating the Student-t scale per iteration", min=1)
+    prior_sigma_rot_deg: float = _f(10.0, "dvo: std of the constant-velocity motion prior, rotation (deg; 0 = off)",
+                                    min=0.0)
+    prior_sigma_trans: float = _f(0.1, "dvo: std of the constant-velocity motion prior, translation (m; 0 = off)",
+                                  min=0.0)
+    information_scale: float = _f(1.0, "factor on the information matrix handed to the back end "
+                                       "(pixels are not independent, so it is optimistic)", min=0.0)
+    min_valid_points: int = _f(200, "health: an estimate from fewer valid pixels is not ok", min=6)
+    min_valid_fraction: float = _f(0.1, "health: an estimate matching fewer reference pixels than this is not ok",
+                                   min=0.0, max=1.0)
+    max_step_translation: float = _f(0.5, "health: a correction of the initial guess above this (m) is not ok",
+                                     min=0.0)
+    max_step_rotation_deg: float = _f(30.0, "health: a correction of the initial guess above this (deg) is not ok",
+                                      min=0.0)
 
 
 @dataclass
@@ -76,12 +131,53 @@ class LoopConfig:
 @dataclass
 class BackendConfig:
     robust_kernel: str = _f("cauchy", "robust kernel on loop factors", choices=("cauchy", "huber", "none"))
+    kernel_width: float = _f(1.0, "robust kernel width in whitened units (sigmas) of the loop residual", min=1e-6)
+    loop_gate_chi2: float = _f(30.0, "a new loop whose squared Mahalanobis distance from the current estimate "
+                               "(loop covariance + the graph's covariance of the relative pose) is above this "
+                               "is not added (0 = no gate)", min=0.0)
+    loop_warm_start: bool = _f(True, "solve with new loops at full (Gaussian) weight before switching on their "
+                               "robust kernel (else a true loop after long drift looks like an outlier)")
+    loop_outlier_chi2: float = _f(40.0, "after optimising, a loop whose squared whitened residual is above this is "
+                                  "removed from the graph (0 = keep every loop)", min=0.0)
+    odometry_information_scale: float = _f(0.05, "multiplies the information the odometry reports (dense "
+                                           "odometry is overconfident: its pixel errors are correlated)", min=0.0)
+    loop_information_scale: float = _f(0.05, "multiplies the information of loop constraints", min=0.0)
+    rotation_sigma_floor: float = _f(0.002, "rotation noise (rad, 1 sigma) added to every constraint's "
+                                     "covariance, so no constraint is trusted beyond it", min=0.0)
+    translation_sigma_floor: float = _f(0.005, "translation noise (m, 1 sigma) added to every constraint's "
+                                        "covariance", min=0.0)
+    default_rotation_sigma: float = _f(0.01, "rotation sigma (rad) of a constraint given without information",
+                                       min=1e-9)
+    default_translation_sigma: float = _f(0.02, "translation sigma (m) of a constraint given without "
+                                          "information", min=1e-9)
+    prior_sigma: float = _f(1e-4, "sigma (rad and m) of the prior that anchors the first keyframe", min=1e-12)
+    segment_prior_sigma: float = _f(10.0, "sigma (rad and m) of the weak prior on a keyframe added without an "
+                                    "odometry constraint (a new segment after tracking loss)", min=1e-9)
+    relinearize_threshold: float = _f(0.001, "iSAM2 relinearises a variable whose update exceeds this", min=0.0)
+    relinearize_skip: int = _f(1, "iSAM2 checks for relinearisation every this many updates", min=1)
+    loop_iterations: int = _f(10, "extra iSAM2 iterations after a batch with loops, until the estimate moves "
+                              "less than converge_tolerance", min=0)
+    converge_tolerance: float = _f(1e-9, "stop the extra iterations when no pose moves more than this (rad/m)",
+                                   min=0.0)
 
 
 @dataclass
 class MappingConfig:
     enabled: bool = _f(True, "fuse keyframes into a TSDF map and export mesh and points")
     voxel_size: float = _f(0.02, "TSDF voxel size (m)", min=0.001)
+    truncation_voxels: float = _f(4.0, "TSDF truncation distance, in voxel sizes", min=1.0)
+    max_depth: float = _f(4.0, "depth beyond this (m) is not fused (also capped by input.max_depth): "
+                               "far Kinect depth is noisy", min=0.1)
+    mask_margin: int = _f(6, "dynamic masks are dilated by this many pixels before their depth is removed", min=0)
+    min_weight: float = _f(2.0, "map points/triangles need this many fused observations (drops one-off noise)",
+                           min=0.0)
+    integration_scale: float = _f(1.0, "keyframes are fused (and stored) at this image scale", min=0.1, max=1.0)
+    refuse_translation: float = _f(0.01, "a keyframe whose optimised pose moved this far (m) is re-fused", min=0.0)
+    refuse_rotation_deg: float = _f(0.5, "... or turned this much (deg)", min=0.0)
+    refuse: str = _f("deferred", "when moved keyframes are re-fused: when the map is next read (once), or at "
+                                 "every pose update", choices=("deferred", "immediate"))
+    store_memory_mb: float = _f(512.0, "compressed keyframe images kept in memory for re-fusion; beyond this "
+                                       "they go to a temporary folder", min=0.0)
 
 
 @dataclass
@@ -111,63 +207,138 @@ def _closest(name: str, options) -> str:
     return f"; did you mean {match[0]!r}?" if match else ""
 
 
-def _coerce(dotted: str, value, f: dataclasses.Field, type_hint):
+def _sections(cfg=None) -> dict:
+    cfg = cfg if cfg is not None else DynSlamConfig()
+    return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
+
+
+def _suggest(dotted: str) -> str:
+    """'; did you mean X?' for an unknown dotted key: the same key name in another section
+    first (a key put in the wrong section), else the closest spelling among all keys."""
+    keys = all_keys()
+    leaf = dotted.rsplit(".", 1)[-1]
+    same_leaf = [k for k in keys if k.rsplit(".", 1)[-1] == leaf]
+    if same_leaf:
+        return _closest(dotted, same_leaf)
+    if "." not in dotted:
+        return _closest(dotted, list(_sections()) + keys)
+    section = dotted.split(".", 1)[0]
+    in_section = [k for k in keys if k.startswith(section + ".")]
+    return _closest(dotted, in_section or keys)
+
+
+_TRUE = ("true", "yes", "on", "1")
+_FALSE = ("false", "no", "off", "0")
+
+
+def _type_name(hint) -> str:
+    return getattr(hint, "__name__", None) or str(hint).replace("typing.", "")
+
+
+def _convert(value, hint, default):
+    """Convert one value to the type ``hint``; TypeError/ValueError/OverflowError if it is not one."""
+    origin = typing.get_origin(hint) or hint
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        for arg in (a for a in args if a is not type(None)):
+            try:
+                return _convert(value, arg, None)
+            except (TypeError, ValueError, OverflowError):
+                continue
+        raise TypeError
+    if origin is bool:
+        if isinstance(value, str) and value.strip().lower() in _TRUE + _FALSE:
+            return value.strip().lower() in _TRUE
+        if not isinstance(value, bool):
+            raise TypeError
+        return value
+    if origin is int:
+        if isinstance(value, bool) or isinstance(value, (list, tuple, dict)):
+            raise TypeError
+        if isinstance(value, float):
+            if not value.is_integer():
+                raise ValueError
+            return int(value)
+        return int(value)  # int or a str of digits
+    if origin is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+            raise TypeError
+        value = float(value)
+        if not math.isfinite(value):
+            raise ValueError
+        return value
+    if origin is str:
+        if value is None:
+            return ""
+        if isinstance(value, datetime.date):  # YAML reads 2024-01-31 as a date
+            return value.isoformat()
+        if isinstance(value, bool) or not isinstance(value, (str, int, float)):
+            raise TypeError
+        return str(value)
+    if origin in (list, tuple):
+        if isinstance(value, str):
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        if not isinstance(value, (list, tuple)):
+            raise TypeError
+        # Element type from the annotation (list[float]), else from the default's elements.
+        if args and args[0] is not Ellipsis:
+            item = args[0]
+        elif default:
+            item = type(default[0])
+        else:
+            item = str
+        if isinstance(value, str) or any(isinstance(v, (list, tuple, dict)) for v in value):
+            raise TypeError
+        return origin(_convert(v, item, None) for v in value)
+    # Any other annotation: accept a value of the default's type.
+    if default is not None and not isinstance(value, type(default)):
+        raise TypeError
+    return value
+
+
+def _coerce(dotted: str, value, f: dataclasses.Field, type_hint, default=None):
     """Check one value against its field's type and metadata; return it converted."""
-    origin = typing.get_origin(type_hint) or type_hint
     try:
-        if origin is bool:
-            if isinstance(value, str) and value.lower() in ("true", "false", "yes", "no", "on", "off", "1", "0"):
-                value = value.lower() in ("true", "yes", "on", "1")
-            if not isinstance(value, bool):
-                raise TypeError
-        elif origin is int:
-            if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
-                raise TypeError
-            value = int(value)
-        elif origin is float:
-            if isinstance(value, bool):
-                raise TypeError
-            value = float(value)
-        elif origin is str:
-            if value is None:
-                value = ""
-            if not isinstance(value, (str, int, float)) or isinstance(value, bool):
-                raise TypeError
-            value = str(value)
-        elif origin is list:
-            if isinstance(value, str):
-                value = [v.strip() for v in value.split(",") if v.strip()]
-            if not isinstance(value, (list, tuple)):
-                raise TypeError
-            value = [str(v) for v in value]
-    except (TypeError, ValueError):
-        raise ConfigError(f"config key {dotted}: expected {origin.__name__}, got {value!r}") from None
+        value = _convert(value, type_hint, default)
+    except (TypeError, ValueError, OverflowError):
+        shown = repr(value)
+        shown = shown if len(shown) <= 60 else shown[:57] + "..."
+        extra = " (finite)" if (typing.get_origin(type_hint) or type_hint) is float else ""
+        raise ConfigError(f"config key {dotted}: expected {_type_name(type_hint)}{extra}, got {shown}") from None
     meta = f.metadata
     if "choices" in meta and value not in meta["choices"]:
         raise ConfigError(f"config key {dotted}: {value!r} is not one of {', '.join(map(str, meta['choices']))}"
                           f"{_closest(str(value), meta['choices'])}")
-    if "min" in meta and value < meta["min"]:
-        raise ConfigError(f"config key {dotted}: {value!r} is below the minimum {meta['min']}")
-    if "max" in meta and value > meta["max"]:
-        raise ConfigError(f"config key {dotted}: {value!r} is above the maximum {meta['max']}")
+    items = value if isinstance(value, (list, tuple)) else [value]
+    for item in items:
+        if "min" in meta and item is not None and item < meta["min"]:
+            raise ConfigError(f"config key {dotted}: {item!r} is below the minimum {meta['min']}")
+        if "max" in meta and item is not None and item > meta["max"]:
+            raise ConfigError(f"config key {dotted}: {item!r} is above the maximum {meta['max']}")
     return value
 
 
-def _apply(obj, data: dict, prefix: str, source: str) -> None:
+def _apply(obj, data, prefix: str, source: str) -> None:
     if not isinstance(data, dict):
-        raise ConfigError(f"{source}: {prefix or 'the top level'} must be a mapping, got {type(data).__name__}")
+        where = f"section {prefix.rstrip('.')!r}" if prefix else "the top level"
+        raise ConfigError(f"{source}: {where} must be a mapping of keys to values, got {type(data).__name__}")
     fields = {f.name: f for f in dataclasses.fields(obj)}
     hints = typing.get_type_hints(type(obj))
     for key, value in data.items():
         dotted = f"{prefix}{key}"
-        if key not in fields:
-            valid = [f"{prefix}{k}" for k in fields]
-            raise ConfigError(f"{source}: unknown config key {dotted!r}{_closest(dotted, valid)}")
+        if not isinstance(key, str) or key not in fields:
+            raise ConfigError(f"{source}: unknown config key {dotted!r}{_suggest(str(dotted))}")
         f = fields[key]
-        if dataclasses.is_dataclass(getattr(obj, key)):
-            _apply(getattr(obj, key), value if value is not None else {}, dotted + ".", source)
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            _apply(current, value if value is not None else {}, dotted + ".", source)
         else:
-            setattr(obj, key, _coerce(dotted, value, f, hints[key]))
+            try:
+                setattr(obj, key, _coerce(dotted, value, f, hints[key], current))
+            except ConfigError as exc:
+                raise ConfigError(f"{source}: {exc}") from None
 
 
 def all_keys(cfg=None) -> list[str]:
@@ -180,46 +351,83 @@ def all_keys(cfg=None) -> list[str]:
     return keys
 
 
-def parse_override(text: str) -> dict:
-    """'a.b=v' -> {'a': {'b': v}} with v parsed as YAML (so 0.05, true, [a, b] work)."""
+def _yaml_value(raw: str):
+    """A --set value parsed as YAML (0.05, true, [a, b]); text that is not YAML stays text."""
     import yaml
 
-    if "=" not in text:
+    if not raw.strip():
+        return ""
+    try:
+        value = yaml.safe_load(raw)
+    except (yaml.YAMLError, ValueError, OverflowError, RecursionError):
+        # PyYAML raises ValueError for dates such as 2020-13-45; keep such text as text.
+        return raw.strip()
+    if value is not None and not isinstance(value, (str, int, float, bool, list, dict)):
+        return raw.strip()  # dates, binary: the user meant the text
+    return value
+
+
+def parse_override(text: str) -> dict:
+    """'a.b=v' -> {'a': {'b': v}} with v parsed as YAML (so 0.05, true, [a, b] work)."""
+    if not isinstance(text, str) or "=" not in text:
         raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. odometry.method=dvo")
     key, raw = text.split("=", 1)
     key = key.strip()
-    try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
-    except yaml.YAMLError:
-        value = raw
     parts = key.split(".")
-    if len(parts) != 2 or not all(parts):
-        raise ConfigError(f"--set {text!r}: expected SECTION.KEY=VALUE{_closest(key, all_keys())}")
-    return {parts[0]: {parts[1]: value}}
+    if len(parts) != 2 or not all(p.strip() for p in parts):
+        raise ConfigError(f"--set {text!r}: expected SECTION.KEY=VALUE{_suggest(key)}")
+    section, name = parts[0].strip(), parts[1].strip()
+    sections = _sections()
+    if section not in sections or name not in {f.name for f in dataclasses.fields(sections[section])}:
+        raise ConfigError(f"--set {text!r}: unknown config key {key!r}{_suggest(key)}")
+    return {section: {name: _yaml_value(raw)}}
+
+
+def _read_yaml(text: str, source: str):
+    import yaml
+
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ConfigError(f"{source}: not valid YAML ({first})") from None
+    except (ValueError, OverflowError) as exc:  # e.g. an impossible date such as 2020-13-45
+        raise ConfigError(f"{source}: not valid YAML ({exc})") from None
+    except RecursionError:
+        raise ConfigError(f"{source}: not valid YAML (nested too deeply)") from None
+
+
+def config_from_yaml(text: str, overrides: list[str] | None = None, base: DynSlamConfig | None = None,
+                     source: str = "<config text>") -> DynSlamConfig:
+    """Like load_config, with the YAML given as text (``source`` names it in errors)."""
+    cfg = copy.deepcopy(base) if base is not None else DynSlamConfig()
+    data = _read_yaml(text, source) if text else None
+    if data is not None:
+        _apply(cfg, data, "", source)
+    for item in overrides or []:
+        _apply(cfg, parse_override(item), "", "--set")
+    _validate(cfg)
+    return cfg
 
 
 def load_config(path: str | None = None, overrides: list[str] | None = None,
                 base: DynSlamConfig | None = None) -> DynSlamConfig:
-    """Defaults, then the YAML file at ``path``, then ``overrides`` ('a.b=v' strings)."""
-    import yaml
-
-    cfg = base if base is not None else DynSlamConfig()
+    """Defaults (or a copy of ``base``), then the YAML file at ``path``, then ``overrides``
+    ('a.b=v' strings). Raises ConfigError naming the file or --set and the key."""
+    text = ""
     if path:
         try:
-            with open(path, encoding="utf-8") as fh:
-                data = yaml.safe_load(fh)
+            with open(path, encoding="utf-8-sig") as fh:
+                text = fh.read()
         except FileNotFoundError:
             raise ConfigError(f"{path}: config file not found") from None
+        except IsADirectoryError:
+            raise ConfigError(f"{path}: is a folder, expected a YAML config file") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"{path}: not a text file (expected a YAML config file)") from None
         except OSError as exc:
             raise ConfigError(f"{path}: cannot read config ({exc.strerror})") from None
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
-        if data is not None:
-            _apply(cfg, data, "", path)
-    for text in overrides or []:
-        _apply(cfg, parse_override(text), "", "--set")
-    _validate(cfg)
-    return cfg
+    return config_from_yaml(text, overrides, base, source=str(path))
 
 
 def _validate(cfg: DynSlamConfig) -> None:
@@ -230,10 +438,18 @@ def _validate(cfg: DynSlamConfig) -> None:
 
 
 def config_to_dict(cfg: DynSlamConfig) -> dict:
-    return dataclasses.asdict(cfg)
+    def plain(v):
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        return v
+
+    return plain(dataclasses.asdict(cfg))
 
 
 def dump_config(cfg: DynSlamConfig) -> str:
+    """The resolved config as YAML; load_config of this text gives ``cfg`` back."""
     import yaml
 
     return yaml.safe_dump(config_to_dict(cfg), sort_keys=False)

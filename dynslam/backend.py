@@ -1,0 +1,617 @@
+"""Pose graph over keyframes, optimised incrementally with GTSAM's iSAM2.
+
+One Pose3 per keyframe (key ``X(id)``), a prior on the first keyframe, a BetweenFactorPose3 per
+odometry constraint and one per accepted loop behind a robust kernel. iSAM2 [Kaess et al.,
+"iSAM2: Incremental smoothing and mapping using the Bayes tree", IJRR 31(2), 2012] receives
+only the new factors and values of each update.
+
+Conventions (as dynslam.types): a constraint ``T_i_j`` maps points of keyframe j into keyframe
+i; its 6x6 information is rotation first in the right-perturbation tangent space, which is
+exactly gtsam's BetweenFactorPose3 error ``Logmap(measured^-1 * (X_i^-1 X_j))``.
+
+Robustness against wrong loops is two-fold: the loop factors sit behind a Cauchy (or Huber)
+M-estimator, so a loop that disagrees with the rest of the graph is down-weighted while the
+solver iterates (iteratively reweighted least squares), and after the solve any loop whose
+squared whitened residual is still above ``loop_outlier_chi2`` is removed from iSAM2 (its
+factor slot is deleted), so that it no longer bends the trajectory at all.
+
+Checkpoint/resume: every public call is recorded in a log of plain numpy/python values. A
+resumed graph replays the same sequence of iSAM2 updates, so it reaches bit-identical state
+(iSAM2 is deterministic for a given call sequence); see ``state_dict``.
+
+gtsam types never leave this module: the rest of dynslam sees 4x4 numpy arrays.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from dynslam.config import BackendConfig
+from dynslam.errors import DynSlamError, InputError
+from dynslam.geometry import inverse, matrix_to_quat_xyzw, orthonormalize, quat_xyzw_to_matrix, se3_log
+from dynslam.types import LoopConstraint
+
+STATE_VERSION = 1
+
+
+class BackendError(DynSlamError):
+    """The pose graph was given inconsistent keyframes or constraints."""
+
+
+def _key(i: int) -> int:
+    import gtsam
+
+    return gtsam.symbol("x", int(i))
+
+
+def _pose3(T: np.ndarray):
+    import gtsam
+
+    T = np.asarray(T, dtype=np.float64)
+    return gtsam.Pose3(gtsam.Rot3(orthonormalize(T[:3, :3])), T[:3, 3].copy())
+
+
+def _check_transform(T, what: str) -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise BackendError(f"{what}: expected a finite 4x4 transform, got shape {T.shape}")
+    return T
+
+
+class PoseGraph:
+    """Keyframe pose graph. Call ``add_keyframe``/``add_loop``, then ``update()``.
+
+    ``update()`` returns the optimised T_world_kf of every keyframe as 4x4 numpy arrays.
+    """
+
+    def __init__(self, cfg: BackendConfig | None = None):
+        self.cfg = cfg if cfg is not None else BackendConfig()
+        self._reset()
+
+    # ---- state ---------------------------------------------------------------------------------
+
+    def _reset(self) -> None:
+        import gtsam
+
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.cfg.relinearize_threshold)
+        params.relinearizeSkip = self.cfg.relinearize_skip
+        self._isam = gtsam.ISAM2(params)
+        self._new_factors = gtsam.NonlinearFactorGraph()
+        self._new_values = gtsam.Values()
+        # Every factor ever given, in order: the replayable description of the graph.
+        # kind: 'prior' (i, T, sigma) | 'odometry' (i, j, T, cov) | 'loop' (i, j, T, cov, inliers)
+        self._factors: list[dict] = []
+        self._pending: list[int] = []  # indices into _factors not yet given to iSAM2
+        self._slot: dict[int, int] = {}  # index into _factors -> iSAM2 factor slot
+        self._guess: dict[int, np.ndarray] = {}  # keyframe id -> initial guess
+        self._pending_ids: list[int] = []
+        self._odometry_into: dict[int, int] = {}  # keyframe id -> its odometry factor
+        self._removed: set[int] = set()  # indices into _factors of loops taken out as outliers
+        self._log: list[tuple] = []  # public calls, for replay
+        self._estimate: dict[int, np.ndarray] = {}
+        self.last_update: dict = {}
+
+    @property
+    def keyframe_ids(self) -> list[int]:
+        return sorted(self._guess)
+
+    def __len__(self) -> int:
+        return len(self._guess)
+
+    # ---- building ------------------------------------------------------------------------------
+
+    def add_keyframe(self, id: int, T_world_kf_guess: np.ndarray, prev_id: int | None = None,
+                     T_prev_cur: np.ndarray | None = None, information: np.ndarray | None = None) -> None:
+        """Add keyframe ``id`` with its initial pose and (optionally) the odometry from ``prev_id``.
+
+        T_prev_cur: pose of this keyframe in keyframe ``prev_id``'s frame; information: its 6x6
+        information (rotation first), scaled by ``odometry_information_scale``; None uses the
+        default sigmas. The first keyframe is anchored by a tight prior; a later keyframe without
+        odometry (a new segment after tracking loss) gets a weak prior at its guess.
+        """
+        id = int(id)
+        if id in self._guess:
+            raise BackendError(f"keyframe {id} was already added to the pose graph")
+        T_world_kf_guess = _check_transform(T_world_kf_guess, f"keyframe {id} pose guess")
+        if prev_id is not None:
+            if int(prev_id) not in self._guess:
+                raise BackendError(f"keyframe {id}: odometry from unknown keyframe {prev_id}")
+            if T_prev_cur is None:
+                raise BackendError(f"keyframe {id}: prev_id={prev_id} given without T_prev_cur")
+            T_prev_cur = _check_transform(T_prev_cur, f"odometry {prev_id}->{id}")
+        self._log.append(("keyframe", id, T_world_kf_guess.copy(), None if prev_id is None else int(prev_id),
+                          None if T_prev_cur is None else T_prev_cur.copy(),
+                          None if information is None else np.array(information, dtype=np.float64)))
+        self._guess[id] = T_world_kf_guess.copy()
+        self._pending_ids.append(id)
+        if prev_id is None:
+            sigma = self.cfg.prior_sigma if not self._factors else self.cfg.segment_prior_sigma
+            self._push({"kind": "prior", "i": id, "T": T_world_kf_guess.copy(), "sigma": float(sigma)})
+        else:
+            cov = self._covariance(information, self.cfg.odometry_information_scale, f"odometry {prev_id}->{id}")
+            self._push({"kind": "odometry", "i": int(prev_id), "j": id, "T": T_prev_cur.copy(), "cov": cov})
+
+    def add_loop(self, loop: LoopConstraint) -> None:
+        """Add a verified loop (i older, j newer) behind the robust kernel."""
+        for k in (loop.i, loop.j):
+            if int(k) not in self._guess:
+                raise BackendError(f"loop {loop.i}-{loop.j}: keyframe {k} is not in the pose graph")
+        T = _check_transform(loop.T_i_j, f"loop {loop.i}-{loop.j}")
+        self._log.append(("loop", int(loop.i), int(loop.j), T.copy(),
+                          None if loop.information is None else np.array(loop.information, dtype=np.float64),
+                          int(loop.inliers), float(loop.timestamp_i), float(loop.timestamp_j)))
+        cov = self._covariance(loop.information, self.cfg.loop_information_scale, f"loop {loop.i}-{loop.j}")
+        self._push({"kind": "loop", "i": int(loop.i), "j": int(loop.j), "T": T.copy(), "cov": cov,
+                    "inliers": int(loop.inliers)})
+
+    def _push(self, factor: dict) -> None:
+        if factor["kind"] == "odometry":
+            self._odometry_into.setdefault(factor["j"], len(self._factors))
+        self._factors.append(factor)
+        self._pending.append(len(self._factors) - 1)
+
+    def _covariance(self, information, scale: float, what: str) -> np.ndarray:
+        """Covariance actually used: inverse of the scaled information plus the noise floor.
+
+        Adding the floor to the covariance (rather than clipping the information) keeps the
+        correlations the odometry reported while bounding how much any constraint is trusted.
+        """
+        cfg = self.cfg
+        floor = np.diag([cfg.rotation_sigma_floor**2] * 3 + [cfg.translation_sigma_floor**2] * 3)
+        default = np.diag([cfg.default_rotation_sigma**2] * 3 + [cfg.default_translation_sigma**2] * 3)
+        if information is None or scale <= 0.0:
+            return default + floor
+        info = np.asarray(information, dtype=np.float64)
+        if info.shape != (6, 6) or not np.all(np.isfinite(info)):
+            raise BackendError(f"{what}: information must be a finite 6x6 matrix, got shape {info.shape}")
+        info = 0.5 * (info + info.T) * scale
+        w, V = np.linalg.eigh(info)
+        if w.min() <= 1e-12 * max(w.max(), 1e-300):
+            # Degenerate direction (e.g. a textureless wall): no information there, so fall back
+            # to the default sigma along it instead of an infinite covariance.
+            w_cov = np.where(w > 1e-12 * max(w.max(), 1e-300), 1.0 / np.maximum(w, 1e-300), 0.0)
+            cov = V @ np.diag(w_cov) @ V.T
+            weak = w <= 1e-12 * max(w.max(), 1e-300)
+            cov += V[:, weak] @ V[:, weak].T * max(cfg.default_rotation_sigma, cfg.default_translation_sigma) ** 2
+        else:
+            cov = V @ np.diag(1.0 / w) @ V.T
+        cov = 0.5 * (cov + cov.T) + floor
+        return cov
+
+    # ---- gtsam factors -------------------------------------------------------------------------
+
+    def _make_factor(self, f: dict, robust: bool = True):
+        import gtsam
+
+        if f["kind"] == "prior":
+            noise = gtsam.noiseModel.Isotropic.Sigma(6, f["sigma"])
+            return gtsam.PriorFactorPose3(_key(f["i"]), _pose3(f["T"]), noise)
+        noise = gtsam.noiseModel.Gaussian.Covariance(f["cov"])
+        if f["kind"] == "loop" and robust and self.cfg.robust_kernel != "none":
+            k = self.cfg.kernel_width
+            est = (gtsam.noiseModel.mEstimator.Cauchy.Create(k) if self.cfg.robust_kernel == "cauchy"
+                   else gtsam.noiseModel.mEstimator.Huber.Create(k))
+            noise = gtsam.noiseModel.Robust.Create(est, noise)
+        return gtsam.BetweenFactorPose3(_key(f["i"]), _key(f["j"]), _pose3(f["T"]), noise)
+
+    def _initial_value(self, id: int):
+        """Initial value of a new keyframe: chained from its odometry when its source is optimised.
+
+        The guess the caller gives is in the drifting odometry world; once loops have moved the
+        earlier keyframes, composing the optimised source pose with the odometry keeps the new
+        keyframe next to its neighbour instead of where the drift put it.
+        """
+        n = self._odometry_into.get(id)
+        if n is not None and self._factors[n]["i"] in self._estimate:
+            f = self._factors[n]
+            return _pose3(self._estimate[f["i"]] @ f["T"])
+        return _pose3(self._guess[id])
+
+    # ---- solving -------------------------------------------------------------------------------
+
+    def update(self) -> dict[int, np.ndarray]:
+        """Give iSAM2 the new factors and values, solve, and return every optimised T_world_kf."""
+        self._log.append(("update",))
+        return self._update()
+
+    def _update(self) -> dict[int, np.ndarray]:
+        """One update, in the steps below (only new factors/values go to iSAM2 in each step).
+
+        1. new keyframes and odometry;
+        2. gate: a new loop whose error is implausible given the graph's own uncertainty
+           (Mahalanobis distance with the joint marginal of its two keyframes) is not added;
+        3. the surviving loops are added as plain Gaussian factors and iterated to convergence.
+           An M-estimator judges a residual at the current linearisation point, where a TRUE
+           loop after a long drift looks like an outlier too (its error is the drift); solving
+           with full weight first is the first, convex step of graduated non-convexity
+           [Yang et al., "Graduated non-convexity for robust spatial perception", RA-L 2020];
+        4. each new loop is swapped for its robust (Cauchy/Huber) version and iterated again:
+           a loop that disagrees with the other loops loses its weight;
+        5. every loop whose squared whitened residual is still above loop_outlier_chi2 is removed.
+        """
+        import gtsam
+
+        if not self._guess:
+            return {}
+        new = list(self._pending)
+        loops = [n for n in new if self._factors[n]["kind"] == "loop"]
+        rest = [n for n in new if n not in set(loops)]
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        for id in self._pending_ids:
+            values.insert(_key(id), self._initial_value(id))
+        for n in rest:
+            graph.add(self._make_factor(self._factors[n]))
+        # 1.
+        self._add(graph, values, rest)
+        self._pending, self._pending_ids = [], []
+        iterations = 1
+        gated, removed = [], []
+        if loops:
+            # 2.
+            if self.cfg.loop_gate_chi2 > 0.0:
+                est = self._isam.calculateEstimate()
+                for n in loops:
+                    chi2 = self._predicted_chi2(n, est)
+                    self._factors[n]["gate_chi2"] = chi2
+                    if chi2 > self.cfg.loop_gate_chi2:
+                        gated.append(n)
+                self._removed.update(gated)
+                loops = [n for n in loops if n not in set(gated)]
+        if loops:
+            # 3.
+            warm = self.cfg.loop_warm_start
+            graph = gtsam.NonlinearFactorGraph()
+            for n in loops:
+                graph.add(self._make_factor(self._factors[n], robust=not warm))
+            self._add(graph, gtsam.Values(), loops)
+            iterations += 1 + self._iterate()
+            # 4.
+            if warm and self.cfg.robust_kernel != "none":
+                graph = gtsam.NonlinearFactorGraph()
+                for n in loops:
+                    graph.add(self._make_factor(self._factors[n]))
+                old = [self._slot[n] for n in loops]
+                self._add(graph, gtsam.Values(), loops, remove=old)
+                iterations += 1 + self._iterate()
+            # 5.
+            removed = self._remove_outlier_loops()
+            if removed:
+                iterations += self._iterate()
+        self._estimate = self._read_estimate()
+        self.last_update = {"new_factors": len(new), "iterations": iterations, "gated_loops": gated,
+                            "removed_loops": removed}
+        return {k: v.copy() for k, v in self._estimate.items()}
+
+    def _add(self, graph, values, indices: list[int], remove: list[int] | None = None) -> None:
+        result = self._isam.update(graph, values, remove or [])
+        for n, slot in zip(indices, result.getNewFactorsIndices()):
+            self._slot[n] = int(slot)
+
+    def _predicted_chi2(self, n: int, values) -> float:
+        """Mahalanobis distance of loop ``n`` from the current estimate, with the loop's covariance
+        plus the graph's covariance of the relative pose X_i^-1 X_j.
+
+        With X = X_hat exp(d) (right perturbation), X_i^-1 X_j ~ T_ij exp(-Ad(T_ij^-1) d_i + d_j),
+        so the relative covariance is J S J^T with J = [-Ad(T_ij^-1), I] and S the joint marginal.
+        """
+        from dynslam.geometry import adjoint
+
+        f = self._factors[n]
+        ki, kj = _key(f["i"]), _key(f["j"])
+        Ti = values.atPose3(ki).matrix()
+        Tj = values.atPose3(kj).matrix()
+        T_ij = inverse(Ti) @ Tj
+        jm = self._isam.jointMarginalCovariance([ki, kj])
+        S = np.block([[jm.at(ki, ki), jm.at(ki, kj)], [jm.at(kj, ki), jm.at(kj, kj)]])
+        J = np.hstack([-adjoint(inverse(T_ij)), np.eye(6)])
+        cov = f["cov"] + J @ S @ J.T
+        e = se3_log(inverse(f["T"]) @ T_ij)
+        return float(e @ np.linalg.solve(cov, e))
+
+    def _iterate(self) -> int:
+        """Extra iSAM2 steps (no new factors) until no pose moves more than converge_tolerance."""
+        done = 0
+        before = self._isam.calculateEstimate()
+        for _ in range(self.cfg.loop_iterations):
+            self._isam.update()
+            done += 1
+            after = self._isam.calculateEstimate()
+            if _max_change(before, after) <= self.cfg.converge_tolerance:
+                break
+            before = after
+        return done
+
+    def _remove_outlier_loops(self) -> list[int]:
+        """Take out of iSAM2 every active loop whose squared whitened residual exceeds the gate."""
+        gate = self.cfg.loop_outlier_chi2
+        if gate <= 0.0:
+            return []
+        est = self._isam.calculateEstimate()
+        slots, removed = [], []
+        for n, f in enumerate(self._factors):
+            if f["kind"] != "loop" or n in self._removed or n not in self._slot:
+                continue
+            if self.loop_chi2(n, est) > gate:
+                slots.append(self._slot[n])
+                removed.append(n)
+        if slots:
+            import gtsam
+
+            self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), slots)
+            self._removed.update(removed)
+        return removed
+
+    def loop_chi2(self, n: int, values=None) -> float:
+        """Squared whitened (non-robust) residual of factor ``n`` at the current estimate."""
+        f = self._factors[n]
+        if values is None:
+            Ti, Tj = self._estimate[f["i"]], self._estimate[f["j"]]
+        else:
+            Ti = values.atPose3(_key(f["i"])).matrix()
+            Tj = values.atPose3(_key(f["j"])).matrix()
+        e = se3_log(inverse(f["T"]) @ inverse(Ti) @ Tj)
+        return float(e @ np.linalg.solve(f["cov"], e))
+
+    def _read_estimate(self) -> dict[int, np.ndarray]:
+        import gtsam
+
+        values = self._isam.calculateEstimate()
+        rows = gtsam.utilities.extractPose3(values)  # (N, 12): R row-major then t, keys in order
+        ids = sorted(gtsam.Symbol(k).index() for k in values.keys())
+        out = {}
+        for id, r in zip(ids, rows):
+            T = np.eye(4)
+            T[:3, :3] = r[:9].reshape(3, 3)
+            T[:3, 3] = r[9:]
+            out[int(id)] = T
+        return out
+
+    def estimate(self) -> dict[int, np.ndarray]:
+        """The last optimised poses (as returned by the last ``update()``)."""
+        return {k: v.copy() for k, v in self._estimate.items()}
+
+    # ---- inspection ----------------------------------------------------------------------------
+
+    def loops(self) -> list[dict]:
+        """Every loop given, with whether the back end kept it and its current chi2."""
+        out = []
+        for n, f in enumerate(self._factors):
+            if f["kind"] != "loop":
+                continue
+            chi2 = self.loop_chi2(n) if f["i"] in self._estimate and f["j"] in self._estimate else float("nan")
+            out.append({"i": f["i"], "j": f["j"], "inliers": f["inliers"], "active": n not in self._removed,
+                        "chi2": chi2, "gate_chi2": f.get("gate_chi2", float("nan"))})
+        return out
+
+    def batch_solve(self, max_iterations: int = 200) -> dict[int, np.ndarray]:
+        """Batch Levenberg-Marquardt of the same factors (minus removed loops), from the guesses.
+
+        The reference the incremental solution is tested against; not used by the pipeline.
+        """
+        import gtsam
+
+        graph = gtsam.NonlinearFactorGraph()
+        for n, f in enumerate(self._factors):
+            if n not in self._removed:
+                graph.add(self._make_factor(f))
+        values = gtsam.Values()
+        start = self._estimate if self._estimate else self._guess
+        for id in self._guess:
+            values.insert(_key(id), _pose3(start.get(id, self._guess[id])))
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(max_iterations)
+        params.setRelativeErrorTol(1e-14)
+        params.setAbsoluteErrorTol(1e-14)
+        result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        return {id: result.atPose3(_key(id)).matrix() for id in self._guess}
+
+    # ---- checkpoint / resume -------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        """Plain python/numpy description of the graph: the log of every call made.
+
+        ``load_state_dict`` replays it into a fresh iSAM2, reproducing the same state exactly.
+        """
+        return {"version": STATE_VERSION, "log": [tuple(x.copy() if isinstance(x, np.ndarray) else x for x in e)
+                                                   for e in self._log]}
+
+    def load_state_dict(self, state: dict) -> None:
+        if not isinstance(state, dict) or state.get("version") != STATE_VERSION:
+            raise BackendError(f"pose graph state version {state.get('version') if isinstance(state, dict) else None}"
+                               f" (expected {STATE_VERSION})")
+        self._reset()
+        for entry in state["log"]:
+            if entry[0] == "keyframe":
+                _, id, T, prev, T_prev, info = entry
+                self.add_keyframe(id, T, prev_id=prev, T_prev_cur=T_prev, information=info)
+            elif entry[0] == "loop":
+                _, i, j, T, info, inliers, ti, tj = entry
+                self.add_loop(LoopConstraint(i, j, T, info, inliers, ti, tj))
+            elif entry[0] == "update":
+                self.update()
+            elif entry[0] in ("raw_keyframe", "raw_loop"):
+                _replay_raw(self, entry)
+            else:
+                raise BackendError(f"pose graph state: unknown log entry {entry[0]!r}")
+
+    # ---- g2o -----------------------------------------------------------------------------------
+
+    def save_g2o(self, path) -> None:
+        """Write the graph as g2o (VERTEX_SE3:QUAT / EDGE_SE3:QUAT, FIX on the first keyframe).
+
+        Vertices hold the current estimate (the guess before the first update). g2o orders
+        the information translation first, so the rotation-first blocks are swapped. Loop edges
+        are preceded by a '# dynslam loop' comment; loops removed as outliers are written as
+        comments only, so g2o tools do not see them.
+        """
+        from dynslam.io.files import atomic_open
+
+        poses = self._estimate if self._estimate else self._guess
+        lines = ["# dynslam pose graph: T_world_kf vertices; information translation first (g2o)"]
+        for id in sorted(self._guess):
+            lines.append("VERTEX_SE3:QUAT " + str(id) + " " + _pose_text(poses.get(id, self._guess[id])))
+        for f in self._factors:
+            if f["kind"] == "prior":
+                if f["sigma"] <= self.cfg.prior_sigma:
+                    lines.append(f"FIX {f['i']}")
+                else:
+                    lines.append(f"# dynslam prior {f['i']} {f['sigma']!r}")
+        for n, f in enumerate(self._factors):
+            if f["kind"] == "prior":
+                continue
+            info = np.linalg.inv(f["cov"])
+            P = np.r_[3:6, 0:3]
+            info = info[np.ix_(P, P)]
+            upper = " ".join(repr(float(info[r, c])) for r in range(6) for c in range(r, 6))
+            edge = f"EDGE_SE3:QUAT {f['i']} {f['j']} {_pose_text(f['T'])} {upper}"
+            if f["kind"] == "loop":
+                if n in self._removed:
+                    lines.append(f"# dynslam rejected-loop inliers={f['inliers']} {edge}")
+                    continue
+                lines.append(f"# dynslam loop inliers={f['inliers']}")
+            lines.append(edge)
+        with atomic_open(path, "w") as fh:
+            fh.write("\n".join(lines) + "\n")
+
+    @classmethod
+    def load_g2o(cls, path, cfg: BackendConfig | None = None) -> "PoseGraph":
+        """Build a graph from a g2o file (as save_g2o writes, or any SE3:QUAT graph).
+
+        Edges marked '# dynslam loop' are loops; unmarked edges are odometry when they join
+        consecutive vertex ids and loops otherwise. The information is used as written (no
+        scaling, no floor). Call ``update()`` to optimise.
+        """
+        import os
+
+        path = os.fspath(path)
+        try:
+            with open(path, encoding="utf-8") as fh:
+                text = fh.read().splitlines()
+        except OSError as exc:
+            raise InputError(path, f"cannot read g2o file ({exc.strerror})") from None
+        vertices: dict[int, np.ndarray] = {}
+        edges: list[tuple] = []
+        fixed: set[int] = set()
+        weak: dict[int, float] = {}
+        mark_loop, mark_inliers = False, 0
+        for number, line in enumerate(text, 1):
+            parts = line.split()
+            if not parts:
+                continue
+            try:
+                if parts[0] == "#":
+                    if len(parts) >= 3 and parts[1] == "dynslam" and parts[2] == "loop":
+                        mark_loop = True
+                        mark_inliers = int(parts[3].split("=")[1]) if len(parts) > 3 else 0
+                    elif len(parts) >= 5 and parts[1] == "dynslam" and parts[2] == "prior":
+                        weak[int(parts[3])] = float(parts[4])
+                    continue
+                if parts[0].startswith("#"):
+                    continue
+                if parts[0] == "VERTEX_SE3:QUAT":
+                    if len(parts) != 9:
+                        raise ValueError("expected 'VERTEX_SE3:QUAT id x y z qx qy qz qw'")
+                    vertices[int(parts[1])] = _pose_from_text(parts[2:9])
+                elif parts[0] == "EDGE_SE3:QUAT":
+                    if len(parts) != 31:
+                        raise ValueError("expected 'EDGE_SE3:QUAT i j x y z qx qy qz qw' + 21 information values")
+                    i, j = int(parts[1]), int(parts[2])
+                    T = _pose_from_text(parts[3:10])
+                    upper = np.array([float(v) for v in parts[10:31]])
+                    info = np.zeros((6, 6))
+                    info[np.triu_indices(6)] = upper
+                    info = info + np.triu(info, 1).T
+                    P = np.r_[3:6, 0:3]  # g2o translation first -> rotation first
+                    info = info[np.ix_(P, P)]
+                    is_loop = mark_loop or abs(j - i) != 1
+                    edges.append((i, j, T, info, is_loop, mark_inliers if mark_loop else 0))
+                    mark_loop, mark_inliers = False, 0
+                elif parts[0] == "FIX":
+                    fixed.update(int(p) for p in parts[1:])
+                else:
+                    raise ValueError(f"unsupported record {parts[0]!r} (only SE3:QUAT graphs)")
+            except (ValueError, IndexError) as exc:
+                raise InputError(path, str(exc), line=number) from None
+        if not vertices:
+            raise InputError(path, "no VERTEX_SE3:QUAT records")
+        for i, j, *_ in edges:
+            for k in (i, j):
+                if k not in vertices:
+                    raise InputError(path, f"edge {i}-{j} refers to missing vertex {k}")
+        graph = cls(cfg)
+        odo_in = {}
+        loops = []
+        for e in edges:
+            i, j = e[0], e[1]
+            if not e[4] and i < j and j not in odo_in:
+                odo_in[j] = e
+            else:
+                loops.append(e)
+        first = min(fixed) if fixed else min(vertices)
+        order = [first] + [v for v in sorted(vertices) if v != first]
+        for id in order:
+            e = odo_in.get(id)
+            if e is not None and e[0] in graph._guess:
+                graph._add_raw_keyframe(id, vertices[id], e[0], e[2], np.linalg.inv(e[3]))
+            else:
+                if e is not None:
+                    loops.append(e)
+                graph._add_raw_keyframe(id, vertices[id], None, None, None,
+                                        sigma=graph.cfg.prior_sigma if id == first else weak.get(
+                                            id, graph.cfg.segment_prior_sigma))
+        for i, j, T, info, _, inliers in loops:
+            graph._log.append(("raw_loop", i, j, T.copy(), np.linalg.inv(info), inliers))
+            graph._push({"kind": "loop", "i": i, "j": j, "T": T.copy(), "cov": np.linalg.inv(info),
+                         "inliers": inliers})
+        return graph
+
+    def _add_raw_keyframe(self, id, T, prev, T_prev, cov, sigma=None) -> None:
+        """A keyframe whose constraint covariance is already final (from a g2o file)."""
+        self._log.append(("raw_keyframe", id, T.copy(), prev, None if T_prev is None else T_prev.copy(),
+                          None if cov is None else cov.copy(), sigma))
+        self._guess[id] = T.copy()
+        self._pending_ids.append(id)
+        if prev is None:
+            self._push({"kind": "prior", "i": id, "T": T.copy(), "sigma": float(sigma)})
+        else:
+            self._push({"kind": "odometry", "i": prev, "j": id, "T": T_prev.copy(), "cov": cov.copy()})
+
+
+def _replay_raw(graph: PoseGraph, entry) -> None:
+    if entry[0] == "raw_keyframe":
+        graph._add_raw_keyframe(*entry[1:])
+    else:
+        _, i, j, T, cov, inliers = entry
+        graph._log.append(entry)
+        graph._push({"kind": "loop", "i": i, "j": j, "T": T.copy(), "cov": cov.copy(), "inliers": inliers})
+
+
+def _max_change(a, b) -> float:
+    """Largest rotation (rad) or translation (m) change of any pose between two gtsam Values."""
+    import gtsam
+
+    ra = gtsam.utilities.extractPose3(a)
+    rb = gtsam.utilities.extractPose3(b)
+    if ra.shape != rb.shape:
+        return math.inf
+    return float(np.max(np.abs(ra - rb))) if ra.size else 0.0
+
+
+def _pose_text(T: np.ndarray) -> str:
+    q = matrix_to_quat_xyzw(T[:3, :3])
+    return " ".join(repr(float(v)) for v in (*T[:3, 3], *q))
+
+
+def _pose_from_text(parts) -> np.ndarray:
+    vals = [float(v) for v in parts]
+    T = np.eye(4)
+    q = np.array(vals[3:7])
+    if not np.all(np.isfinite(vals)) or np.linalg.norm(q) < 1e-9:
+        raise ValueError("pose with a non-finite value or a zero quaternion")
+    T[:3, :3] = quat_xyzw_to_matrix(q)
+    T[:3, 3] = vals[:3]
+    return T

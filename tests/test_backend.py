@@ -1,0 +1,183 @@
+"""Pose graph (dynslam.backend): incremental == batch, loops fix drift, false loops do not bend it,
+resume is exact, g2o round trip."""
+
+from __future__ import annotations
+
+import importlib.util
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dynslam.backend import BackendError, PoseGraph
+from dynslam.config import BackendConfig
+from dynslam.errors import InputError
+from dynslam.geometry import inverse, se3_exp
+from dynslam.types import LoopConstraint
+
+_spec = importlib.util.spec_from_file_location(
+    "bench_backend", Path(__file__).resolve().parent.parent / "tools" / "bench_backend.py")
+sim = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(sim)
+
+
+@pytest.fixture
+def scene(rng):
+    gt = sim.revisiting_trajectory(160)
+    meas, info = sim.simulate_odometry(gt, rng)
+    loops = sim.simulate_loops(gt, rng, every=4)
+    return gt, meas, info, loops
+
+
+def _max_diff(a: dict, b: dict) -> float:
+    return max(float(np.max(np.abs(a[k] - b[k]))) for k in a)
+
+
+def test_isam2_equals_batch_levenberg_marquardt(scene):
+    gt, meas, info, loops = scene
+    cfg = BackendConfig(relinearize_threshold=0.0, loop_iterations=50, converge_tolerance=1e-12)
+    graph, _ = sim.build_graph(cfg, gt, meas, info, loops)
+    assert sum(l["active"] for l in graph.loops()) == len(loops) > 5
+    incremental = graph.estimate()
+    batch = graph.batch_solve()
+    assert _max_diff(incremental, batch) < 1e-6
+
+
+def test_isam2_default_threshold_close_to_batch(scene):
+    gt, meas, info, loops = scene
+    graph, _ = sim.build_graph(BackendConfig(), gt, meas, info, loops)
+    # Relinearisation threshold 0.01 leaves small linearisation errors; bounded well below noise.
+    assert _max_diff(graph.estimate(), graph.batch_solve()) < 1e-3
+
+
+def test_loops_remove_drift_and_false_loops_do_not_bend(scene, rng):
+    gt, meas, info, loops = scene
+    cfg = BackendConfig()
+    _, odo = sim.build_graph(cfg, gt, meas, info, [])
+    _, closed = sim.build_graph(cfg, gt, meas, info, loops)
+    wrong = sim.false_loops(gt, rng, count=3)
+    graph, with_false = sim.build_graph(cfg, gt, meas, info, loops + wrong)
+    ate_odo, ate_closed, ate_false = (sim.position_ate(gt, e) for e in (odo, closed, with_false))
+    assert ate_odo > 0.1  # the simulated odometry does drift
+    assert ate_closed <= 0.5 * ate_odo
+    assert ate_false <= 1.1 * ate_closed
+    inactive = {(l["i"], l["j"]) for l in graph.loops() if not l["active"]}
+    assert {(l.i, l.j) for l in wrong} <= inactive
+    # Without any robustness the same false loops do bend the trajectory (the test can fail).
+    naive = BackendConfig(robust_kernel="none", loop_gate_chi2=0.0, loop_outlier_chi2=0.0)
+    _, bent = sim.build_graph(naive, gt, meas, info, loops + wrong)
+    assert sim.position_ate(gt, bent) > 2.0 * ate_closed
+
+
+def test_false_loop_before_any_true_loop_is_gated(scene):
+    gt, meas, info, _ = scene
+    # Keyframe 60 claims to be back at keyframe 5, about 2.5 m away, before any true loop.
+    wrong = LoopConstraint(5, 60, np.eye(4), np.diag([1e5] * 3 + [1e4] * 3), 90)
+    graph, est = sim.build_graph(BackendConfig(), gt, meas, info, [wrong])
+    _, odo = sim.build_graph(BackendConfig(), gt, meas, info, [])
+    assert not graph.loops()[0]["active"]
+    assert _max_diff({k: est[k] for k in range(len(gt))}, {k: odo[k] for k in range(len(gt))}) < 1e-6
+
+
+def test_resume_from_state_dict_is_exact(scene):
+    gt, meas, info, loops = scene
+    cfg = BackendConfig()
+    full, final = sim.build_graph(cfg, gt, meas, info, loops)
+    # Interrupt halfway: state after keyframe 100, then a fresh graph continues.
+    half = PoseGraph(cfg)
+    by_j = {}
+    for loop in loops:
+        by_j.setdefault(loop.j, []).append(loop)
+    T = gt[0].copy()
+    half.add_keyframe(0, T)
+    half.update()
+    for k in range(1, len(gt)):
+        if k == 100:
+            state = half.state_dict()
+            half = PoseGraph(cfg)
+            half.load_state_dict(state)
+        T = T @ meas[k - 1]
+        half.add_keyframe(k, T, prev_id=k - 1, T_prev_cur=meas[k - 1], information=info)
+        for loop in by_j.get(k, []):
+            half.add_loop(loop)
+        est = half.update()
+    assert max(float(np.max(np.abs(est[k] - final[k]))) for k in range(len(gt))) < 1e-9
+
+
+def test_g2o_round_trip(scene, tmp_path, rng):
+    gt, meas, info, loops = scene
+    wrong = sim.false_loops(gt, rng, count=1)
+    graph, est = sim.build_graph(BackendConfig(), gt, meas, info, loops + wrong)
+    path = tmp_path / "graph.g2o"
+    graph.save_g2o(path)
+    text = path.read_text()
+    assert text.count("VERTEX_SE3:QUAT") == len(gt)
+    assert "FIX 0" in text and "# dynslam rejected-loop" in text
+    loaded = PoseGraph.load_g2o(path)
+    # Same factors: the batch optimum of the loaded graph is the original's.
+    assert _max_diff(loaded.batch_solve(), graph.batch_solve()) < 1e-6
+    # The vertices hold the (incremental) optimum, so re-optimising stays next to it.
+    again = loaded.update()
+    assert _max_diff(again, graph.estimate()) < 1e-3
+    kept = [l for l in graph.loops() if l["active"]]
+    assert [(l["i"], l["j"]) for l in loaded.loops()] == [(l["i"], l["j"]) for l in kept]
+    # A state_dict of a loaded graph replays too.
+    other = PoseGraph()
+    other.load_state_dict(loaded.state_dict())
+    assert _max_diff(other.estimate(), again) < 1e-12
+
+
+def test_g2o_malformed_names_line(tmp_path):
+    path = tmp_path / "bad.g2o"
+    path.write_text("VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nVERTEX_SE3:QUAT 1 0 0 0 0 0 0 1\n"
+                    "EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 1 1 0 0\n")
+    with pytest.raises(InputError, match=r"bad.g2o:3"):
+        PoseGraph.load_g2o(path)
+    with pytest.raises(InputError, match="cannot read"):
+        PoseGraph.load_g2o(tmp_path / "missing.g2o")
+
+
+def test_information_is_used_rotation_first():
+    # Two keyframes, one odometry constraint, and a loop that disagrees in x only. The x
+    # translation must end weighted by the two translation variances (x is index 3, rotation first).
+    cfg = BackendConfig(odometry_information_scale=1.0, loop_information_scale=1.0, rotation_sigma_floor=0.0,
+                        translation_sigma_floor=0.0, robust_kernel="none", loop_gate_chi2=0.0,
+                        loop_outlier_chi2=0.0)
+    g = PoseGraph(cfg)
+    g.add_keyframe(0, np.eye(4))
+    T01 = se3_exp([0, 0, 0, 1.0, 0, 0])
+    info_odo = np.diag([1e6, 1e6, 1e6, 1.0 / 0.1**2, 1e6, 1e6])
+    g.add_keyframe(1, T01, prev_id=0, T_prev_cur=T01, information=info_odo)
+    T_loop = se3_exp([0, 0, 0, 1.3, 0, 0])
+    info_loop = np.diag([1e6, 1e6, 1e6, 1.0 / 0.2**2, 1e6, 1e6])
+    g.add_loop(LoopConstraint(0, 1, T_loop, info_loop, 50))
+    est = g.update()
+    # Weighted mean of 1.0 (var 0.01) and 1.3 (var 0.04): (1.0/0.01 + 1.3/0.04) / (1/0.01 + 1/0.04) = 1.06
+    assert est[1][0, 3] == pytest.approx(1.06, abs=1e-4)
+
+
+def test_bad_input_raises():
+    g = PoseGraph()
+    g.add_keyframe(0, np.eye(4))
+    with pytest.raises(BackendError, match="already"):
+        g.add_keyframe(0, np.eye(4))
+    with pytest.raises(BackendError, match="unknown keyframe 7"):
+        g.add_keyframe(1, np.eye(4), prev_id=7, T_prev_cur=np.eye(4))
+    with pytest.raises(BackendError, match="4x4"):
+        g.add_keyframe(2, np.eye(3))
+    with pytest.raises(BackendError, match="not in the pose graph"):
+        g.add_loop(LoopConstraint(0, 9, np.eye(4), np.eye(6), 10))
+    with pytest.raises(BackendError, match="6x6"):
+        g.add_keyframe(3, np.eye(4), prev_id=0, T_prev_cur=np.eye(4), information=np.eye(3))
+
+
+def test_new_segment_gets_weak_prior():
+    g = PoseGraph()
+    g.add_keyframe(0, np.eye(4))
+    g.add_keyframe(1, se3_exp([0, 0, 0, 0.1, 0, 0]), prev_id=0, T_prev_cur=se3_exp([0, 0, 0, 0.1, 0, 0]))
+    T2 = se3_exp([0.1, 0, 0, 5.0, 0, 0])
+    g.add_keyframe(2, T2)  # tracking was lost: no odometry
+    est = g.update()
+    assert np.allclose(est[2], T2, atol=1e-9)
+    assert np.allclose(inverse(est[0]) @ est[1], se3_exp([0, 0, 0, 0.1, 0, 0]), atol=1e-9)
