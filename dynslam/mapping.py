@@ -1,0 +1,601 @@
+"""The static map: TSDF fusion of keyframes with their dynamic pixels removed.
+
+Each keyframe's depth is cleaned (dynamic mask dilated by ``mapping.mask_margin`` pixels and
+removed, depth outside the range dropped) and fused into a truncated signed distance field
+(Curless & Levoy, "A volumetric method for building complex models from range images",
+SIGGRAPH 1996: running weighted average of the truncated SDF, eq. 1-2, with unit weights as in
+KinectFusion, Newcombe et al. ISMAR 2011, eq. 11-12). Open3D's ``VoxelBlockGrid`` holds the
+field in 8^3-voxel blocks allocated only where surfaces are seen (hash map, Niessner et al.,
+"Real-time 3D reconstruction at scale using voxel hashing", SIGGRAPH Asia 2013), so memory
+grows with the observed surface, not with the scene's bounding box. Open3D 0.19's
+VoxelBlockGrid integrates 640x480 frames 1.3-3x faster than its ScalableTSDFVolume here and
+gives access to the weights; see BENCHMARKS.md "Mapping (issue 7)".
+
+Loop closures move keyframe poses after they were fused. A TSDF cannot be moved after the
+fact, and Open3D has no de-integration, so the map keeps every keyframe's cleaned images
+(compressed; in memory up to ``mapping.store_memory_mb``, then in a temporary folder) and
+re-fuses all keyframes from the corrected poses when any pose moved more than
+``mapping.refuse_translation`` / ``refuse_rotation_deg`` from the pose it was fused with.
+By default (``mapping.refuse: deferred``) that happens once, when the map is next read
+(``finalize``, ``save``, ``stats``); keyframes added while the map is out of date are only
+stored. So every keyframe is fused at most twice per read of the map.
+
+Use (the pipeline)::
+
+    smap = StaticMap(cfg.mapping, intrinsics, (cfg.input.min_depth, cfg.input.max_depth))
+    for each new keyframe:        smap.add_keyframe(keyframe)          # Keyframe.mask True = dynamic
+    after each back-end update:   smap.update_poses({kf_id: T_world_kf, ...})
+    at the end:                   smap.finalize(); smap.save(run_dir); smap.stats()
+
+Open3D types never leave this module: ``points()`` and ``mesh()`` return numpy arrays.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import tempfile
+import time
+import zlib
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from dynslam.config import MappingConfig
+from dynslam.errors import DynSlamError, OutputError
+from dynslam.geometry import inverse, rotation_angle
+from dynslam.io.files import atomic_open, write_png
+from dynslam.types import CameraIntrinsics, Keyframe
+
+# Voxels per block edge. 8 is Open3D's and voxel hashing's choice: small enough that thin
+# surfaces do not allocate much empty space, large enough to keep the hash map small.
+_BLOCK_RESOLUTION = 8
+# Blocks allocated up front; the hash map grows (rehashes) by itself past this.
+_INITIAL_BLOCKS = 4096
+# Bytes per voxel: float32 tsdf + uint16 weight + 3 x uint16 colour.
+_VOXEL_BYTES = 4 + 2 + 6
+# JPEG quality of stored keyframe colour: colour only tints the map, depth is stored losslessly.
+_JPEG_QUALITY = 92
+# Size of one panel of map.png.
+_RENDER_SIZE = (640, 480)
+
+
+class MappingError(DynSlamError):
+    """The map was given inconsistent keyframes or poses."""
+
+
+@dataclass(frozen=True)
+class MapPoints:
+    """Coloured point cloud of the map: positions (N,3) float64 world metres, colors (N,3) uint8 RGB,
+    normals (N,3) float64 unit vectors."""
+
+    positions: np.ndarray
+    colors: np.ndarray
+    normals: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.positions.shape[0])
+
+
+@dataclass(frozen=True)
+class MapMesh:
+    """Triangle mesh of the map: vertices (V,3) float64 world metres, triangles (F,3) int32,
+    colors (V,3) uint8 RGB per vertex, normals (V,3) float64."""
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+    colors: np.ndarray
+    normals: np.ndarray
+
+
+def _o3d():
+    import open3d as o3d
+    import open3d.core as o3c
+
+    return o3d, o3c
+
+
+def pose_moved(T_a: np.ndarray, T_b: np.ndarray, max_translation: float, max_rotation_deg: float) -> bool:
+    """True when the two poses differ by more than the translation (m) or rotation (deg) given."""
+    D = inverse(T_a) @ T_b
+    return bool(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]) > max_translation
+                or math.degrees(rotation_angle(D[:3, :3])) > max_rotation_deg)
+
+
+class _KeyframeStore:
+    """Cleaned keyframe images, compressed: depth uint16 zlib (lossless), colour JPEG.
+
+    Kept in memory until ``budget_bytes`` is used, then written to a temporary folder (removed
+    by ``close``), so a long sequence costs disk, not RAM.
+    """
+
+    def __init__(self, budget_bytes: float):
+        self.budget = float(budget_bytes)
+        self.memory: dict[int, tuple[bytes, bytes]] = {}
+        self.memory_bytes = 0
+        self.disk_bytes = 0
+        self.folder: str | None = None
+        self.on_disk: set[int] = set()
+
+    def put(self, kf_id: int, depth_u16: np.ndarray, rgb: np.ndarray) -> None:
+        d = zlib.compress(np.ascontiguousarray(depth_u16).tobytes(), 1)
+        ok, c = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, _JPEG_QUALITY])
+        if not ok:
+            raise MappingError(f"keyframe {kf_id}: colour image could not be encoded")
+        c = c.tobytes()
+        self.discard(kf_id)
+        if self.memory_bytes + len(d) + len(c) <= self.budget:
+            self.memory[kf_id] = (d, c)
+            self.memory_bytes += len(d) + len(c)
+            return
+        if self.folder is None:
+            self.folder = tempfile.mkdtemp(prefix="dynslam_map_")
+        base = os.path.join(self.folder, str(kf_id))
+        try:
+            with open(base + ".depth", "wb") as fh:
+                fh.write(d)
+            with open(base + ".jpg", "wb") as fh:
+                fh.write(c)
+        except OSError as exc:
+            raise OutputError(f"{self.folder}: cannot store keyframe images for re-fusion ({exc.strerror})") from None
+        self.on_disk.add(kf_id)
+        self.disk_bytes += len(d) + len(c)
+
+    def get(self, kf_id: int, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        if kf_id in self.memory:
+            d, c = self.memory[kf_id]
+        else:
+            base = os.path.join(self.folder, str(kf_id))
+            with open(base + ".depth", "rb") as fh:
+                d = fh.read()
+            with open(base + ".jpg", "rb") as fh:
+                c = fh.read()
+        depth = np.frombuffer(zlib.decompress(d), dtype=np.uint16).reshape(shape)
+        rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(c, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        return depth, rgb
+
+    def discard(self, kf_id: int) -> None:
+        if kf_id in self.memory:
+            d, c = self.memory.pop(kf_id)
+            self.memory_bytes -= len(d) + len(c)
+        if kf_id in self.on_disk:
+            base = os.path.join(self.folder, str(kf_id))
+            for ext in (".depth", ".jpg"):
+                try:
+                    self.disk_bytes -= os.path.getsize(base + ext)
+                    os.unlink(base + ext)
+                except OSError:
+                    pass
+            self.on_disk.discard(kf_id)
+
+    def close(self) -> None:
+        if self.folder is not None:
+            shutil.rmtree(self.folder, ignore_errors=True)
+            self.folder = None
+        self.memory.clear()
+        self.on_disk.clear()
+        self.memory_bytes = self.disk_bytes = 0
+
+
+class StaticMap:
+    """TSDF map of the static scene, fused from keyframes with their dynamic pixels removed.
+
+    cfg: the ``mapping`` config section. intrinsics: of the keyframe images (full size).
+    depth_range: (min, max) metres of valid depth, usually (input.min_depth, input.max_depth);
+    the fused range is further capped at ``cfg.max_depth``.
+    """
+
+    def __init__(self, cfg: MappingConfig, intrinsics: CameraIntrinsics, depth_range: tuple[float, float]):
+        self.cfg = cfg
+        self.intrinsics = intrinsics
+        lo, hi = float(depth_range[0]), float(depth_range[1])
+        self.min_depth = max(lo, 0.0)
+        self.max_depth = min(hi, float(cfg.max_depth))
+        if not self.max_depth > self.min_depth:
+            raise MappingError(f"depth range [{self.min_depth}, {self.max_depth}] m is empty "
+                               "(check input.min_depth, input.max_depth and mapping.max_depth)")
+        self.fuse_intrinsics = intrinsics if cfg.integration_scale == 1.0 else intrinsics.scaled(cfg.integration_scale)
+        # Depth is stored as uint16 with this many units per metre: 1/5000 m (TUM's unit)
+        # unless the range needs coarser units to fit in 16 bits.
+        self.depth_units = float(min(5000.0, math.floor(65535.0 / self.max_depth)))
+        radius = int(cfg.mask_margin)
+        self._dilate_kernel = (cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+                               if radius > 0 else None)
+        self._store = _KeyframeStore(cfg.store_memory_mb * 1024 * 1024)
+        _o3d()  # import Open3D now (~4 s) so that it is not counted as fusion time
+        self._poses: dict[int, np.ndarray] = {}        # latest T_world_cam of every keyframe
+        self._fused_poses: dict[int, np.ndarray] = {}  # pose each keyframe is in the grid with
+        self._masked_fraction: dict[int, float] = {}
+        self._grid = None
+        self._stale = False
+        self._cache: tuple[MapPoints, MapMesh] | None = None
+        self.fuse_seconds = 0.0      # cleaning + compression + integration + re-fusion
+        self.extract_seconds = 0.0
+        self.integrations = 0
+        self.refusions = 0
+
+    # ---- building the map ------------------------------------------------------------------
+
+    def add_keyframe(self, keyframe: Keyframe) -> None:
+        """Clean, store and (unless a re-fusion is pending) fuse one keyframe.
+
+        Adding a keyframe id again replaces it (the map is re-fused with the new images).
+        """
+        t0 = time.perf_counter()
+        frame = keyframe.frame
+        H, W = self.intrinsics.height, self.intrinsics.width
+        if frame.depth.shape != (H, W) or frame.rgb.shape[:2] != (H, W):
+            raise MappingError(f"keyframe {keyframe.id}: images are {frame.depth.shape[1]}x{frame.depth.shape[0]}, "
+                               f"expected {W}x{H} (the map's intrinsics)")
+        if keyframe.mask is not None and keyframe.mask.shape != (H, W):
+            raise MappingError(f"keyframe {keyframe.id}: mask is {keyframe.mask.shape[1]}x{keyframe.mask.shape[0]}, "
+                               f"expected {W}x{H}")
+        T = np.asarray(keyframe.T_world_cam, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise MappingError(f"keyframe {keyframe.id}: T_world_cam must be a finite 4x4 matrix")
+        depth_u16, rgb, masked = self._clean(frame.depth, frame.rgb, keyframe.mask)
+        replaced = keyframe.id in self._poses
+        self._store.put(keyframe.id, depth_u16, rgb)
+        self._poses[keyframe.id] = T.copy()
+        self._masked_fraction[keyframe.id] = masked
+        self._cache = None
+        if replaced:
+            self._stale = True
+        if not self._stale:
+            self._integrate(keyframe.id, depth_u16, rgb, T)
+        elif self.cfg.refuse == "immediate":
+            self._refuse()
+        self.fuse_seconds += time.perf_counter() - t0
+
+    def update_poses(self, poses: dict[int, np.ndarray]) -> int:
+        """Take the optimised T_world_cam of keyframes (id -> 4x4); returns how many moved.
+
+        A keyframe moved when its pose differs from the one it was fused with by more than
+        ``refuse_translation`` / ``refuse_rotation_deg``; then the map is re-fused (now with
+        ``refuse: immediate``, else when next read). Ids never added are an error.
+        """
+        t0 = time.perf_counter()
+        moved = 0
+        for kf_id, T in poses.items():
+            if kf_id not in self._poses:
+                raise MappingError(f"update_poses: keyframe {kf_id} was never added to the map")
+            T = np.asarray(T, dtype=np.float64)
+            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+                raise MappingError(f"update_poses: keyframe {kf_id}: expected a finite 4x4 T_world_cam")
+            self._poses[kf_id] = T.copy()
+            fused = self._fused_poses.get(kf_id)
+            if fused is not None and pose_moved(fused, T, self.cfg.refuse_translation, self.cfg.refuse_rotation_deg):
+                moved += 1
+        if moved:
+            self._stale = True
+            self._cache = None
+            if self.cfg.refuse == "immediate":
+                self._refuse()
+        self.fuse_seconds += time.perf_counter() - t0
+        return moved
+
+    def remove_keyframe(self, kf_id: int) -> None:
+        """Forget a keyframe (e.g. one the back end rejected); the map is re-fused without it."""
+        if kf_id not in self._poses:
+            raise MappingError(f"remove_keyframe: keyframe {kf_id} was never added to the map")
+        self._store.discard(kf_id)
+        for d in (self._poses, self._fused_poses, self._masked_fraction):
+            d.pop(kf_id, None)
+        self._stale = True
+        self._cache = None
+
+    def finalize(self) -> None:
+        """Bring the map up to date with the latest poses and extract points and mesh."""
+        if self._stale:
+            t0 = time.perf_counter()
+            self._refuse()
+            self.fuse_seconds += time.perf_counter() - t0
+        if self._cache is None:
+            t0 = time.perf_counter()
+            self._cache = self._extract()
+            self.extract_seconds += time.perf_counter() - t0
+
+    def close(self) -> None:
+        """Remove the stored keyframe images (the map can no longer be re-fused)."""
+        self._store.close()
+
+    # ---- reading the map ---------------------------------------------------------------------
+
+    def points(self) -> MapPoints:
+        self.finalize()
+        return self._cache[0]
+
+    def mesh(self) -> MapMesh:
+        self.finalize()
+        return self._cache[1]
+
+    def keyframe_poses(self) -> dict[int, np.ndarray]:
+        """Latest T_world_cam of every keyframe in the map."""
+        return {k: T.copy() for k, T in self._poses.items()}
+
+    def stats(self) -> dict:
+        """Size and cost of the map (brings it up to date first)."""
+        self.finalize()
+        pts, mesh = self._cache
+        blocks, capacity = self._block_counts()
+        block_bytes = _BLOCK_RESOLUTION ** 3 * _VOXEL_BYTES
+        return {
+            "keyframes": len(self._poses),
+            "points": len(pts),
+            "triangles": int(mesh.triangles.shape[0]),
+            "vertices": int(mesh.vertices.shape[0]),
+            "blocks": blocks,
+            "voxel_size": self.cfg.voxel_size,
+            "grid_memory_bytes": capacity * block_bytes,
+            "store_memory_bytes": self._store.memory_bytes,
+            "store_disk_bytes": self._store.disk_bytes,
+            "integrations": self.integrations,
+            "refusions": self.refusions,
+            "fuse_seconds": round(self.fuse_seconds, 4),
+            "extract_seconds": round(self.extract_seconds, 4),
+            "masked_fraction_mean": (float(np.mean(list(self._masked_fraction.values())))
+                                     if self._masked_fraction else 0.0),
+        }
+
+    def save(self, out_dir: str) -> dict[str, str]:
+        """Write map_mesh.ply, map_points.ply and map.png into ``out_dir`` (atomically).
+
+        Returns {name: path} of the files written.
+        """
+        self.finalize()
+        pts, mesh = self._cache
+        paths = {name: os.path.join(out_dir, name) for name in ("map_mesh.ply", "map_points.ply", "map.png")}
+        write_mesh_ply(paths["map_mesh.ply"], mesh)
+        write_points_ply(paths["map_points.ply"], pts)
+        image = render_map(mesh, np.array(list(self._poses.values())).reshape(-1, 4, 4),
+                           title=f"dynslam static map: {len(pts)} points, {mesh.triangles.shape[0]} triangles, "
+                                 f"voxel {100 * self.cfg.voxel_size:g} cm, {len(self._poses)} keyframes")
+        write_png(paths["map.png"], cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+        return paths
+
+    # ---- internals ------------------------------------------------------------------------------
+
+    def _clean(self, depth: np.ndarray, rgb: np.ndarray, mask: np.ndarray | None):
+        """Depth with dynamic (dilated mask) and out-of-range pixels removed, as stored uint16."""
+        depth = np.array(depth, dtype=np.float32)  # a copy: the keyframe is not modified
+        masked = 0.0
+        if mask is not None and mask.any():
+            m = mask.astype(np.uint8)
+            if self._dilate_kernel is not None:
+                m = cv2.dilate(m, self._dilate_kernel)
+            depth[m.astype(bool)] = 0.0
+            masked = float(m.mean())
+        depth[~np.isfinite(depth) | (depth < self.min_depth) | (depth > self.max_depth)] = 0.0
+        if self.cfg.integration_scale != 1.0:
+            size = (self.fuse_intrinsics.width, self.fuse_intrinsics.height)
+            # Nearest neighbour: averaging depth across an object boundary invents surfaces.
+            depth = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
+            rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+        depth_u16 = np.round(depth * self.depth_units).astype(np.uint16)
+        return depth_u16, np.ascontiguousarray(rgb, dtype=np.uint8), masked
+
+    def _new_grid(self):
+        o3d, o3c = _o3d()
+        return o3d.t.geometry.VoxelBlockGrid(
+            attr_names=("tsdf", "weight", "color"),
+            attr_dtypes=(o3c.float32, o3c.uint16, o3c.uint16),
+            attr_channels=((1), (1), (3)),
+            voxel_size=float(self.cfg.voxel_size),
+            block_resolution=_BLOCK_RESOLUTION,
+            block_count=_INITIAL_BLOCKS,
+            device=o3c.Device("CPU:0"),
+        )
+
+    def _integrate(self, kf_id: int, depth_u16: np.ndarray, rgb: np.ndarray, T_world_cam: np.ndarray) -> None:
+        o3d, o3c = _o3d()
+        if self._grid is None:
+            self._grid = self._new_grid()
+        # Open3D 0.19's integration kernel looks a projected voxel up at pixel (int(u), int(v)),
+        # i.e. it truncates; dynslam's pixel centres are at integer coordinates, so shifting the
+        # principal point by half a pixel makes that a round-to-nearest. Without it slanted
+        # surfaces are biased by half a pixel (median error 0.75 mm -> 0.03 mm on a rendered room).
+        K_np = self.fuse_intrinsics.K.copy()
+        K_np[:2, 2] += 0.5
+        K = o3c.Tensor(K_np, o3c.float64)
+        extrinsic = o3c.Tensor(inverse(T_world_cam), o3c.float64)  # Open3D wants T_cam_world
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth_u16)))
+        color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb)))
+        trunc = float(self.cfg.truncation_voxels)
+        blocks = self._grid.compute_unique_block_coordinates(depth, K, extrinsic, self.depth_units,
+                                                             self.max_depth, trunc)
+        self._grid.integrate(blocks, depth, color, K, K, extrinsic, self.depth_units, self.max_depth, trunc)
+        self._fused_poses[kf_id] = T_world_cam.copy()
+        self.integrations += 1
+
+    def _refuse(self) -> None:
+        """Rebuild the grid from every stored keyframe at its latest pose."""
+        self._grid = None
+        self._fused_poses.clear()
+        shape = (self.fuse_intrinsics.height, self.fuse_intrinsics.width)
+        for kf_id in sorted(self._poses):
+            depth_u16, rgb = self._store.get(kf_id, shape)
+            self._integrate(kf_id, depth_u16, rgb, self._poses[kf_id])
+        self._stale = False
+        self._cache = None
+        self.refusions += 1
+
+    def _block_counts(self) -> tuple[int, int]:
+        if self._grid is None:
+            return 0, 0
+        hashmap = self._grid.hashmap()
+        return int(hashmap.size()), int(hashmap.capacity())
+
+    def _extract(self) -> tuple[MapPoints, MapMesh]:
+        empty_pts = MapPoints(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros((0, 3)))
+        empty_mesh = MapMesh(np.zeros((0, 3)), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.uint8),
+                             np.zeros((0, 3)))
+        if self._grid is None or self._block_counts()[0] == 0:
+            return empty_pts, empty_mesh
+        w = float(self.cfg.min_weight)
+        pcd = self._grid.extract_point_cloud(w)
+        tmesh = self._grid.extract_triangle_mesh(w)
+        pts = empty_pts
+        if "positions" in pcd.point and len(pcd.point.positions) > 0:
+            pts = MapPoints(pcd.point.positions.numpy().astype(np.float64),
+                            _to_u8(pcd.point.colors.numpy()) if "colors" in pcd.point else
+                            np.full((len(pcd.point.positions), 3), 200, np.uint8),
+                            pcd.point.normals.numpy().astype(np.float64) if "normals" in pcd.point else
+                            np.zeros((len(pcd.point.positions), 3)))
+        mesh = empty_mesh
+        if "positions" in tmesh.vertex and len(tmesh.vertex.positions) > 0 and len(tmesh.triangle.indices) > 0:
+            V = tmesh.vertex.positions.numpy().astype(np.float64)
+            mesh = MapMesh(V, tmesh.triangle.indices.numpy().astype(np.int32),
+                           _to_u8(tmesh.vertex.colors.numpy()) if "colors" in tmesh.vertex else
+                           np.full((len(V), 3), 200, np.uint8),
+                           tmesh.vertex.normals.numpy().astype(np.float64) if "normals" in tmesh.vertex else
+                           np.zeros_like(V))
+        return pts, mesh
+
+
+def _to_u8(colors01: np.ndarray) -> np.ndarray:
+    return np.clip(np.round(np.asarray(colors01, dtype=np.float64) * 255.0), 0, 255).astype(np.uint8)
+
+
+# ---- PLY files --------------------------------------------------------------------------------
+
+def _write_ply(path: str, vertex: np.ndarray, faces: np.ndarray | None) -> None:
+    """Binary little-endian PLY (the format Open3D, MeshLab and CloudCompare read), atomically."""
+    props = "".join(
+        f"property {'float' if vertex.dtype[name] == np.float32 else 'uchar'} {name}\n"
+        for name in vertex.dtype.names)
+    header = f"ply\nformat binary_little_endian 1.0\ncomment written by dynslam\nelement vertex {len(vertex)}\n{props}"
+    if faces is not None:
+        header += f"element face {len(faces)}\nproperty list uchar int vertex_indices\n"
+    header += "end_header\n"
+    with atomic_open(path, "wb", encoding=None) as fh:
+        fh.write(header.encode("ascii"))
+        fh.write(vertex.tobytes())
+        if faces is not None:
+            rows = np.empty(len(faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+            rows["n"] = 3
+            rows["v"] = faces
+            fh.write(rows.tobytes())
+
+
+def _vertex_array(positions, normals, colors) -> np.ndarray:
+    dtype = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4"),
+             ("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    v = np.empty(len(positions), dtype=dtype)
+    for k, name in enumerate("xyz"):
+        v[name] = positions[:, k]
+        v["n" + name] = normals[:, k]
+    for k, name in enumerate(("red", "green", "blue")):
+        v[name] = colors[:, k]
+    return v
+
+
+def write_points_ply(path: str, points: MapPoints) -> None:
+    """Coloured point cloud with normals as a binary PLY."""
+    _write_ply(path, _vertex_array(points.positions, points.normals, points.colors), None)
+
+
+def write_mesh_ply(path: str, mesh: MapMesh) -> None:
+    """Triangle mesh with per-vertex colour and normals as a binary PLY."""
+    _write_ply(path, _vertex_array(mesh.vertices, mesh.normals, mesh.colors), mesh.triangles)
+
+
+# ---- map.png -------------------------------------------------------------------------------------
+
+def _look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """T_world_cam of a camera at ``eye`` looking at ``target`` (optical frame: y down)."""
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, -up)
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross(z, np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0]))
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], axis=1)
+    T[:3, 3] = eye
+    return T
+
+
+def _render_view(scene, mesh: MapMesh, T_world_cam: np.ndarray, fx: float, size: tuple[int, int],
+                 cameras: np.ndarray) -> np.ndarray:
+    """Ray-cast one view: vertex colours interpolated, Lambert shading with a head light."""
+    o3d, o3c = _o3d()
+    W, H = size
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    dirs_cam = np.stack([(u - W / 2) / fx, (v - H / 2) / fx, np.ones_like(u)], axis=-1)
+    dirs = dirs_cam @ T_world_cam[:3, :3].T
+    dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+    origins = np.broadcast_to(T_world_cam[:3, 3], dirs.shape)
+    rays = o3c.Tensor(np.concatenate([origins, dirs], axis=-1).astype(np.float32))
+    hit = scene.cast_rays(rays)
+    prim = hit["primitive_ids"].numpy().astype(np.int64)
+    uv = hit["primitive_uvs"].numpy()
+    normals = hit["primitive_normals"].numpy()
+    image = np.full((H, W, 3), 245, np.uint8)
+    ok = prim != np.iinfo(np.uint32).max
+    if ok.any():
+        tri = mesh.triangles[prim[ok]]
+        a, b = uv[ok][:, :1], uv[ok][:, 1:2]
+        col = ((1 - a - b) * mesh.colors[tri[:, 0]] + a * mesh.colors[tri[:, 1]] + b * mesh.colors[tri[:, 2]])
+        lambert = np.abs(np.sum(normals[ok] * dirs[ok], axis=-1, keepdims=True))
+        image[ok] = np.clip(col * (0.35 + 0.65 * lambert), 0, 255).astype(np.uint8)
+    # Keyframe camera centres as small red dots, so the trajectory is visible in the picture.
+    if len(cameras):
+        p = (cameras[:, :3, 3] - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
+        front = p[:, 2] > 1e-3
+        px = np.round(p[front, :2] / p[front, 2:3] * fx + np.array([W / 2, H / 2])).astype(int)
+        for x, y in px:
+            if 0 <= x < W and 0 <= y < H:
+                cv2.circle(image, (int(x), int(y)), 2, (220, 30, 30), -1)
+    return image
+
+
+def render_map(mesh: MapMesh, cameras: np.ndarray, title: str = "") -> np.ndarray:
+    """A picture of the map for people without a 3D viewer: HxWx3 uint8 RGB, two panels.
+
+    Left: from behind and above the mean keyframe camera; right: straight down.
+    "Up" is the mean of the keyframe cameras' up directions (-y of the optical frame), as a
+    hand-held or robot camera is held upright on average. Rendering is software ray casting
+    (Open3D RaycastingScene), so it needs no display or GPU.
+    """
+    o3d, o3c = _o3d()
+    W, H = _RENDER_SIZE
+    panels = []
+    if mesh.triangles.shape[0] == 0:
+        blank = np.full((H, W, 3), 245, np.uint8)
+        cv2.putText(blank, "empty map", (W // 2 - 80, H // 2), cv2.FONT_HERSHEY_SIMPLEX, 1.0, (60, 60, 60), 2)
+        panels = [blank, blank.copy()]
+    else:
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3c.Tensor(mesh.vertices.astype(np.float32)), o3c.Tensor(mesh.triangles.astype(np.uint32)))
+        cams = np.asarray(cameras, dtype=np.float64).reshape(-1, 4, 4)
+        up = -cams[:, :3, 1].mean(axis=0) if len(cams) else np.array([0.0, 0.0, 1.0])
+        up = up / np.linalg.norm(up) if np.linalg.norm(up) > 1e-3 else np.array([0.0, 0.0, 1.0])
+        fwd = cams[:, :3, 2].mean(axis=0) if len(cams) else np.array([1.0, 0.0, 0.0])
+        fwd = fwd - up * np.dot(fwd, up)
+        if np.linalg.norm(fwd) < 1e-3:
+            fwd = np.cross(up, [1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.cross(up, [0.0, 1.0, 0.0])
+        fwd /= np.linalg.norm(fwd)
+        # Robust extent: stray voxels far away should not shrink the picture of the scene.
+        lo, hi = np.percentile(mesh.vertices, [1, 99], axis=0)
+        centre = 0.5 * (lo + hi)
+        radius = max(0.5 * float(np.linalg.norm(hi - lo)), 0.1)
+        fx = 0.5 * W / math.tan(math.radians(30.0))   # 60 degree horizontal field of view
+        dist = 1.1 * radius / math.tan(math.radians(22.0))
+        # Left: from behind and above the mean camera, towards the map's centre (what the
+        # camera saw, with some overview); right: straight down onto the whole map.
+        mean_cam = cams[:, :3, 3].mean(axis=0) if len(cams) else centre - fwd * dist
+        back = mean_cam - fwd * 0.6 * radius + up * 0.6 * radius - centre
+        back = back / np.linalg.norm(back) if np.linalg.norm(back) > 1e-6 else up
+        views = [_look_at(centre + back * dist, centre, up)]
+        views.append(_look_at(centre + up * dist, centre, fwd))
+        for T in views:
+            panels.append(_render_view(scene, mesh, T, fx, (W, H), cams))
+    image = np.concatenate(panels, axis=1)
+    for k, label in enumerate(("oblique view", "top view")):
+        cv2.putText(image, label, (k * W + 10, H - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (40, 40, 40), 1, cv2.LINE_AA)
+    if title:
+        cv2.putText(image, title, (10, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (40, 40, 40), 1, cv2.LINE_AA)
+    return image
