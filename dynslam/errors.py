@@ -21,6 +21,26 @@ class InputError(DynSlamError):
         super().__init__(f"{where}: {message}")
 
 
+class BadFrameError(InputError):
+    """One frame of an otherwise usable sequence cannot be used.
+
+    The pipeline may skip such a frame (with a warning) or stop, as the config says.
+    kind: 'missing' (listed file not there), 'corrupt' (undecodable or truncated image),
+    'size' (colour and depth, or image and camera, differ in size), 'format' (wrong pixel
+    type, e.g. 8-bit or float depth), 'empty_depth' (no valid depth reading at all).
+    index: the frame's index in the sequence, when known.
+    """
+
+    KINDS = ("missing", "corrupt", "size", "format", "empty_depth")
+
+    def __init__(self, path, message: str, line: int | None = None, kind: str = "corrupt",
+                 index: int | None = None):
+        super().__init__(path, message, line)
+        self.kind = kind
+        self.index = index
+        self.reason = message
+
+
 class ConfigError(DynSlamError):
     """A configuration key is unknown or its value is out of range."""
 

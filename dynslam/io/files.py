@@ -6,6 +6,7 @@ Every output is written to a temporary file in the same folder and renamed over 
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import tempfile
@@ -13,29 +14,52 @@ from contextlib import contextmanager
 
 from dynslam.errors import OutputError
 
+# mkstemp creates files readable by the owner only; outputs should get the usual permissions
+# (0666 minus the umask), as open() would give them. The umask can only be read by setting it,
+# so it is read once here, at import, before any worker threads exist.
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+
+# Errors of the disk rather than of the caller's code: reported as OutputError naming the file.
+_DISK_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EIO, errno.EFBIG}
+
 
 @contextmanager
 def atomic_open(path, mode: str = "w", encoding: str | None = "utf-8"):
-    """Open a temporary file beside ``path``; on success it replaces ``path``."""
+    """Open a temporary file beside ``path``; on success it replaces ``path``.
+
+    mode is 'w' or 'wb' (appending cannot be atomic). If the body raises, ``path`` is left as
+    it was and the temporary file is removed.
+    """
+    if mode not in ("w", "wb", "wt"):
+        raise ValueError(f"atomic_open writes whole files: mode must be 'w' or 'wb', got {mode!r}")
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        raise OutputError(f"{path}: is a folder, cannot write a file there")
     try:
         os.makedirs(folder, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
     except OSError as exc:
         raise OutputError(f"{folder}: cannot write here ({exc.strerror})") from None
     try:
+        try:
+            os.fchmod(fd, 0o666 & ~_UMASK)
+        except OSError:  # pragma: no cover - e.g. file systems without permissions
+            pass
         kwargs = {} if "b" in mode else {"encoding": encoding}
         with os.fdopen(fd, mode, **kwargs) as fh:
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except OSError:
             pass
+        if isinstance(exc, OSError) and exc.errno in _DISK_ERRNOS:
+            raise OutputError(f"{path}: could not be written ({exc.strerror})") from None
         raise
 
 
@@ -59,7 +83,10 @@ def write_png(path, image) -> None:
     """Write an image (uint8 or uint16, gray or BGR as OpenCV expects) as PNG, atomically."""
     import cv2
 
-    ok, buf = cv2.imencode(".png", image)
+    try:
+        ok, buf = cv2.imencode(".png", image)
+    except cv2.error:
+        ok = False
     if not ok:
-        raise OutputError(f"{path}: could not encode PNG")
+        raise OutputError(f"{path}: could not encode PNG (expected uint8/uint16, 1, 3 or 4 channels)")
     write_bytes(path, buf.tobytes())

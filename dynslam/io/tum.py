@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dynslam.errors import InputError
+from dynslam.errors import BadFrameError, InputError
 from dynslam.geometry import interpolate_poses, matrix_to_quat_xyzw, quat_xyzw_to_matrix
 from dynslam.io.files import atomic_open
 from dynslam.types import CameraIntrinsics, RGBDFrame, Trajectory
@@ -43,7 +43,7 @@ def intrinsics_for_sequence(folder: str) -> tuple[CameraIntrinsics, str]:
     cam_yaml = os.path.join(folder, "camera.yaml")
     if os.path.isfile(cam_yaml):
         return read_camera_yaml(cam_yaml), cam_yaml
-    name = os.path.basename(os.path.normpath(folder)).lower()
+    name = os.path.basename(os.path.abspath(folder)).lower()
     for key in ("freiburg1", "freiburg2", "freiburg3"):
         short = "fr" + key[-1]
         if key in name or f"{short}_" in name or name.startswith(short):
@@ -54,34 +54,45 @@ def intrinsics_for_sequence(folder: str) -> tuple[CameraIntrinsics, str]:
 
 
 def read_camera_yaml(path: str) -> CameraIntrinsics:
+    """Read a camera.yaml (fx, fy, cx, cy, width, height, optional depth_factor)."""
     import yaml
 
+    required = ("fx", "fy", "cx", "cy", "width", "height")
+    expected = f"expected a mapping with {', '.join(required)} and optionally depth_factor"
     try:
-        with open(path, encoding="utf-8") as fh:
+        with open(path, encoding="utf-8-sig") as fh:
             data = yaml.safe_load(fh)
     except OSError as exc:
         raise InputError(path, f"cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise InputError(path, f"not a text file ({expected})") from None
     except yaml.YAMLError as exc:
         raise InputError(path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(data, dict):
-        raise InputError(path, "expected a mapping with fx, fy, cx, cy, width, height")
-    required = ("fx", "fy", "cx", "cy", "width", "height")
-    missing = [k for k in required if k not in data]
+        raise InputError(path, expected)
+    keys = {str(k) for k in data}
+    missing = [k for k in required if k not in keys]
     if missing:
-        raise InputError(path, f"missing keys {', '.join(missing)} (expected {', '.join(required)}, depth_factor)")
-    unknown = sorted(set(data) - set(required) - {"depth_factor"})
+        raise InputError(path, f"missing keys {', '.join(missing)} ({expected})")
+    unknown = sorted(keys - set(required) - {"depth_factor"})
     if unknown:
-        raise InputError(path, f"unknown keys {', '.join(unknown)} (expected {', '.join(required)}, depth_factor)")
-    try:
-        cam = CameraIntrinsics(
-            float(data["fx"]), float(data["fy"]), float(data["cx"]), float(data["cy"]),
-            int(data["width"]), int(data["height"]), float(data.get("depth_factor", 5000.0)),
-        )
-    except (TypeError, ValueError):
-        raise InputError(path, "fx, fy, cx, cy, depth_factor must be numbers and width, height integers") from None
-    if cam.fx <= 0 or cam.fy <= 0 or cam.width <= 0 or cam.height <= 0 or cam.depth_factor <= 0:
-        raise InputError(path, "fx, fy, width, height and depth_factor must be positive")
-    return cam
+        raise InputError(path, f"unknown keys {', '.join(unknown)} ({expected})")
+
+    def number(key, default=None, integer=False):
+        value = data.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise InputError(path, f"{key} is {value!r}, expected a number")
+        if not math.isfinite(value) or value <= 0 and key not in ("cx", "cy"):
+            raise InputError(path, f"{key} is {value!r}, expected a finite positive number")
+        if integer:
+            if float(value) != int(value):
+                raise InputError(path, f"{key} is {value!r}, expected a whole number of pixels")
+            return int(value)
+        return float(value)
+
+    return CameraIntrinsics(number("fx"), number("fy"), number("cx"), number("cy"),
+                            number("width", integer=True), number("height", integer=True),
+                            number("depth_factor", 5000.0))
 
 
 def write_camera_yaml(path: str, cam: CameraIntrinsics) -> None:
@@ -94,22 +105,27 @@ def write_camera_yaml(path: str, cam: CameraIntrinsics) -> None:
 # ---- list files (rgb.txt, depth.txt) -------------------------------------------------------
 
 def _data_lines(path: str):
-    """Yield (line_number, fields) of the non-comment, non-empty lines of a text file."""
+    """Yield (line_number, fields) of the non-comment, non-empty lines of a text file.
+
+    Fields are separated by spaces, tabs or commas (the TUM tools accept all three).
+    """
     try:
-        with open(path, encoding="utf-8", errors="strict") as fh:
-            lines = fh.readlines()
+        with open(path, encoding="utf-8-sig", errors="strict") as fh:
+            lines = fh.read().splitlines()
     except FileNotFoundError:
         raise InputError(path, "file not found") from None
     except IsADirectoryError:
         raise InputError(path, "is a folder, expected a text file") from None
     except UnicodeDecodeError:
-        raise InputError(path, "not a text file") from None
+        raise InputError(path, "not a text file (expected UTF-8/ASCII lines)") from None
     except OSError as exc:
         raise InputError(path, f"cannot read ({exc.strerror})") from None
     for number, line in enumerate(lines, start=1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
+        if "\x00" in line:
+            raise InputError(path, "contains a NUL byte (expected a text file)", number)
         yield number, line.replace(",", " ").split()
 
 
@@ -117,37 +133,45 @@ def _parse_time(path: str, number: int, text: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise InputError(path, f"expected a timestamp in seconds, got {text!r}", number) from None
+        raise InputError(path, f"expected a timestamp in seconds, got {text[:40]!r}", number) from None
     if not math.isfinite(value):
-        raise InputError(path, f"timestamp {text!r} is not a finite number", number)
+        raise InputError(path, f"timestamp {text[:40]!r} is not a finite number", number)
     return value
 
 
-def _check_increasing(path: str, times: list[float], numbers: list[int], allow_duplicates: bool = False) -> None:
+def _check_increasing(path: str, times: list[float], numbers: list[int], allow_duplicates: bool = False,
+                      what: str = "timestamp") -> None:
     for k in range(1, len(times)):
         if times[k] == times[k - 1] and not allow_duplicates:
-            raise InputError(path, f"duplicate timestamp {times[k]:.6f} (timestamps must increase)", numbers[k])
+            raise InputError(path, f"duplicate {what} {times[k]:.6f} (also on line {numbers[k - 1]}; "
+                                   f"{what}s must increase)", numbers[k])
         if times[k] < times[k - 1]:
             raise InputError(
-                path, f"timestamp {times[k]:.6f} is before the previous one {times[k - 1]:.6f} "
-                "(timestamps must increase)", numbers[k])
+                path, f"{what} {times[k]:.6f} is before the previous one {times[k - 1]:.6f} on line "
+                      f"{numbers[k - 1]} ({what}s must {'not decrease' if allow_duplicates else 'increase'})",
+                numbers[k])
 
 
-def read_file_list(path: str) -> list[tuple[float, str]]:
-    """Read a TUM list file ('timestamp filename' per line) into [(t, filename)].
-
-    Timestamps must be strictly increasing; an empty list is an error.
-    """
+def _read_list(path: str) -> tuple[list[tuple[float, str]], list[int]]:
     entries, numbers = [], []
     for number, fields in _data_lines(path):
         if len(fields) < 2:
-            raise InputError(path, f"expected 'timestamp filename', got {' '.join(fields)!r}", number)
+            raise InputError(path, f"expected 'timestamp filename', got {' '.join(fields)[:60]!r}", number)
         entries.append((_parse_time(path, number, fields[0]), fields[1]))
         numbers.append(number)
     if not entries:
         raise InputError(path, "no entries (expected lines 'timestamp filename')")
     _check_increasing(path, [t for t, _ in entries], numbers)
-    return entries
+    return entries, numbers
+
+
+def read_file_list(path: str) -> list[tuple[float, str]]:
+    """Read a TUM list file ('timestamp filename' per line) into [(t, filename)].
+
+    '#' lines and blank lines are skipped; extra columns are ignored (as TUM's associate.py).
+    Timestamps must be strictly increasing; an empty list is an error.
+    """
+    return _read_list(path)[0]
 
 
 def write_file_list(path: str, entries, header: str) -> None:
@@ -161,24 +185,30 @@ def associate(first: np.ndarray, second: np.ndarray, max_difference: float = 0.0
               offset: float = 0.0) -> list[tuple[int, int]]:
     """Greedy one-to-one association by smallest time difference, as TUM's associate.py.
 
-    All pairs (a, b) with |a - (b + offset)| < max_difference are sorted by that difference and
-    taken in order while both ends are free. Returns index pairs sorted by the first index.
+    All pairs (a, b) with |a - (b + offset)| < max_difference are sorted by that difference
+    (ties by a, then b, as associate.py's tuple sort) and taken in order while both ends are
+    free. Returns index pairs sorted by the first index.
     """
-    first = np.asarray(first, dtype=np.float64)
-    second = np.asarray(second, dtype=np.float64) + offset
+    first = np.asarray(first, dtype=np.float64).reshape(-1)
+    second = np.asarray(second, dtype=np.float64).reshape(-1) + offset
+    if not (max_difference > 0) or first.size == 0 or second.size == 0:
+        return []
     candidates = []
-    order = np.argsort(second)
+    order = np.argsort(second, kind="stable")
     second_sorted = second[order]
-    for i, a in enumerate(first):
-        lo = np.searchsorted(second_sorted, a - max_difference, side="left")
-        hi = np.searchsorted(second_sorted, a + max_difference, side="right")
+    # The search window is widened by a few ulps so that rounding in a -/+ max_difference can
+    # never drop a pair; the exact test below decides.
+    slack = 4.0 * np.spacing(np.maximum(np.abs(first), abs(max_difference)))
+    lows = np.searchsorted(second_sorted, first - max_difference - slack, side="left")
+    highs = np.searchsorted(second_sorted, first + max_difference + slack, side="right")
+    for i, (a, lo, hi) in enumerate(zip(first, lows, highs)):
         for k in range(lo, hi):
             d = abs(a - second_sorted[k])
             if d < max_difference:
-                candidates.append((d, i, int(order[k])))
+                candidates.append((d, a, second_sorted[k], i, int(order[k])))
     candidates.sort()
     used_first, used_second, pairs = set(), set(), []
-    for _, i, j in candidates:
+    for _, _, _, i, j in candidates:
         if i not in used_first and j not in used_second:
             used_first.add(i)
             used_second.add(j)
@@ -187,18 +217,26 @@ def associate(first: np.ndarray, second: np.ndarray, max_difference: float = 0.0
     return pairs
 
 
-def read_associations(path: str) -> list[tuple[float, str, float, str]]:
-    """Read associations.txt ('t_rgb rgb_file t_depth depth_file' per line)."""
+def _read_associations(path: str) -> tuple[list[tuple[float, str, float, str]], list[int]]:
     rows, numbers = [], []
     for number, fields in _data_lines(path):
         if len(fields) < 4:
-            raise InputError(path, f"expected 't_rgb rgb_file t_depth depth_file', got {' '.join(fields)!r}", number)
+            raise InputError(path, f"expected 't_rgb rgb_file t_depth depth_file', got {' '.join(fields)[:60]!r}",
+                             number)
         rows.append((_parse_time(path, number, fields[0]), fields[1], _parse_time(path, number, fields[2]), fields[3]))
         numbers.append(number)
     if not rows:
         raise InputError(path, "no entries (expected lines 't_rgb rgb_file t_depth depth_file')")
-    _check_increasing(path, [r[0] for r in rows], numbers)
-    return rows
+    _check_increasing(path, [r[0] for r in rows], numbers, what="rgb timestamp")
+    # A depth image may serve two colour images in associations made by other tools, but
+    # depth time running backwards means the file is scrambled.
+    _check_increasing(path, [r[2] for r in rows], numbers, allow_duplicates=True, what="depth timestamp")
+    return rows, numbers
+
+
+def read_associations(path: str) -> list[tuple[float, str, float, str]]:
+    """Read associations.txt ('t_rgb rgb_file t_depth depth_file' per line)."""
+    return _read_associations(path)[0]
 
 
 def write_associations(path: str, rows) -> None:
@@ -209,50 +247,60 @@ def write_associations(path: str, rows) -> None:
 
 # ---- trajectories --------------------------------------------------------------------------
 
+_TRAJ_COLUMNS = "'timestamp tx ty tz qx qy qz qw'"
+
+
 def read_trajectory(path: str, name: str | None = None, allow_duplicates: bool = True) -> Trajectory:
     """Read a TUM trajectory file ('timestamp tx ty tz qx qy qz qw' per line, '#' comments).
 
-    Rows must have 8 finite numbers and a non-zero quaternion; timestamps must not decrease.
-    Repeated timestamps are accepted by default because the published TUM ground truth has
-    them (fr2_desk line 10863); evo reads such files too.
+    Rows must have 8 finite numbers and a non-zero quaternion (normalised here); timestamps
+    must not decrease. Spaces, tabs or commas separate columns. Repeated timestamps are
+    accepted by default because the published TUM ground truth has them (fr2_desk line
+    10863); evo reads such files too.
     """
-    times, poses, numbers = [], [], []
+    rows, numbers = [], []
     for number, fields in _data_lines(path):
         if len(fields) != 8:
-            raise InputError(path, f"expected 8 columns 'timestamp tx ty tz qx qy qz qw', got {len(fields)}", number)
+            raise InputError(path, f"expected 8 columns {_TRAJ_COLUMNS}, got {len(fields)}", number)
         try:
             values = [float(v) for v in fields]
         except ValueError:
-            raise InputError(path, f"expected 8 numbers 'timestamp tx ty tz qx qy qz qw', got {' '.join(fields)!r}",
+            raise InputError(path, f"expected 8 numbers {_TRAJ_COLUMNS}, got {' '.join(fields)[:80]!r}",
                              number) from None
         if not all(math.isfinite(v) for v in values):
             raise InputError(path, "row has a NaN or infinite value (expected 8 finite numbers)", number)
-        q = np.array(values[4:8])
-        if np.linalg.norm(q) < 1e-9:
-            raise InputError(path, "quaternion qx qy qz qw is zero (expected a rotation)", number)
-        T = np.eye(4)
-        T[:3, :3] = quat_xyzw_to_matrix(q)
-        T[:3, 3] = values[1:4]
-        times.append(values[0])
-        poses.append(T)
+        big = max(abs(v) for v in values[4:8])  # scaled so that 1e200 components do not overflow
+        q_norm = big * math.sqrt(sum((v / big) ** 2 for v in values[4:8])) if big > 0 else 0.0
+        if not 1e-9 < q_norm < math.inf:
+            raise InputError(path, f"quaternion qx qy qz qw has length {q_norm:g} (expected a unit quaternion)",
+                             number)
+        rows.append(values)
         numbers.append(number)
-    if not times:
-        raise InputError(path, "no poses (expected lines 'timestamp tx ty tz qx qy qz qw')")
-    _check_increasing(path, times, numbers, allow_duplicates)
+    if not rows:
+        raise InputError(path, f"no poses (expected lines {_TRAJ_COLUMNS})")
+    data = np.array(rows)
+    _check_increasing(path, data[:, 0].tolist(), numbers, allow_duplicates)
+    q = data[:, 4:8] / np.max(np.abs(data[:, 4:8]), axis=1, keepdims=True)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, :3] = quat_xyzw_to_matrix(q)
+    poses[:, :3, 3] = data[:, 1:4]
     if name is None:
         name = os.path.splitext(os.path.basename(path))[0]
-    return Trajectory(np.array(times), np.array(poses), name)
+    return Trajectory(data[:, 0], poses, name)
 
 
 def format_trajectory(traj: Trajectory, header: str | None = None) -> str:
+    """TUM trajectory text. Numbers are written in Python's shortest round-trip form, so a
+    trajectory read back is the same to the last bit (up to quaternion normalisation)."""
     lines = []
     if header:
         lines.extend(f"# {h}" for h in header.splitlines())
     lines.append("# timestamp tx ty tz qx qy qz qw")
     quats = matrix_to_quat_xyzw(traj.poses[:, :3, :3]) if len(traj) else np.zeros((0, 4))
     for t, T, q in zip(traj.timestamps, traj.poses, quats):
-        p = T[:3, 3]
-        lines.append(f"{t:.6f} {p[0]:.9f} {p[1]:.9f} {p[2]:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}")
+        values = (t, T[0, 3], T[1, 3], T[2, 3], q[0], q[1], q[2], q[3])
+        lines.append(" ".join(repr(float(v)) for v in values))
     return "\n".join(lines) + "\n"
 
 
@@ -264,72 +312,128 @@ def write_trajectory(path: str, traj: Trajectory, header: str | None = None) -> 
 
 # ---- images ----------------------------------------------------------------------------------
 
-def read_rgb(path: str, expected_shape: tuple[int, int] | None = None) -> np.ndarray:
-    """Read a colour image as HxWx3 uint8 RGB."""
+def _decode_image(path: str, what: str, listed: str = "") -> np.ndarray:
+    """Read and decode one image file; every failure is a BadFrameError naming the file."""
     import cv2
 
-    if not os.path.isfile(path):
-        raise InputError(path, "image file not found (listed in the sequence but missing)")
-    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    where = f" (listed in {listed})" if listed else ""
+    try:
+        buf = np.fromfile(path, dtype=np.uint8)
+    except FileNotFoundError:
+        raise BadFrameError(path, f"{what} file not found{where}", kind="missing") from None
+    except IsADirectoryError:
+        raise BadFrameError(path, f"is a folder, expected a {what} file{where}", kind="missing") from None
+    except OSError as exc:
+        raise BadFrameError(path, f"cannot read {what} ({exc.strerror}){where}", kind="missing") from None
+    if buf.size == 0:
+        raise BadFrameError(path, f"{what} file is empty{where}", kind="corrupt")
+    # libjpeg decodes a truncated JPEG into a grey-filled image with only a warning, so check
+    # its end-of-image marker; libpng fails on a truncated PNG by itself.
+    if buf.size >= 2 and buf[0] == 0xFF and buf[1] == 0xD8 and not _jpeg_complete(buf):
+        raise BadFrameError(path, f"truncated JPEG {what} (no end-of-image marker){where}", kind="corrupt")
+    try:
+        img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    except cv2.error:
+        img = None
     if img is None:
-        raise InputError(path, "corrupt or unreadable image (expected an 8-bit colour PNG/JPEG)")
-    if img.dtype != np.uint8:
-        raise InputError(path, f"colour image is {img.dtype}, expected 8-bit")
-    if img.ndim == 2:
-        img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
-    elif img.shape[2] == 4:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
-    else:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    if expected_shape is not None and img.shape[:2] != tuple(expected_shape):
-        raise InputError(path, f"image is {img.shape[1]}x{img.shape[0]}, expected "
-                               f"{expected_shape[1]}x{expected_shape[0]}")
+        raise BadFrameError(path, f"corrupt or truncated {what} (cannot decode it as PNG/JPEG){where}",
+                            kind="corrupt")
     return img
 
 
-def read_depth(path: str, depth_factor: float, expected_shape: tuple[int, int] | None = None) -> np.ndarray:
-    """Read a 16-bit depth PNG as HxW float32 metres (0 = no reading)."""
+def _jpeg_complete(buf: np.ndarray) -> bool:
+    tail = buf[-64:]
+    hits = np.nonzero((tail[:-1] == 0xFF) & (tail[1:] == 0xD9))[0]
+    return hits.size > 0
+
+
+def _shape_text(shape) -> str:
+    return f"{shape[1]}x{shape[0]}"
+
+
+def read_rgb(path: str, expected_shape: tuple[int, int] | None = None, listed: str = "") -> np.ndarray:
+    """Read a colour image as HxWx3 uint8 RGB (8-bit grey is expanded, alpha dropped).
+
+    Raises BadFrameError (kind missing/corrupt/format/size) naming the file.
+    """
     import cv2
 
-    if not os.path.isfile(path):
-        raise InputError(path, "depth file not found (listed in the sequence but missing)")
-    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError(path, "corrupt or unreadable depth image (expected a 16-bit PNG)")
+    img = _decode_image(path, "colour image", listed)
+    if img.dtype != np.uint8:
+        raise BadFrameError(path, f"colour image is {img.dtype}, expected 8-bit (uint8)", kind="format")
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[..., 0]
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+    elif img.shape[2] == 2:  # grey + alpha
+        img = cv2.cvtColor(np.ascontiguousarray(img[..., 0]), cv2.COLOR_GRAY2RGB)
+    elif img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+    elif img.shape[2] == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    else:
+        raise BadFrameError(path, f"colour image has {img.shape[2]} channels, expected 3 (or grey)", kind="format")
+    if expected_shape is not None and img.shape[:2] != tuple(expected_shape):
+        raise BadFrameError(path, f"colour image is {_shape_text(img.shape)}, expected {_shape_text(expected_shape)}",
+                            kind="size")
+    return img
+
+
+def read_depth(path: str, depth_factor: float, expected_shape: tuple[int, int] | None = None,
+               listed: str = "") -> np.ndarray:
+    """Read a 16-bit depth PNG as HxW float32 metres (0 = no reading).
+
+    Raises BadFrameError naming the file: kind 'format' for 8-bit, float or multi-channel
+    depth, 'size' when it differs from ``expected_shape`` (the colour image's size).
+    """
+    img = _decode_image(path, "depth image", listed)
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[..., 0]
     if img.dtype != np.uint16 or img.ndim != 2:
         kind = f"{img.dtype}" + ("" if img.ndim == 2 else f" with {img.shape[2]} channels")
-        raise InputError(path, f"depth image is {kind}, expected single-channel 16-bit (uint16)")
+        hint = ""
+        if img.dtype == np.uint8:
+            hint = " (8-bit depth cannot hold metres at mm resolution: was it saved as a picture?)"
+        elif img.dtype.kind == "f":
+            hint = " (float depth: convert to uint16 = metres * depth_factor)"
+        raise BadFrameError(path, f"depth image is {kind}, expected single-channel 16-bit (uint16){hint}",
+                            kind="format")
     if expected_shape is not None and img.shape[:2] != tuple(expected_shape):
-        raise InputError(path, f"depth image is {img.shape[1]}x{img.shape[0]}, expected "
-                               f"{expected_shape[1]}x{expected_shape[0]} (the colour image's size)")
+        raise BadFrameError(path, f"depth image is {_shape_text(img.shape)}, expected {_shape_text(expected_shape)} "
+                                  "(the colour image's size)", kind="size")
     return img.astype(np.float32) / np.float32(depth_factor)
 
 
 def read_mask(path: str, expected_shape: tuple[int, int] | None = None) -> np.ndarray:
     """Read a mask PNG (255 = dynamic) as HxW bool."""
-    import cv2
-
-    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError(path, "missing or unreadable mask (expected an 8-bit PNG, 255 = dynamic)")
+    img = _decode_image(path, "mask", "")
     if img.ndim == 3:
         img = img[..., 0]
+    if img.dtype not in (np.uint8, np.uint16):
+        raise BadFrameError(path, f"mask is {img.dtype}, expected an 8-bit PNG (255 = dynamic)", kind="format")
     if expected_shape is not None and img.shape[:2] != tuple(expected_shape):
-        raise InputError(path, f"mask is {img.shape[1]}x{img.shape[0]}, expected {expected_shape[1]}x{expected_shape[0]}")
-    return img > 127
+        raise BadFrameError(path, f"mask is {_shape_text(img.shape)}, expected {_shape_text(expected_shape)}",
+                            kind="size")
+    return img > (127 if img.dtype == np.uint8 else 32767)
 
 
 # ---- sequences -------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
 class FrameRecord:
-    """Where one associated frame lives (no pixels)."""
+    """Where one associated frame lives (no pixels).
+
+    rgb_listed / depth_listed say which list file and line named the image ('rgb.txt line 7'),
+    for error messages.
+    """
 
     index: int
     timestamp: float
     rgb_file: str
     depth_timestamp: float
     depth_file: str
+    rgb_listed: str = ""
+    depth_listed: str = ""
 
 
 class TumSequence:
@@ -338,6 +442,10 @@ class TumSequence:
     Parameters: folder; intrinsics (None = camera.yaml, else a preset from the folder name);
     depth_factor (None = from the intrinsics); max_difference / offset for rgb-depth association
     when there is no associations.txt (TUM's defaults: 0.02 s, 0).
+
+    Problems of the whole sequence (missing folder or list file, malformed or empty lists,
+    timestamps out of order, no rgb/depth pair) raise InputError when it is opened; problems of
+    one frame raise BadFrameError when that frame is read, so the caller can skip it.
     """
 
     def __init__(self, folder: str, intrinsics: CameraIntrinsics | str | None = None,
@@ -345,9 +453,10 @@ class TumSequence:
                  use_associations: bool = True):
         folder = os.fspath(folder)
         if not os.path.isdir(folder):
-            raise InputError(folder, "sequence folder not found (expected a folder with rgb.txt and depth.txt)")
+            what = "is not a folder" if os.path.exists(folder) else "sequence folder not found"
+            raise InputError(folder, f"{what} (expected a folder with rgb.txt and depth.txt)")
         self.folder = folder
-        self.name = os.path.basename(os.path.normpath(folder))
+        self.name = os.path.basename(os.path.abspath(folder))
         if isinstance(intrinsics, str):
             if intrinsics not in INTRINSICS_PRESETS:
                 raise InputError(folder, f"unknown camera preset {intrinsics!r} "
@@ -360,6 +469,8 @@ class TumSequence:
         if depth_factor is not None:
             from dataclasses import replace
 
+            if not (math.isfinite(depth_factor) and depth_factor > 0):
+                raise InputError(folder, f"depth factor {depth_factor!r}: expected a positive number")
             cam = replace(cam, depth_factor=float(depth_factor))
         self.intrinsics: CameraIntrinsics = cam
         self.records: list[FrameRecord] = self._associate(max_difference, offset, use_associations)
@@ -368,16 +479,25 @@ class TumSequence:
     def _associate(self, max_difference: float, offset: float, use_associations: bool) -> list[FrameRecord]:
         assoc_path = os.path.join(self.folder, "associations.txt")
         if use_associations and os.path.isfile(assoc_path):
-            rows = read_associations(assoc_path)
-            return [FrameRecord(i, r[0], r[1], r[2], r[3]) for i, r in enumerate(rows)]
-        rgb = read_file_list(os.path.join(self.folder, "rgb.txt"))
-        depth = read_file_list(os.path.join(self.folder, "depth.txt"))
+            rows, numbers = _read_associations(assoc_path)
+            return [FrameRecord(i, r[0], r[1], r[2], r[3], f"associations.txt line {n}", f"associations.txt line {n}")
+                    for i, (r, n) in enumerate(zip(rows, numbers))]
+        rgb_path, depth_path = os.path.join(self.folder, "rgb.txt"), os.path.join(self.folder, "depth.txt")
+        for path in (rgb_path, depth_path):
+            if not os.path.exists(path):
+                raise InputError(path, "file not found (a TUM sequence folder needs rgb.txt and depth.txt, "
+                                       "or associations.txt)")
+        rgb, rgb_lines = _read_list(rgb_path)
+        depth, depth_lines = _read_list(depth_path)
         pairs = associate(np.array([t for t, _ in rgb]), np.array([t for t, _ in depth]), max_difference, offset)
         if not pairs:
-            raise InputError(os.path.join(self.folder, "rgb.txt"),
-                             f"no rgb/depth pairs within {max_difference} s of each other "
-                             f"(checked against {os.path.join(self.folder, 'depth.txt')})")
-        return [FrameRecord(k, rgb[i][0], rgb[i][1], depth[j][0], depth[j][1]) for k, (i, j) in enumerate(pairs)]
+            span = lambda entries: f"{entries[0][0]:.6f}..{entries[-1][0]:.6f}"  # noqa: E731
+            raise InputError(rgb_path, f"no rgb/depth pairs within {max_difference} s of each other "
+                                       f"(rgb.txt spans {span(rgb)}, depth.txt spans {span(depth)}"
+                                       f"{f', offset {offset} s' if offset else ''})")
+        return [FrameRecord(k, rgb[i][0], rgb[i][1], depth[j][0], depth[j][1],
+                            f"rgb.txt line {rgb_lines[i]}", f"depth.txt line {depth_lines[j]}")
+                for k, (i, j) in enumerate(pairs)]
 
     def __len__(self) -> int:
         return len(self.records)
@@ -390,13 +510,27 @@ class TumSequence:
     def shape(self) -> tuple[int, int]:
         return (self.intrinsics.height, self.intrinsics.width)
 
-    def frame(self, index: int) -> RGBDFrame:
-        """Read frame ``index`` from disk (colour, depth), checking sizes and formats."""
+    def frame(self, index: int, allow_empty_depth: bool = False) -> RGBDFrame:
+        """Read frame ``index`` from disk (colour, depth), checking sizes and formats.
+
+        Raises BadFrameError (with .index set) for a missing, corrupt, wrongly sized or wrongly
+        typed image, and (kind 'empty_depth') for a depth image without a single reading,
+        unless ``allow_empty_depth``.
+        """
         r = self.records[index]
         rgb_path = os.path.join(self.folder, r.rgb_file)
         depth_path = os.path.join(self.folder, r.depth_file)
-        rgb = read_rgb(rgb_path, self.shape)
-        depth = read_depth(depth_path, self.intrinsics.depth_factor, rgb.shape[:2])
+        try:
+            rgb = read_rgb(rgb_path, None, r.rgb_listed)
+            if rgb.shape[:2] != self.shape:
+                raise BadFrameError(rgb_path, f"colour image is {_shape_text(rgb.shape)}, but the camera "
+                                              f"({self.intrinsics_source}) is {_shape_text(self.shape)}", kind="size")
+            depth = read_depth(depth_path, self.intrinsics.depth_factor, rgb.shape[:2], r.depth_listed)
+            if not allow_empty_depth and not np.any(depth > 0):
+                raise BadFrameError(depth_path, "depth image has no valid reading (all zeros)", kind="empty_depth")
+        except BadFrameError as exc:
+            exc.index = r.index
+            raise
         return RGBDFrame(r.index, r.timestamp, rgb, depth, rgb_path, depth_path)
 
     def __getitem__(self, index: int) -> RGBDFrame:
@@ -443,4 +577,118 @@ class TumSequence:
 
     def true_mask(self, index: int) -> np.ndarray:
         """The true dynamic mask of frame ``index`` (generated sequences have masks/)."""
-        return read_mask(self.mask_path(index), self.shape)
+        try:
+            return read_mask(self.mask_path(index), self.shape)
+        except BadFrameError as exc:
+            exc.index = index
+            raise
+
+
+# ---- checking a sequence before a run ------------------------------------------------------
+
+@dataclass(frozen=True)
+class SequenceCheck:
+    """What validate_sequence found. Sequence-level problems raise instead of landing here.
+
+    frames: number of associated frames; images_checked: frames whose images were decoded;
+    bad_frames: per-frame problems (BadFrameError, .index and .kind set), in frame order;
+    groundtruth_poses: rows in groundtruth.txt (0 = none); groundtruth_coverage: fraction of
+    frames with an interpolated ground-truth pose (nan without ground truth); warnings: text.
+    """
+
+    folder: str
+    frames: int
+    images_checked: int
+    bad_frames: tuple = ()
+    groundtruth_poses: int = 0
+    groundtruth_coverage: float = float("nan")
+    warnings: tuple = ()
+
+    @property
+    def ok(self) -> bool:
+        return not self.bad_frames
+
+    @property
+    def bad_indices(self) -> list[int]:
+        return sorted({e.index for e in self.bad_frames if e.index is not None})
+
+    def summary(self) -> str:
+        text = f"{self.folder}: {self.frames} frames, {self.images_checked} decoded, {len(self.bad_frames)} bad"
+        if self.groundtruth_poses:
+            text += f", ground truth {self.groundtruth_poses} poses covering {self.groundtruth_coverage:.0%} of frames"
+        return text
+
+
+def validate_sequence(seq: TumSequence | str, check_images: bool | str = "first", on_bad_frame: str = "report",
+                      max_gap: float = 0.1) -> SequenceCheck:
+    """Check a sequence before a run, so that a bad input fails in a second, not after an hour.
+
+    Always (cheap, no image decoding): the list files parse (done when the sequence opens), every
+    listed image file exists, groundtruth.txt parses and covers the frames.
+    check_images: False = no decoding; "first" (default) = decode the first frame whose files
+    exist and check its sizes against each other and the camera; "all" = decode every frame.
+    on_bad_frame: "report" (or "skip") collects per-frame problems in the result; "stop" raises
+    the first one. Raises InputError for problems of the whole sequence, including images whose
+    size is not the camera's (every frame would fail).
+    """
+    if check_images not in (False, None, "first", "all"):
+        raise ValueError(f"check_images must be False, 'first' or 'all', got {check_images!r}")
+    if on_bad_frame not in ("report", "skip", "stop"):
+        raise ValueError(f"on_bad_frame must be 'report', 'skip' or 'stop', got {on_bad_frame!r}")
+    if not isinstance(seq, TumSequence):
+        seq = TumSequence(seq)
+    bad: dict[int, BadFrameError] = {}
+
+    def found(exc: BadFrameError) -> None:
+        if on_bad_frame == "stop":
+            raise exc
+        bad.setdefault(exc.index, exc)
+
+    # 1. Every listed file exists (stat only).
+    for r in seq.records:
+        for name, listed in ((r.rgb_file, r.rgb_listed), (r.depth_file, r.depth_listed)):
+            path = os.path.join(seq.folder, name)
+            if not os.path.isfile(path):
+                found(BadFrameError(path, f"image file not found (listed in {listed})", kind="missing", index=r.index))
+                break
+
+    # 2. Decode the first frame (or all): sizes against each other and the camera. Colour
+    #    images of another size than the camera's mean a wrong calibration, not a bad frame.
+    decoded = 0
+    if check_images:
+        indices = [i for i in range(len(seq)) if i not in bad]
+        if indices:
+            first = seq.records[indices[0]]
+            path = os.path.join(seq.folder, first.rgb_file)
+            try:
+                shape = read_rgb(path, None, first.rgb_listed).shape[:2]
+            except BadFrameError:
+                shape = seq.shape  # reported with its frame below
+            if shape != seq.shape:
+                raise InputError(path, f"colour image is {_shape_text(shape)}, but the camera "
+                                       f"({seq.intrinsics_source}) is {_shape_text(seq.shape)}: the calibration "
+                                       "does not fit this sequence (add a camera.yaml or choose input.camera)")
+        if check_images == "first":
+            indices = indices[:1]
+        for i in indices:
+            try:
+                seq.frame(i)
+            except BadFrameError as exc:
+                found(exc)
+            decoded += 1
+
+    # 3. Ground truth parses and overlaps the frames.
+    warnings = []
+    gt = seq.groundtruth
+    coverage = float("nan")
+    if gt is not None:
+        _, valid = seq.groundtruth_at(max_gap=max_gap)
+        coverage = float(np.mean(valid)) if len(valid) else 0.0
+        if coverage == 0.0:
+            warnings.append(f"{os.path.join(seq.folder, 'groundtruth.txt')}: no frame lies within the ground truth "
+                            f"({gt.timestamps[0]:.6f}..{gt.timestamps[-1]:.6f}, gaps <= {max_gap} s)")
+        elif coverage < 1.0:
+            warnings.append(f"{os.path.join(seq.folder, 'groundtruth.txt')}: {np.sum(~valid)} of {len(valid)} "
+                            "frames have no ground-truth pose")
+    return SequenceCheck(seq.folder, len(seq), decoded, tuple(bad[k] for k in sorted(bad)),
+                         len(gt) if gt is not None else 0, coverage, tuple(warnings))
