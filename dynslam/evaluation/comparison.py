@@ -36,14 +36,16 @@ class ComparisonRow:
 def legend_names(labels: Sequence[str]) -> list[str]:
     """Short unique names for estimates: file stems, with parent folders added where stems repeat.
 
-    ['a/run1/traj.txt', 'a/run2/traj.txt'] -> ['run1/traj', 'run2/traj']; ['x/orb.txt'] -> ['orb'].
+    ['a/run1/traj.txt', 'a/run2/traj.txt'] -> ['run1/traj', 'run2/traj']; ['x/orb.txt'] -> ['orb'];
+    the same file twice -> ['orb #1', 'orb #2'].
     """
     parts = [os.path.normpath(os.path.splitext(str(label))[0]).split(os.sep) for label in labels]
     depth = [1] * len(parts)
     while True:
         names = ["/".join(p[-d:]) for p, d in zip(parts, depth)]
-        clashes = {n for n in names if names.count(n) > 1}
-        grow = [k for k, n in enumerate(names) if n in clashes and depth[k] < len(parts[k])]
+        # Grow a name only while another estimate with the same name comes from a different file.
+        grow = [k for k, n in enumerate(names) if depth[k] < len(parts[k])
+                and any(m == n and parts[o] != parts[k] for o, m in enumerate(names))]
         if not grow:
             break
         for k in grow:
