@@ -304,9 +304,9 @@ def make_path(rng, loop: bool, duration: float) -> tuple[CameraPath, tuple[float
                   "radii": (FULL_RADII[0] * scale, FULL_RADII[1] * scale),
                   "turning": lap >= MIN_TURNING_LAP_S, "yaw0": float(rng.uniform(0, 2 * math.pi))}
         return CameraPath("loop", params, wob), (L, W)
-    W = 5.0
+    W = 6.0
     L = max(9.0, WALK_SPEED * duration + 0.25 + 6.0)
-    params = {"speed": WALK_SPEED, "x0": 3.0, "y0": W - 2.6}
+    params = {"speed": WALK_SPEED, "x0": 3.0, "y0": W - 2.8}
     return CameraPath("walk", params, wob), (L, W)
 
 
@@ -317,13 +317,13 @@ def make_movers(rng, count: int, path: CameraPath, layout: Layout, seed_base: in
     for k in range(count):
         shape = "box" if k % 2 == 0 else "cylinder"
         if shape == "box":
-            half = rng.uniform([0.14, 0.14, 0.18], [0.28, 0.28, 0.42])
+            half = rng.uniform([0.1, 0.1, 0.15], [0.22, 0.22, 0.35])
             v, f = box_mesh(half)
             size = tuple(float(x) for x in 2 * half)
             radius_xy = float(np.hypot(half[0], half[1]))
             hz = half[2]
         else:
-            r, hz = rng.uniform(0.12, 0.25), rng.uniform(0.2, 0.45)
+            r, hz = rng.uniform(0.1, 0.2), rng.uniform(0.15, 0.35)
             v, f = cylinder_mesh(r, hz)
             size = (float(2 * r), float(2 * hz))
             radius_xy = float(r)
@@ -363,7 +363,9 @@ def mover_pose(m: Mover, path: CameraPath, t: float) -> np.ndarray:
     else:
         # In front of the wall the camera looks at, moving back and forth along the hall.
         x = float(cam["position"][0, 0]) + 1.0 + p["offset"] + 2.2 * osc
-        y = path.params["y0"] + 0.95 + p["lateral"]
+        # 1.2 m towards the wall the camera faces: >= 0.6 m from the camera centre, clear of
+        # the furniture band (the hall is 6 m wide, the camera walks 2.8 m from the wall).
+        y = path.params["y0"] + 1.2 + p["lateral"]
     z = p["z"] + p["bob"] * math.sin(2 * math.pi * t / (0.6 * p["period"]) + p["phase"])
     R = rot_z(p["spin"] * t + p["phase"]) @ rot_x(p["tilt"] * math.sin(2 * math.pi * t / p["period"]))
     return make_transform(R, np.array([x, y, z]))
@@ -407,7 +409,7 @@ def render_view(static: list[SceneObject], movers: list[tuple[SceneObject, np.nd
         rays_cam = pixel_rays(cam)
     H, W = cam.height, cam.width
     R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]
-    dirs = rays_cam @ R.T
+    dirs = (rays_cam @ R.T).astype(np.float32)
     objs = list(static) + [o for o, _ in movers]
     poses = [o.T_world_body for o in static] + [T for _, T in movers]
     scene = o3d.t.geometry.RaycastingScene()
@@ -415,41 +417,44 @@ def render_view(static: list[SceneObject], movers: list[tuple[SceneObject, np.nd
     for o, T in zip(objs, poses):
         scene.add_triangles(o3d.core.Tensor(o.world_vertices(T).astype(np.float32)),
                             o3d.core.Tensor(o.triangles.astype(np.uint32)))
-    rays = np.concatenate([np.broadcast_to(t, dirs.shape), dirs], 1).astype(np.float32)
+    rays = np.empty((dirs.shape[0], 6), np.float32)
+    rays[:, :3] = t
+    rays[:, 3:] = dirs
     hit = scene.cast_rays(o3d.core.Tensor(rays), nthreads=threads)
-    t_hit = hit["t_hit"].numpy().astype(np.float64)
+    t_hit = hit["t_hit"].numpy()
     gid = hit["geometry_ids"].numpy().astype(np.int64)
-    normals_w = hit["primitive_normals"].numpy().astype(np.float64)
+    normals_w = hit["primitive_normals"].numpy()
     ok = np.isfinite(t_hit) & (gid < len(objs))
     gid = np.where(ok, gid, -1)
-    depth = np.where(ok, t_hit, 0.0)
-    p_world = t + dirs * depth[:, None]
+    depth = np.where(ok, t_hit, np.float32(0.0))
+    # Hit points relative to the camera centre (float32 stays exact to ~1e-6 m here; adding
+    # the centre back per object keeps world coordinates of a 100 m hall precise).
+    p_rel = dirs * depth[:, None]
 
     # Incidence: angle between the ray and the surface normal, normal turned towards the camera.
-    dn = np.linalg.norm(dirs, axis=1)
+    dn = np.sqrt(np.einsum("ij,ij->i", dirs, dirs))
     cosang = -np.einsum("ij,ij->i", normals_w, dirs) / dn
-    flip = cosang < 0
-    normals_w[flip] *= -1
+    normals_w *= np.where(cosang < 0, np.float32(-1.0), np.float32(1.0))[:, None]
     cosang = np.abs(cosang)
 
     # Texture in each object's own frame, so moving objects carry their texture along.
     idx = np.flatnonzero(ok)
     g = gid[idx]
-    Rs = np.stack([T[:3, :3] for T in poses])
-    ts = np.stack([T[:3, 3] for T in poses])
+    Rs = np.stack([T[:3, :3] for T in poses]).astype(np.float32)
+    ts = np.stack([T[:3, 3] - t for T in poses]).astype(np.float32)  # object origins relative to the camera
     # Row-vector form of R^T (p - t): x_local = (p - t) @ R, per pixel with its object's R.
-    p_local = np.einsum("nj,nji->ni", p_world[idx] - ts[g], Rs[g])
+    p_local = np.einsum("nj,nji->ni", p_rel[idx] - ts[g], Rs[g])
     n_local = np.einsum("nj,nji->ni", normals_w[idx], Rs[g])
     seeds = np.array([o.seed & 0xFFFFFFFF for o in objs], np.uint32)[g]
     kinds = np.array([o.kind for o in objs], np.int64)[g]
     # Pixel footprint on the surface (m): depth / focal, stretched at oblique incidence.
     footprint = depth[idx] * dn[idx] / cam.fx / np.maximum(cosang[idx], 0.25)
     albedo = surface_rgb(p_local, n_local, seeds, kinds, footprint, repeated=repeated)
-    shade = np.full(len(idx), AMBIENT)
+    shade = np.full(len(idx), AMBIENT, np.float32)
     for direction, weight in LIGHTS:
-        shade += weight * np.maximum(normals_w[idx] @ direction, 0.0)
+        shade += np.float32(weight) * np.maximum(normals_w[idx] @ direction.astype(np.float32), 0.0)
     radiance = np.zeros((H * W, 3), np.float32)
-    radiance[idx] = albedo * (shade * 235.0)[:, None].astype(np.float32)
+    radiance[idx] = albedo * (shade * np.float32(235.0))[:, None]
     mask = gid >= len(static)
     return RenderedView(depth.reshape(H, W).astype(np.float32), radiance.reshape(H, W, 3), mask.reshape(H, W),
                         cosang.reshape(H, W).astype(np.float32), gid.reshape(H, W).astype(np.int32))

@@ -26,16 +26,29 @@ _P1 = np.uint32(0x27D4EB2D)
 _P2 = np.uint32(0x165667B1)
 
 
-def hash_u32(ix: np.ndarray, iy: np.ndarray, seed: np.ndarray | int) -> np.ndarray:
-    """Integer lattice hash -> uint32 (murmur3 finaliser over a linear mix; wraps mod 2^32)."""
-    with np.errstate(over="ignore"):
-        h = (ix.astype(np.uint32) * _P1) ^ (iy.astype(np.uint32) * _P2) ^ (np.asarray(seed).astype(np.uint32) * _M1)
-        h ^= h >> np.uint32(16)
-        h *= _M1
-        h ^= h >> np.uint32(13)
-        h *= _M2
-        h ^= h >> np.uint32(16)
+def _mix(h: np.ndarray) -> np.ndarray:
+    """murmur3's 32-bit finaliser (avalanche): every input bit affects every output bit."""
+    h ^= h >> np.uint32(16)
+    h *= _M1
+    h ^= h >> np.uint32(13)
+    h *= _M2
+    h ^= h >> np.uint32(16)
     return h
+
+
+def _u32(a) -> np.ndarray:
+    """Integer array (any sign) -> uint32 bits (two's complement wrap-around)."""
+    a = np.asarray(a)
+    if a.dtype == np.uint32:
+        return a
+    return a.astype(np.int64).astype(np.uint32) if a.dtype != np.int32 else a.view(np.uint32)
+
+
+def hash_u32(ix, iy, seed) -> np.ndarray:
+    """Integer lattice hash -> uint32 (linear mix of the coordinates, then murmur3's finaliser)."""
+    with np.errstate(over="ignore"):
+        h = (_u32(ix) * _P1) ^ (_u32(iy) * _P2) ^ (_u32(seed) * _M1)
+        return _mix(h)
 
 
 def hash_unit(ix, iy, seed) -> np.ndarray:
@@ -43,27 +56,39 @@ def hash_unit(ix, iy, seed) -> np.ndarray:
     return (hash_u32(ix, iy, seed) >> np.uint32(8)).astype(np.float32) * np.float32(1.0 / (1 << 24))
 
 
+_INV24 = np.float32(1.0 / (1 << 24))
+
+
 def value_noise(x: np.ndarray, y: np.ndarray, seed, period: int = 0) -> np.ndarray:
     """2-D value noise in [0, 1] at lattice coordinates (x, y), quintic interpolation.
 
     period > 0 wraps the lattice (the noise repeats every ``period`` lattice cells).
     """
+    x = np.asarray(x, np.float32)
+    y = np.asarray(y, np.float32)
     fx = np.floor(x)
     fy = np.floor(y)
-    tx = (x - fx).astype(np.float32)
-    ty = (y - fy).astype(np.float32)
-    ix = fx.astype(np.int64)
-    iy = fy.astype(np.int64)
-    ix1, iy1 = ix + 1, iy + 1
+    tx = x - fx
+    ty = y - fy
+    ix = fx.astype(np.int32)
+    iy = fy.astype(np.int32)
     if period > 0:
-        ix, iy, ix1, iy1 = ix % period, iy % period, ix1 % period, iy1 % period
+        ix1, iy1 = (ix + 1) % period, (iy + 1) % period
+        ix, iy = ix % period, iy % period
+    else:
+        ix1, iy1 = ix + 1, iy + 1
+    with np.errstate(over="ignore"):
+        # Each corner's hash shares the coordinate products: hx(ix) ^ hy(iy) ^ hs.
+        hs = _u32(seed) * _M1
+        hx0, hx1 = ix.view(np.uint32) * _P1, ix1.view(np.uint32) * _P1
+        hy0, hy1 = (iy.view(np.uint32) * _P2) ^ hs, (iy1.view(np.uint32) * _P2) ^ hs
+        a = (_mix(hx0 ^ hy0) >> np.uint32(8)).astype(np.float32) * _INV24
+        b = (_mix(hx1 ^ hy0) >> np.uint32(8)).astype(np.float32) * _INV24
+        c = (_mix(hx0 ^ hy1) >> np.uint32(8)).astype(np.float32) * _INV24
+        d = (_mix(hx1 ^ hy1) >> np.uint32(8)).astype(np.float32) * _INV24
     # Quintic fade 6t^5 - 15t^4 + 10t^3 (Perlin 2002): C2-continuous, no grid creases.
     sx = tx * tx * tx * (tx * (tx * 6 - 15) + 10)
     sy = ty * ty * ty * (ty * (ty * 6 - 15) + 10)
-    a = hash_unit(ix, iy, seed)
-    b = hash_unit(ix1, iy, seed)
-    c = hash_unit(ix, iy1, seed)
-    d = hash_unit(ix1, iy1, seed)
     top = a + (b - a) * sx
     bottom = c + (d - c) * sx
     return top + (bottom - top) * sy
