@@ -1,0 +1,409 @@
+"""Bad input gets a one-line DynSlamError naming the file (and line) and what was expected.
+
+Every case builds its broken input in tmp_path from a small valid sequence. Problems of the whole
+sequence raise InputError when it is opened (or validated); problems of one frame raise
+BadFrameError (an InputError) with .kind and .index, so the pipeline can skip or stop.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from dynslam.errors import BadFrameError, DynSlamError, InputError
+from dynslam.io.tum import (
+    TumSequence,
+    read_camera_yaml,
+    read_file_list,
+    read_trajectory,
+    validate_sequence,
+    write_file_list,
+)
+try:  # the tiny-sequence builder lives with the io tests
+    from tests.test_io import make_sequence
+except ImportError:  # pragma: no cover - pytest run with tests/ (not the checkout) on sys.path
+    from test_io import make_sequence
+
+H, W = 48, 64
+
+
+def check_message(exc: DynSlamError, path, *words, line: int | None = None):
+    text = str(exc)
+    assert "\n" not in text, text
+    assert str(path) in text, text
+    if line is not None:
+        assert f"{path}:{line}:" in text, text
+        assert exc.line == line
+    for word in words:
+        assert word in text, text
+
+
+@pytest.fixture
+def seq_dir(tmp_path):
+    folder, _, _ = make_sequence(tmp_path / "seq", n=4, size=(H, W))
+    return folder
+
+
+def image_path(folder, kind: str, index: int):
+    return folder / TumSequence(str(folder)).records[index].__getattribute__(f"{kind}_file")
+
+
+# ---- the sequence as a whole ----------------------------------------------------------------
+
+def test_missing_sequence_folder(tmp_path):
+    path = tmp_path / "nowhere"
+    with pytest.raises(InputError) as err:
+        TumSequence(str(path))
+    check_message(err.value, path, "sequence folder not found", "expected a folder with rgb.txt and depth.txt")
+
+
+def test_sequence_folder_that_is_a_file(tmp_path):
+    path = tmp_path / "file.txt"
+    path.write_text("x")
+    with pytest.raises(InputError) as err:
+        TumSequence(str(path))
+    check_message(err.value, path, "is not a folder")
+
+
+@pytest.mark.parametrize("name", ["rgb.txt", "depth.txt"])
+def test_missing_list_file(seq_dir, name):
+    os.remove(seq_dir / name)
+    with pytest.raises(InputError) as err:
+        TumSequence(str(seq_dir))
+    check_message(err.value, seq_dir / name, "file not found", "needs rgb.txt and depth.txt")
+
+
+@pytest.mark.parametrize("name", ["rgb.txt", "depth.txt"])
+def test_empty_list(seq_dir, name):
+    (seq_dir / name).write_text("# color images\n# timestamp filename\n\n")
+    with pytest.raises(InputError) as err:
+        TumSequence(str(seq_dir))
+    check_message(err.value, seq_dir / name, "no entries", "expected lines 'timestamp filename'")
+
+
+@pytest.mark.parametrize("name", ["rgb.txt", "depth.txt"])
+@pytest.mark.parametrize("problem", ["duplicate", "decreasing"])
+def test_non_monotonic_or_duplicate_timestamps(seq_dir, name, problem):
+    entries = read_file_list(str(seq_dir / name))
+    if problem == "duplicate":
+        entries[2] = (entries[1][0], entries[2][1])
+    else:
+        entries[1], entries[2] = entries[2], entries[1]
+    write_file_list(str(seq_dir / name), entries, "broken")  # 2 header lines: entry 2 is line 5
+    with pytest.raises(InputError) as err:
+        TumSequence(str(seq_dir))
+    expected = "duplicate timestamp" if problem == "duplicate" else "before the previous one"
+    check_message(err.value, seq_dir / name, expected, "timestamps must increase", line=5)
+
+
+def test_malformed_list_rows(seq_dir):
+    path = seq_dir / "rgb.txt"
+    path.write_text("# header\n1000.0 rgb/a.png\nrgb/b.png\n")
+    with pytest.raises(InputError) as err:
+        TumSequence(str(seq_dir))
+    check_message(err.value, path, "expected 'timestamp filename'", line=3)
+    path.write_text("1000.0 rgb/a.png\nabc rgb/b.png\n")
+    with pytest.raises(InputError) as err:
+        TumSequence(str(seq_dir))
+    check_message(err.value, path, "expected a timestamp in seconds", line=2)
+    path.write_text("1000.0 rgb/a.png\nnan rgb/b.png\n")
+    with pytest.raises(InputError) as err:
+        TumSequence(str(seq_dir))
+    check_message(err.value, path, "not a finite number", line=2)
+
+
+def test_binary_list_file(seq_dir):
+    (seq_dir / "depth.txt").write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR\xff\xfe")
+    with pytest.raises(InputError) as err:
+        TumSequence(str(seq_dir))
+    check_message(err.value, seq_dir / "depth.txt", "not a text file")
+
+
+def test_no_pairs_within_the_association_tolerance(tmp_path):
+    folder, _, _ = make_sequence(tmp_path / "seq", n=4, dt=0.1, depth_shift=0.05, with_files=False)
+    with pytest.raises(InputError) as err:
+        TumSequence(str(folder))
+    check_message(err.value, folder / "rgb.txt", "no rgb/depth pairs within 0.02 s", "depth.txt spans")
+
+
+def test_malformed_associations_file(seq_dir):
+    path = seq_dir / "associations.txt"
+    path.write_text("1000.0 rgb/a.png 1000.0\n")
+    with pytest.raises(InputError) as err:
+        TumSequence(str(seq_dir))
+    check_message(err.value, path, "expected 't_rgb rgb_file t_depth depth_file'", line=1)
+    path.write_text("1.0 rgb/a.png 1.0 depth/a.png\n2.0 rgb/b.png 0.5 depth/b.png\n")
+    with pytest.raises(InputError) as err:
+        TumSequence(str(seq_dir))
+    check_message(err.value, path, "depth timestamp", line=2)
+
+
+# ---- ground truth ---------------------------------------------------------------------------
+
+GOOD_ROW = "1000.0 0.1 0.2 0.3 0 0 0 1"
+
+
+@pytest.mark.parametrize("row, expected", [
+    ("1000.1 0.1 nan 0.3 0 0 0 1", "NaN or infinite"),
+    ("1000.1 0.1 0.2 0.3 0 0 inf 1", "NaN or infinite"),
+    ("1000.1 0.1 0.2 0.3 0 0 1", "expected 8 columns"),
+    ("1000.1 0.1 0.2 0.3 0 0 0 1 7", "expected 8 columns"),
+    ("1000.1 0.1 0.2 0.3 0 0 zero 1", "expected 8 numbers"),
+    ("1000.1 0.1 0.2 0.3 0 0 0 0", "quaternion qx qy qz qw has length 0"),
+    ("999.0 0.1 0.2 0.3 0 0 0 1", "before the previous one"),
+])
+def test_bad_groundtruth_rows(seq_dir, row, expected):
+    path = seq_dir / "groundtruth.txt"
+    path.write_text(f"# ground truth\n{GOOD_ROW}\n\n{row}\n")
+    seq = TumSequence(str(seq_dir))  # ground truth is read when first needed
+    with pytest.raises(InputError) as err:
+        seq.groundtruth
+    check_message(err.value, path, expected, line=4)
+    with pytest.raises(InputError):
+        validate_sequence(seq, check_images=False)
+
+
+def test_huge_but_finite_quaternion_is_normalised(seq_dir):
+    path = seq_dir / "groundtruth.txt"
+    path.write_text(f"{GOOD_ROW}\n1000.1 0 0 0 1e300 1e300 1e300 1e300\n")
+    traj = read_trajectory(str(path))
+    assert np.isfinite(traj.poses).all()
+    np.testing.assert_allclose(traj.poses[1, :3, :3] @ traj.poses[1, :3, :3].T, np.eye(3), atol=1e-12)
+
+
+def test_empty_groundtruth(seq_dir):
+    (seq_dir / "groundtruth.txt").write_text("# nothing here\n")
+    with pytest.raises(InputError) as err:
+        TumSequence(str(seq_dir)).groundtruth
+    check_message(err.value, seq_dir / "groundtruth.txt", "no poses")
+
+
+def test_groundtruth_that_misses_the_frames_is_a_warning(seq_dir):
+    (seq_dir / "groundtruth.txt").write_text("5.0 0 0 0 0 0 0 1\n6.0 0 0 0 0 0 0 1\n")
+    check = validate_sequence(str(seq_dir))
+    assert check.groundtruth_poses == 2 and check.groundtruth_coverage == 0.0
+    assert any("no frame lies within the ground truth" in w for w in check.warnings)
+
+
+# ---- one bad frame ----------------------------------------------------------------------------
+
+def frame_error(folder, index=1, **kwargs) -> BadFrameError:
+    seq = TumSequence(str(folder))
+    with pytest.raises(BadFrameError) as err:
+        seq.frame(index, **kwargs)
+    assert err.value.index == index
+    # The other frames are still fine: a per-frame problem does not spoil the sequence.
+    seq.frame(0)
+    return err.value
+
+
+@pytest.mark.parametrize("kind", ["rgb", "depth"])
+def test_listed_image_missing(seq_dir, kind):
+    path = image_path(seq_dir, kind, 1)
+    os.remove(path)
+    exc = frame_error(seq_dir)
+    assert exc.kind == "missing"
+    check_message(exc, path, "file not found", f"listed in {kind}.txt line 4")
+
+
+@pytest.mark.parametrize("kind", ["rgb", "depth"])
+@pytest.mark.parametrize("damage", ["truncated", "garbage", "empty", "crc"])
+def test_corrupt_or_truncated_png(seq_dir, kind, damage):
+    path = image_path(seq_dir, kind, 1)
+    data = path.read_bytes()
+    if damage == "truncated":
+        data = data[: len(data) // 2]
+    elif damage == "garbage":
+        data = b"this is not a png" * 10
+    elif damage == "empty":
+        data = b""
+    else:  # bytes flipped inside the compressed image data
+        data = data[:100] + bytes(b ^ 0x5A for b in data[100:160]) + data[160:]
+    path.write_bytes(data)
+    exc = frame_error(seq_dir)
+    assert exc.kind == "corrupt"
+    check_message(exc, path, "empty" if damage == "empty" else "corrupt or truncated")
+
+
+def test_truncated_jpeg_colour(seq_dir):
+    import cv2
+
+    seq = TumSequence(str(seq_dir))
+    name = seq.records[1].rgb_file.replace(".png", ".jpg")
+    ok, buf = cv2.imencode(".jpg", np.full((H, W, 3), 128, np.uint8))
+    (seq_dir / name).write_bytes(buf.tobytes()[: len(buf) * 2 // 3])
+    text = (seq_dir / "rgb.txt").read_text().replace(seq.records[1].rgb_file, name)
+    (seq_dir / "rgb.txt").write_text(text)
+    exc = frame_error(seq_dir)
+    assert exc.kind == "corrupt"
+    check_message(exc, seq_dir / name, "truncated JPEG")
+
+
+def test_colour_and_depth_of_different_sizes(seq_dir):
+    import cv2
+
+    path = image_path(seq_dir, "depth", 1)
+    cv2.imwrite(str(path), np.full((H // 2, W // 2), 5000, np.uint16))
+    exc = frame_error(seq_dir)
+    assert exc.kind == "size"
+    check_message(exc, path, f"depth image is {W // 2}x{H // 2}", f"expected {W}x{H}", "colour image's size")
+
+
+def test_colour_image_of_another_size_than_the_camera(seq_dir):
+    import cv2
+
+    for i in range(4):  # every frame: the calibration is wrong, not a frame
+        cv2.imwrite(str(image_path(seq_dir, "rgb", i)), np.zeros((2 * H, 2 * W, 3), np.uint8))
+        cv2.imwrite(str(image_path(seq_dir, "depth", i)), np.full((2 * H, 2 * W), 5000, np.uint16))
+    seq = TumSequence(str(seq_dir))
+    with pytest.raises(BadFrameError) as err:
+        seq.frame(2)
+    assert err.value.kind == "size"
+    check_message(err.value, image_path(seq_dir, "rgb", 2), f"colour image is {2 * W}x{2 * H}", "camera")
+    with pytest.raises(InputError) as err:
+        validate_sequence(seq)
+    assert not isinstance(err.value, BadFrameError)
+    check_message(err.value, image_path(seq_dir, "rgb", 0), "calibration does not fit", "camera.yaml")
+
+
+@pytest.mark.parametrize("depth, expected", [
+    (np.full((H, W), 50, np.uint8), "depth image is uint8"),
+    (np.full((H, W, 3), 5000, np.uint16), "uint16 with 3 channels"),
+])
+def test_8bit_or_multichannel_depth(seq_dir, depth, expected):
+    import cv2
+
+    path = image_path(seq_dir, "depth", 1)
+    cv2.imwrite(str(path), depth)
+    exc = frame_error(seq_dir)
+    assert exc.kind == "format"
+    check_message(exc, path, expected, "expected single-channel 16-bit")
+
+
+def test_float_depth(seq_dir):
+    import cv2
+
+    seq = TumSequence(str(seq_dir))
+    name = seq.records[1].depth_file.replace(".png", ".tiff")
+    cv2.imwrite(str(seq_dir / name), np.full((H, W), 1.5, np.float32))
+    (seq_dir / "depth.txt").write_text((seq_dir / "depth.txt").read_text().replace(seq.records[1].depth_file, name))
+    exc = frame_error(seq_dir)
+    assert exc.kind == "format"
+    check_message(exc, seq_dir / name, "depth image is float32", "expected single-channel 16-bit", "float depth")
+
+
+def test_16bit_colour(seq_dir):
+    import cv2
+
+    path = image_path(seq_dir, "rgb", 1)
+    cv2.imwrite(str(path), np.full((H, W, 3), 1000, np.uint16))
+    exc = frame_error(seq_dir)
+    assert exc.kind == "format"
+    check_message(exc, path, "colour image is uint16, expected 8-bit")
+
+
+def test_all_zero_depth_is_a_bad_frame_unless_allowed(seq_dir):
+    import cv2
+
+    path = image_path(seq_dir, "depth", 1)
+    cv2.imwrite(str(path), np.zeros((H, W), np.uint16))
+    exc = frame_error(seq_dir)
+    assert exc.kind == "empty_depth"
+    check_message(exc, path, "no valid reading")
+    frame = TumSequence(str(seq_dir)).frame(1, allow_empty_depth=True)
+    assert not frame.depth.any()
+
+
+def test_grey_colour_is_accepted(seq_dir):
+    import cv2
+
+    cv2.imwrite(str(image_path(seq_dir, "rgb", 1)), np.full((H, W), 77, np.uint8))
+    frame = TumSequence(str(seq_dir)).frame(1)
+    assert frame.rgb.shape == (H, W, 3) and (frame.rgb == 77).all()
+
+
+# ---- validate_sequence ----------------------------------------------------------------------
+
+def test_validate_sequence_is_cheap_by_default_and_thorough_when_asked(seq_dir, monkeypatch):
+    import cv2
+
+    os.remove(image_path(seq_dir, "depth", 3))
+    cv2.imwrite(str(image_path(seq_dir, "depth", 2)), np.zeros((H, W), np.uint16))
+    image_path(seq_dir, "rgb", 1).write_bytes(b"garbage")
+
+    check = validate_sequence(str(seq_dir))  # default: stat every file, decode the first frame
+    assert check.frames == 4 and check.images_checked == 1
+    assert check.bad_indices == [3] and check.bad_frames[0].kind == "missing"
+    assert not check.ok
+
+    check = validate_sequence(str(seq_dir), check_images="all")
+    assert check.images_checked == 3  # frame 3 is already known to be missing
+    assert check.bad_indices == [1, 2, 3]
+    assert [e.kind for e in check.bad_frames] == ["corrupt", "empty_depth", "missing"]
+    assert "4 frames, 3 decoded, 3 bad" in check.summary()
+
+    with pytest.raises(BadFrameError) as err:
+        validate_sequence(str(seq_dir), check_images="all", on_bad_frame="stop")
+    assert err.value.index == 3  # the existence pass runs first
+
+    decoded = []
+    real = cv2.imdecode
+    monkeypatch.setattr(cv2, "imdecode", lambda *a: decoded.append(1) or real(*a))
+    validate_sequence(str(seq_dir), check_images=False)
+    assert decoded == []
+
+
+def test_validate_sequence_passes_a_good_sequence(seq_dir):
+    rows = [f"{999.0 + 0.05 * k:.6f} {0.01 * k} 0 0 0 0 0 1" for k in range(41)]  # 20 Hz, 999..1001 s
+    (seq_dir / "groundtruth.txt").write_text("\n".join(rows) + "\n")
+    check = validate_sequence(str(seq_dir), check_images="all")
+    assert check.ok and check.images_checked == 4 and check.groundtruth_coverage == 1.0
+    assert check.warnings == ()
+
+
+def test_validate_sequence_shared_sequence(shared):
+    check = validate_sequence(str(shared("rgbd_dataset_freiburg1_rpy")))
+    assert check.ok and check.frames == 240 and check.groundtruth_coverage == 1.0
+
+
+# ---- camera.yaml ----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("text, expected", [
+    ("fx: 500\nfy: 500\ncx: 320\n", "missing keys cy, width, height"),
+    ("fx: 500\nfy: 500\ncx: 320\ncy: 240\nwidth: 640\nheight: 480\nfocal: 1\n", "unknown keys focal"),
+    ("fx: .nan\nfy: 500\ncx: 320\ncy: 240\nwidth: 640\nheight: 480\n", "fx is nan"),
+    ("fx: -5\nfy: 500\ncx: 320\ncy: 240\nwidth: 640\nheight: 480\n", "expected a finite positive number"),
+    ("fx: five\nfy: 500\ncx: 320\ncy: 240\nwidth: 640\nheight: 480\n", "fx is 'five', expected a number"),
+    ("fx: 500\nfy: 500\ncx: 320\ncy: 240\nwidth: 640.5\nheight: 480\n", "whole number of pixels"),
+    ("fx: 500\nfy: 500\ncx: 320\ncy: 240\nwidth: .inf\nheight: 480\n", "finite positive"),
+    ("- 1\n- 2\n", "expected a mapping"),
+    ("fx: [500\n", "not valid YAML"),
+    ("1: 2\nfx: 1\n", "missing keys"),
+])
+def test_bad_camera_yaml(seq_dir, text, expected):
+    path = seq_dir / "camera.yaml"
+    path.write_text(text)
+    with pytest.raises(InputError) as err:
+        TumSequence(str(seq_dir))
+    check_message(err.value, path, expected)
+    with pytest.raises(InputError):
+        read_camera_yaml(str(path))
+
+
+# ---- the command line: one line, exit 1, no traceback --------------------------------------
+
+@pytest.mark.parametrize("args, expected", [
+    (["config", "--set", "odometry.metod=dvo"], "did you mean 'odometry.method'"),
+    (["config", "--set", "keyframes.max_frames=0"], "below the minimum 1"),
+    (["config", "--config", "/nonexistent/cfg.yaml"], "config file not found"),
+])
+def test_cli_reports_config_errors_in_one_line(args, expected):
+    proc = subprocess.run([sys.executable, "-m", "dynslam", *args], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("dynslam: error: ") and expected in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr
