@@ -1,0 +1,228 @@
+"""Masking: box masks, the motion check and the temporal carry against known (pasted) masks.
+
+A real person cut-out (shared people/person_01.png) is pasted into real freiburg1_rpy frames as a
+fronto-parallel billboard with its own depth, drawn only where it is in front of the scene, so
+the true dynamic mask is known exactly. Camera motion comes from the ground truth, interpolated
+at the DEPTH timestamps (depth is what the motion check compares; fr1 rotates fast).
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from dynslam.config import DynSlamConfig
+from dynslam.errors import ConfigError, InputError
+from dynslam.geometry import inverse
+from dynslam.masking import Masker, depth_region
+from dynslam.types import RGBDFrame
+
+FR1 = "rgbd_dataset_freiburg1_rpy"
+
+
+@pytest.fixture(scope="module")
+def data():
+    import cv2
+
+    from conftest import shared_path
+    from dynslam.io.tum import TumSequence
+
+    seq = TumSequence(str(shared_path(FR1)))
+    poses, ok = seq.groundtruth_at(np.array([r.depth_timestamp for r in seq.records]))
+    assert ok.all()
+    person = cv2.imread(str(shared_path("people", "person_01.png")), cv2.IMREAD_UNCHANGED)
+    model = shared_path("models", "yolo_fastestv2_onnx", "yolo-fastestv2_352.onnx")
+    return seq, poses, person, str(model)
+
+
+def paste(frame: RGBDFrame, person: np.ndarray, x: int, y: int, height: int, depth: float):
+    """Frame with the person drawn at (x, y) (top-left), ``height`` px tall, at ``depth`` m."""
+    import cv2
+
+    s = height / person.shape[0]
+    p = cv2.resize(person, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+    alpha, colour = p[..., 3] > 127, p[..., 2::-1]
+    H, W = frame.depth.shape
+    x0, y0, x1, y1 = max(x, 0), max(y, 0), min(x + p.shape[1], W), min(y + p.shape[0], H)
+    sub = alpha[y0 - y:y1 - y, x0 - x:x1 - x]
+    scene = frame.depth[y0:y1, x0:x1]
+    visible = sub & ((scene == 0) | (scene > depth))
+    mask = np.zeros((H, W), bool)
+    mask[y0:y1, x0:x1] = visible
+    rgb, dep = frame.rgb.copy(), frame.depth.copy()
+    rgb[y0:y1, x0:x1][visible] = colour[y0 - y:y1 - y, x0 - x:x1 - x][visible]
+    dep[y0:y1, x0:x1][visible] = depth
+    return RGBDFrame(frame.index, frame.timestamp, rgb, dep), mask
+
+
+def recall_precision(est, true):
+    tp = np.count_nonzero(est & true)
+    return tp / max(np.count_nonzero(true), 1), tp / max(np.count_nonzero(est), 1)
+
+
+def make_masker(seq, mode="semantic+motion", model="", **masking):
+    cfg = DynSlamConfig()
+    cfg.masking.mode = mode
+    cfg.detection.model = model
+    for k, v in masking.items():
+        setattr(cfg.masking, k, v)
+    return Masker(cfg, seq.intrinsics)
+
+
+# (frame, x, y, height px, depth m): person fully in front of the desk scene
+PLACEMENTS = [(12, 250, 150, 230, 0.75), (57, 320, 130, 210, 0.7), (101, 180, 140, 220, 0.8),
+              (165, 300, 170, 200, 0.75), (211, 240, 120, 230, 0.7)]
+
+
+def test_depth_box_masks_against_true_masks(data):
+    seq, _, person, _ = data
+    masker = make_masker(seq, mode="motion", grabcut_every=0)
+    recalls, precisions = [], []
+    for k, x, y, h, d in PLACEMENTS:
+        frame, true = paste(seq[k], person, x, y, h, d)
+        ys, xs = np.nonzero(true)
+        box = (xs.min() - 3.0, ys.min() - 3.0, xs.max() + 4.0, ys.max() + 4.0)
+        r, p = recall_precision(masker._box_mask(frame, box, refine=False), true)
+        recalls.append(r)
+        precisions.append(p)
+    assert min(recalls) > 0.97
+    assert np.mean(precisions) > 0.7 and min(precisions) > 0.4
+
+
+def test_grabcut_without_depth_still_finds_the_person(data):
+    seq, _, person, _ = data
+    masker = make_masker(seq, mode="motion", grabcut_scale=0.5)
+    recalls, precisions = [], []
+    for k, x, y, h, d in PLACEMENTS[:3]:
+        frame, true = paste(seq[k], person, x, y, h, d)
+        frame = RGBDFrame(frame.index, frame.timestamp, frame.rgb, np.zeros_like(frame.depth))  # no depth
+        ys, xs = np.nonzero(true)
+        box = (xs.min() - 3.0, ys.min() - 3.0, xs.max() + 4.0, ys.max() + 4.0)
+        r, p = recall_precision(masker._box_mask(frame, box, refine=False), true)
+        recalls.append(r)
+        precisions.append(p)
+    # Colour alone is weaker than depth: the dark trousers look like a dark floor.
+    assert np.mean(recalls) > 0.75 and np.mean(precisions) > 0.75
+
+
+def test_semantic_finds_pasted_person(data):
+    seq, _, person, model = data
+    masker = make_masker(seq, mode="semantic", model=model)
+    hits = 0
+    for k, x, y, h, d in PLACEMENTS:
+        frame, true = paste(seq[k], person, x, y, h, d)
+        result = masker.semantic(frame)
+        assert result.mask.shape == true.shape and result.mask.dtype == bool
+        assert all(det.class_name == "person" for det in result.detections)
+        r, _ = recall_precision(result.mask, true)
+        hits += r > 0.9
+    assert hits >= 4  # the detector may miss one; the temporal carry covers that
+
+
+def test_semantic_is_thread_safe(data):
+    seq, _, person, model = data
+    masker = make_masker(seq, mode="semantic+motion", model=model, grabcut_every=2)
+    frames = [paste(seq[k], person, x, y, h, d)[0] for k, x, y, h, d in PLACEMENTS]
+    sequential = [masker.semantic(f).mask for f in frames]
+    results = [None] * (2 * len(frames))
+
+    def work(i):
+        results[i] = masker.semantic(frames[i % len(frames)]).mask
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(results))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for i, m in enumerate(results):
+        np.testing.assert_array_equal(m, sequential[i % len(frames)])
+
+
+def test_motion_check_finds_moved_person_and_not_static_scene(data):
+    seq, poses, person, _ = data
+    masker = make_masker(seq, mode="motion")
+    for k in (40, 80, 160):
+        ref_k = k - 3
+        T_ref_cur = inverse(poses[ref_k]) @ poses[k]
+        ref, ref_true = paste(seq[ref_k], person, 200, 160, 230, 0.75)
+        cur, true = paste(seq[k], person, 250, 150, 230, 0.75)
+        moving = masker.motion(ref, ref_true, cur, T_ref_cur, known_mask=None)
+        r, p = recall_precision(moving, true)
+        assert r > 0.9 and p > 0.6, (k, r, p)
+        # The same pair without the person: (almost) nothing moves.
+        static = masker.motion(seq[ref_k], None, seq[k], T_ref_cur, known_mask=None)
+        assert static.mean() < 0.01, (k, static.mean())
+        # Known pixels are not returned again.
+        again = masker.motion(ref, ref_true, cur, T_ref_cur, known_mask=true)
+        assert not (again & true).any()
+
+
+def test_motion_check_off_and_wrong_pose(data):
+    seq, poses, person, _ = data
+    ref, ref_true = paste(seq[77], person, 200, 160, 230, 0.75)
+    cur, true = paste(seq[80], person, 250, 150, 230, 0.75)
+    T = inverse(poses[77]) @ poses[80]
+    off = make_masker(seq, mode="none")
+    assert not off.motion(ref, ref_true, cur, T).any()
+    assert not off.semantic(cur).mask.any()
+
+
+def test_depth_region_stops_at_depth_edges():
+    depth = np.full((60, 80), 2.0, np.float32)
+    depth[10:50, 20:40] = 1.0          # the object
+    depth[10:50, 40:60] = 1.1          # touching it, 10 cm behind: an edge, but inside the band
+    seed = np.zeros_like(depth, bool)
+    seed[25:35, 25:35] = True
+    region = depth_region(depth, seed, 1.0, 0.3)
+    obj = depth == 1.0
+    r, p = recall_precision(region, obj)
+    assert r > 0.99 and p > 0.9      # corners aside; at most the one-pixel edge band is given back
+
+
+def test_temporal_carry_through_detector_miss_and_state_round_trip(data):
+    seq, poses, person, _ = data
+    masker = make_masker(seq, mode="motion", carry_frames=3)
+    ks = [100, 101, 102, 103, 104, 105, 106]
+    frames = [paste(seq[k], person, 250, 150, 230, 0.75) for k in ks]
+    out = []
+    for i, (k, (frame, true)) in enumerate(zip(ks, frames)):
+        observed = true if i < 2 else None  # the detector sees the person in the first two frames only
+        out.append(masker.combine(k, observed, None, poses[k], depth=frame.depth))
+        if i == 2:
+            state = masker.state_dict()
+    for i in (2, 3, 4):  # carried, warped by the camera motion
+        r, p = recall_precision(out[i], frames[i][1])
+        assert r > 0.9 and p > 0.5, (i, r, p)
+    assert not out[5].any() and not out[6].any()  # carried at most carry_frames frames
+    resumed = make_masker(seq, mode="motion", carry_frames=3)
+    resumed.load_state_dict(state)
+    for i in (3, 4, 5):
+        again = resumed.combine(ks[i], None, None, poses[ks[i]], depth=frames[i][0].depth)
+        np.testing.assert_array_equal(again, out[i])
+
+
+def test_carry_drops_region_when_the_wall_behind_is_visible(data):
+    seq, poses, person, _ = data
+    masker = make_masker(seq, mode="motion", carry_frames=3)
+    frame, true = paste(seq[100], person, 250, 150, 230, 0.75)
+    masker.combine(100, true, None, poses[100], depth=frame.depth)
+    # Next frame: the person has gone; the scene behind is visible where they stood.
+    empty = seq[101]
+    carried = masker.combine(101, None, None, poses[101], depth=empty.depth)
+    assert carried.mean() < 0.2 * true.mean()
+
+
+def test_errors(data, tmp_path):
+    seq, _, _, _ = data
+    with pytest.raises(ConfigError, match="detection.model"):
+        make_masker(seq, mode="semantic+motion", model="")
+    with pytest.raises(InputError, match="nothing.onnx"):
+        make_masker(seq, mode="semantic", model=str(tmp_path / "nothing.onnx"))
+    masker = make_masker(seq, mode="motion")
+    small = RGBDFrame(0, 0.0, np.zeros((240, 320, 3), np.uint8), np.zeros((240, 320), np.float32))
+    with pytest.raises(InputError, match="320x240, expected 640x480"):
+        masker.motion(small, None, small, np.eye(4))
+    with pytest.raises(InputError, match="not a Masker.state_dict"):
+        masker.load_state_dict({"tracks": []})
