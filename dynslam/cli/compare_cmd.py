@@ -6,7 +6,7 @@ from dynslam.cli.eval_cmd import add_common_options, add_delta_options, check_de
 
 
 def register(sub) -> None:
-    from dynslam.evaluation.plots import PLANES
+    from dynslam.evaluation.options import PLANES
 
     p = sub.add_parser(
         "compare", help="compare estimated trajectories against ground truth: table and plots",

@@ -46,8 +46,7 @@ def positive_number(text: str) -> float:
 
 def add_common_options(p: argparse.ArgumentParser, default_align: str) -> None:
     """GT/EST positionals and the association/alignment options shared with `dynslam compare`."""
-    from dynslam.evaluation.association import DEFAULT_MAX_DIFF
-    from dynslam.evaluation.metrics import ALIGN_CHOICES
+    from dynslam.evaluation.options import ALIGN_CHOICES, DEFAULT_MAX_DIFF
 
     p.add_argument("--align", choices=ALIGN_CHOICES, default=default_align,
                    help="align the estimate to the ground truth first (Umeyama least squares): se3 = rotation "
@@ -62,7 +61,7 @@ def add_common_options(p: argparse.ArgumentParser, default_align: str) -> None:
 
 
 def add_delta_options(p: argparse.ArgumentParser) -> None:
-    from dynslam.evaluation.metrics import DELTA_UNITS
+    from dynslam.evaluation.options import DELTA_UNITS
 
     p.add_argument("--delta", type=positive_number, default=1, metavar="N",
                    help="distance between the two poses of each RPE pair, in --delta-unit (default: 1)")

@@ -1,6 +1,6 @@
 """Trajectory evaluation: association, alignment, ATE, RPE (numerics) and comparison plots.
 
-Numerics (association.py, metrics.py) read no files and draw nothing; plots.py and compare.py
+Numerics (association.py, metrics.py) read no files and draw nothing; plots.py and comparison.py
 turn results into figures and tables. The numbers reproduce evo 1.38.1 (see metrics.py).
 
 Library use (the pipeline's run report calls these)::
@@ -15,36 +15,22 @@ Library use (the pipeline's run report calls these)::
     gt, rows = compare(gt, [est1, est2], align="se3")  # ATE + RPE per estimate
     write_comparison("out/", gt, rows)                  # table.md, table.csv, paths/xyz/ate_error.png
 
-Plotting and comparison functions are imported lazily (matplotlib loads only when one is used).
+Names are imported lazily: numpy loads with the numerics, matplotlib only with a plot.
 """
 
-from dynslam.evaluation.association import (  # noqa: F401
-    DEFAULT_MAX_DIFF,
-    Association,
-    associate_trajectories,
-    matching_time_indices,
-)
-from dynslam.evaluation.metrics import (  # noqa: F401
-    ALIGN_CHOICES,
-    DELTA_UNITS,
-    AteResult,
-    ErrorStatistics,
-    RpeResult,
-    alignment,
-    ate,
-    delta_pairs,
-    rpe,
-)
-
+# Everything is imported on first use, so the CLI can read the options (options.py) for --help
+# without loading numpy or matplotlib.
 _LAZY = {
-    "plot_trajectories": "dynslam.evaluation.plots",
-    "plot_xyz": "dynslam.evaluation.plots",
-    "plot_errors": "dynslam.evaluation.plots",
-    "compare": "dynslam.evaluation.comparison",
-    "write_comparison": "dynslam.evaluation.comparison",
-    "format_markdown": "dynslam.evaluation.comparison",
-    "format_csv": "dynslam.evaluation.comparison",
+    **{name: "dynslam.evaluation.options" for name in ("DEFAULT_MAX_DIFF", "ALIGN_CHOICES", "DELTA_UNITS", "PLANES")},
+    **{name: "dynslam.evaluation.association"
+       for name in ("Association", "associate_trajectories", "matching_time_indices")},
+    **{name: "dynslam.evaluation.metrics"
+       for name in ("AteResult", "RpeResult", "ErrorStatistics", "alignment", "ate", "rpe", "delta_pairs")},
+    **{name: "dynslam.evaluation.plots" for name in ("plot_trajectories", "plot_xyz", "plot_errors")},
+    **{name: "dynslam.evaluation.comparison"
+       for name in ("compare", "write_comparison", "format_markdown", "format_csv", "ComparisonRow")},
 }
+__all__ = sorted(_LAZY)
 
 
 def __getattr__(name):
@@ -53,3 +39,7 @@ def __getattr__(name):
 
         return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'dynslam.evaluation' has no attribute {name!r}")
+
+
+def __dir__():
+    return __all__

@@ -26,10 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from dynslam.errors import EvaluationError
+from dynslam.evaluation.options import DEFAULT_MAX_DIFF
 from dynslam.types import Trajectory
-
-#: Association tolerance (s) of the TUM benchmark tools; evo's own default is 0.01 s.
-DEFAULT_MAX_DIFF = 0.02
 
 
 def matching_time_indices(stamps_1: np.ndarray, stamps_2: np.ndarray, max_diff: float = DEFAULT_MAX_DIFF,

@@ -13,8 +13,8 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from dynslam.evaluation.association import DEFAULT_MAX_DIFF
 from dynslam.evaluation.metrics import AteResult, RpeResult, as_trajectory, ate, rpe
+from dynslam.evaluation.options import DEFAULT_MAX_DIFF
 from dynslam.io.files import write_text
 from dynslam.types import Trajectory
 

@@ -28,12 +28,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from dynslam.errors import EvaluationError
-from dynslam.evaluation.association import DEFAULT_MAX_DIFF, Association, associate_trajectories
+from dynslam.evaluation.association import Association, associate_trajectories
+from dynslam.evaluation.options import ALIGN_CHOICES, DEFAULT_MAX_DIFF, DELTA_UNITS
 from dynslam.geometry import umeyama
 from dynslam.types import Trajectory
-
-ALIGN_CHOICES = ("se3", "sim3", "none")
-DELTA_UNITS = ("frames", "seconds")
 #: Fewest poses a trajectory, and fewest matched pairs, that can be evaluated: Umeyama's
 #: alignment in 3-D needs at least three points that are not on one line.
 MIN_POSES = 3

@@ -19,10 +19,10 @@ import numpy as np
 
 from dynslam.errors import EvaluationError
 from dynslam.evaluation.metrics import AteResult
+from dynslam.evaluation.options import PLANES
 from dynslam.io.files import write_bytes
 from dynslam.types import Trajectory
 
-PLANES = {"xy": (0, 1), "xz": (0, 2), "yz": (1, 2)}
 _AXIS = "xyz"
 # Ground truth is a wide light-grey band under the estimates (tab10 colours), so an estimate
 # that follows it closely stays visible and the band shows where it does not.
