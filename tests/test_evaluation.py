@@ -192,6 +192,27 @@ def test_association_matches_evo_with_offset_and_sparse_estimates(rng):
 
 # ---- association rules (evo's nearest-timestamp matching) ---------------------------------------
 
+def test_matching_equals_evo_on_generated_stamps():
+    """Stamps on a coarse grid, so ties, duplicates and exact max_diff boundaries are common."""
+    _, sync, _, _, _ = _evo()
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    stamps = st.lists(st.integers(0, 60), min_size=1, max_size=25).map(lambda v: np.array(v, float) * 0.005)
+
+    @settings(max_examples=300, deadline=None, derandomize=True)
+    @given(stamps, stamps, st.sampled_from([0.0, 0.005, 0.01, 0.02]), st.sampled_from([0.0, 0.005, -0.0125]),
+           st.booleans())
+    def check(s1, s2, max_diff, offset, sort2):
+        if sort2:
+            s2 = np.sort(s2)
+        ours = matching_time_indices(s1, s2, max_diff, offset)
+        theirs = sync.matching_time_indices(s1.copy(), s2.copy(), max_diff, offset)
+        assert ours[0].tolist() == theirs[0] and ours[1].tolist() == theirs[1]
+
+    check()
+
+
 def test_matching_is_nearest_not_one_to_one():
     long = np.array([0.0, 1.0, 2.0, 3.0])
     short = np.array([0.9, 1.05, 2.5, 5.0])
@@ -455,6 +476,14 @@ def test_too_few_matches_and_degenerate_alignment(rng):
     with pytest.raises(EvaluationError, match="one line"):
         ate(straight, line, align="se3")
     assert ate(straight, line, align="none").rmse == 0.0
+
+
+def test_non_finite_poses_in_memory(rng):
+    gt = _random_trajectory(rng, 30)
+    broken = Trajectory(gt.timestamps, gt.poses.copy(), "broken")
+    broken.poses[7, 1, 3] = np.nan
+    with pytest.raises(EvaluationError, match="broken: pose 7"):
+        ate(gt, broken)
 
 
 def test_bad_settings_raise_evaluation_errors(rng):

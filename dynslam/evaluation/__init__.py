@@ -1,6 +1,6 @@
 """Trajectory evaluation: association, alignment, ATE, RPE (numerics) and comparison plots.
 
-Numerics (association.py, metrics.py) read no files and draw nothing; plots.py and comparison.py
+Numerics (association.py, metrics.py) draw nothing and read a file only when given its path; plots.py and comparison.py
 turn results into figures and tables. The numbers reproduce evo 1.38.1 (see metrics.py).
 
 Library use (the pipeline's run report calls these)::

@@ -158,9 +158,14 @@ def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
         raise EvaluationError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
 
 
-def _check_length(traj: Trajectory, label: str, what: str = "poses") -> None:
+def _check_trajectory(traj: Trajectory, label: str) -> None:
     if len(traj) < MIN_POSES:
-        raise EvaluationError(f"{label}: {len(traj)} {what}, at least {MIN_POSES} are needed to evaluate")
+        raise EvaluationError(f"{label}: {len(traj)} poses, at least {MIN_POSES} are needed to evaluate")
+    # Files cannot hold these (read_trajectory rejects them), trajectories built in memory can.
+    bad = ~(np.isfinite(traj.timestamps) & np.isfinite(traj.poses).all(axis=(1, 2)))
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise EvaluationError(f"{label}: pose {k} (of {len(traj)}) has a NaN or infinite value")
 
 
 def _associate(gt, est, max_diff: float, offset: float,
@@ -169,8 +174,8 @@ def _associate(gt, est, max_diff: float, offset: float,
     est, est_label = as_trajectory(est, "estimate")
     if labels is not None:
         gt_label, est_label = labels
-    _check_length(gt, gt_label)
-    _check_length(est, est_label)
+    _check_trajectory(gt, gt_label)
+    _check_trajectory(est, est_label)
     assoc = associate_trajectories(gt, est, max_diff, offset, labels=(gt_label, est_label))
     if len(assoc) < MIN_POSES:
         raise EvaluationError(
