@@ -92,6 +92,8 @@ class OdometryConfig:
     levels: int = _f(4, "dvo: image pyramid levels (each halves the resolution)", min=1, max=8)
     finest_level: int = _f(0, "dvo: finest pyramid level used (0 = full resolution, 1 = half)", min=0, max=7)
     max_points: int = _f(4000, "dvo: most reference pixels used per pyramid level", min=50)
+    selection: str = _f("uniform", "dvo: which pixels to keep when more than max_points qualify: an even "
+                                   "subsample of all (uniform) or the strongest gradients", choices=("uniform", "strongest"))
     min_gradient: float = _f(0.004, "dvo: reference pixels need an intensity gradient above this "
                                     "(intensity 0..1 per pixel)", min=0.0)
     iterations: int = _f(20, "dvo: most Gauss-Newton iterations per pyramid level", min=1)
@@ -121,11 +123,44 @@ class KeyframeConfig:
     min_valid_fraction: float = _f(0.45, "new keyframe when fewer reference pixels than this still match",
                                    min=0.0, max=1.0)
     max_frames: int = _f(60, "new keyframe at least every this many frames", min=1)
+    reset_after_lost: int = _f(30, "after this many lost frames in a row, start a new keyframe at the last pose "
+                                   "(0 = keep trying the old keyframe forever)", min=0)
+    reset_sigma_rot_deg: float = _f(30.0, "std (deg) of the weak edge to a keyframe started after loss", min=1e-3)
+    reset_sigma_trans: float = _f(1.0, "std (m) of the weak edge to a keyframe started after loss", min=1e-3)
 
 
 @dataclass
 class LoopConfig:
     enabled: bool = _f(True, "detect and close loops between keyframes")
+    orb_features: int = _f(1000, "ORB keypoints per keyframe (static pixels with depth only)", min=50)
+    fast_threshold: int = _f(12, "FAST corner threshold of the ORB detector (intensity levels)", min=1, max=255)
+    mask_dilate_px: int = _f(5, "dynamic masks are dilated by this many pixels before feature detection", min=0)
+    vocabulary_keyframes: int = _f(8, "the word vocabulary is trained on the first this many keyframes", min=1)
+    vocabulary_branching: int = _f(8, "branching factor k of the vocabulary tree", min=2, max=64)
+    vocabulary_depth: int = _f(4, "levels of the vocabulary tree (up to k^depth words)", min=1, max=8)
+    vocabulary_iterations: int = _f(8, "k-majority iterations per tree node", min=1)
+    skip_recent: int = _f(15, "the most recent this many keyframes are never loop candidates", min=1)
+    candidates: int = _f(3, "best-scoring candidates verified per keyframe", min=1)
+    min_normalized_score: float = _f(0.3, "candidate score divided by the score against the previous "
+                                     "keyframe must reach this", min=0.0)
+    island_size: int = _f(2, "candidates within this many keyframes of a better one are the same place", min=0)
+    ratio_test: float = _f(0.8, "Lowe ratio: best descriptor distance below this times the second best", min=0.0,
+                           max=1.0)
+    max_descriptor_distance: int = _f(64, "largest Hamming distance of a descriptor match (of 256 bits)",
+                                      min=0, max=256)
+    ransac_threshold: float = _f(0.05, "3D-3D RANSAC inlier distance (m)", min=1e-6)
+    ransac_iterations: int = _f(400, "most RANSAC hypotheses (fewer when the inlier ratio is high)", min=1)
+    min_inliers: int = _f(30, "a loop needs at least this many RANSAC inliers", min=3)
+    min_inlier_ratio: float = _f(0.3, "RANSAC inliers / descriptor matches must reach this", min=0.0, max=1.0)
+    refine_max_translation: float = _f(0.10, "dense refinement may move the RANSAC pose at most this far (m)",
+                                       min=0.0)
+    refine_max_rotation_deg: float = _f(5.0, "dense refinement may turn the RANSAC pose at most this much",
+                                        min=0.0)
+    consistency_window: int = _f(2, "a loop is accepted when a loop from one of the next this many keyframes "
+                                 "agrees with it (0 = accept verified loops at once)", min=0)
+    consistency_translation: float = _f(0.10, "two loops agree when their cycle closes within this (m)", min=0.0)
+    consistency_rotation_deg: float = _f(5.0, "... and within this rotation (deg)", min=0.0)
+    seed: int = _f(0, "seed of vocabulary training and RANSAC (runs are reproducible)", min=0)
 
 
 @dataclass

@@ -1,0 +1,616 @@
+"""Loop closure: an ORB keyframe database with a bag of binary words, and geometric verification.
+
+Per keyframe (``LoopDetector.add_keyframe``), in order:
+1. ORB keypoints and descriptors on static pixels with a depth reading (keyframe.mask True =
+   dynamic, dilated so features on a mover's outline are dropped too); each keeps its 3D point.
+2. Bag of binary words: a vocabulary tree of k-majority clusters of ORB descriptors, trained
+   online on the first keyframes' descriptors [D. Galvez-Lopez and J. D. Tardos, "Bags of binary
+   words for fast place recognition in image sequences", IEEE T-RO 28(5), 2012]. TF-IDF weights,
+   L1 score s(v, w) = 1 - |v - w|_1 / 2 (their eq. 2), computed through an inverted index, so a
+   query touches only the keyframes that share words with it.
+3. Candidates: keyframes older than the ``skip_recent`` most recent ones whose score, normalised
+   by the score against the previous keyframe (their eq. 3), is above ``min_normalized_score``;
+   only the best of neighbouring ids is kept (their "islands").
+4. Verification: descriptor matches (Lowe ratio test), 3D-3D RANSAC over Umeyama's closed form
+   (dynslam.geometry.umeyama; minimal samples of 3), a minimum inlier count and ratio, then
+   refinement with the dense odometry when the pipeline passes ``refine`` (the refined pose must
+   stay near the RANSAC pose).
+5. Consistency: a verified loop is accepted only when a loop found from one of the next
+   keyframes agrees with it through the odometry (the cycle T_i_j vs T_i_i' T_i'_j' T_j'_j closes
+   within ``consistency_translation`` / ``consistency_rotation_deg``); a single lucky match on a
+   repeated texture is not enough.
+
+``query(frame, mask)`` relocalises a frame against every keyframe (no recency skip, no
+consistency step). All randomness is seeded from the keyframe ids, so a resumed detector
+(``state_dict``/``load_state_dict``) gives the same loops.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from dynslam.config import LoopConfig
+from dynslam.errors import DynSlamError
+from dynslam.geometry import hat, inverse, make_transform, rotation_angle
+from dynslam.types import CameraIntrinsics, Keyframe, LoopConstraint, OdometryEstimate, RGBDFrame
+
+STATE_VERSION = 1
+
+
+class LoopError(DynSlamError):
+    """Loop detection was given inconsistent keyframes or state."""
+
+
+# ---- results -----------------------------------------------------------------------------------
+
+@dataclass
+class LoopResult:
+    """What one keyframe produced: accepted loops and rejected candidates with the reason.
+
+    rejected: list of ((i, j), reason) with i the candidate (older) and j the new keyframe.
+    """
+
+    accepted: list[LoopConstraint] = field(default_factory=list)
+    rejected: list[tuple[tuple[int, int], str]] = field(default_factory=list)
+    timestamps: dict[int, float] = field(default_factory=dict)
+
+    def accepted_dicts(self) -> list[dict]:
+        from dynslam.geometry import matrix_to_quat_xyzw
+
+        return [{"keyframe_i": c.i, "keyframe_j": c.j, "timestamp_i": c.timestamp_i, "timestamp_j": c.timestamp_j,
+                 "t_i_j": c.T_i_j[:3, 3].tolist(), "q_i_j_xyzw": matrix_to_quat_xyzw(c.T_i_j[:3, :3]).tolist(),
+                 "inliers": int(c.inliers)} for c in self.accepted]
+
+    def rejected_dicts(self) -> list[dict]:
+        return [{"keyframe_i": int(i), "keyframe_j": int(j), "timestamp_i": self.timestamps.get(i, float("nan")),
+                 "timestamp_j": self.timestamps.get(j, float("nan")), "reason": reason}
+                for (i, j), reason in self.rejected]
+
+    def to_dict(self) -> dict:
+        """JSON-serialisable form (what DIR/loops.json holds per keyframe)."""
+        return {"accepted": self.accepted_dicts(), "rejected": self.rejected_dicts()}
+
+
+@dataclass
+class Relocalization:
+    """Result of ``LoopDetector.query``: the best verified keyframe and the frame's pose in it."""
+
+    keyframe_id: int
+    T_kf_cur: np.ndarray
+    inliers: int
+    score: float
+
+    def to_dict(self) -> dict:
+        return {"keyframe_id": self.keyframe_id, "T_kf_cur": self.T_kf_cur.tolist(), "inliers": self.inliers,
+                "score": self.score}
+
+
+@dataclass
+class _Features:
+    desc: np.ndarray  # (N, 4) uint64: the 256-bit ORB descriptors
+    points: np.ndarray  # (N, 3) float64 camera-frame points, metres
+    pixels: np.ndarray  # (N, 2) float32
+
+
+# ---- binary descriptors ------------------------------------------------------------------------
+
+def _hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, M) Hamming distances between (N, 4) and (M, 4) uint64 descriptors."""
+    return np.bitwise_count(a[:, None, :] ^ b[None, :, :]).sum(axis=-1, dtype=np.int32)
+
+
+def _majority(desc: np.ndarray) -> np.ndarray:
+    """Bitwise majority of (N, 4) uint64 descriptors: the k-majority centre (ties -> 0)."""
+    bits = np.unpackbits(desc.view(np.uint8), axis=1)
+    centre = np.packbits(bits.sum(axis=0) * 2 > desc.shape[0])
+    return centre.view(np.uint64)
+
+
+class Vocabulary:
+    """Vocabulary tree of binary words (k-majority clustering at every node, Galvez-Lopez 2012)."""
+
+    def __init__(self, centers: np.ndarray, children: np.ndarray, words: np.ndarray, idf: np.ndarray):
+        self.centers = centers  # (nodes, 4) uint64
+        self.children = children  # (nodes, k) int32, -1 = none
+        self.words = words  # (nodes,) int32 word id of a leaf, -1 for inner nodes
+        self.idf = idf  # (n_words,) float64
+
+    @property
+    def size(self) -> int:
+        return int(self.idf.shape[0])
+
+    @classmethod
+    def train(cls, descriptors: list[np.ndarray], branching: int, depth: int, iterations: int,
+              rng: np.random.Generator) -> "Vocabulary":
+        """Train on the descriptors of some keyframes (list of (N_k, 4) arrays, one per keyframe)."""
+        data = np.concatenate(descriptors)
+        centers = [np.zeros(4, np.uint64)]
+        children = [[-1] * branching]
+        todo = [(0, np.arange(data.shape[0]), 0)]
+        while todo:
+            node, idx, level = todo.pop(0)
+            if level >= depth or idx.shape[0] <= branching:
+                continue
+            sub = data[idx]
+            # k-means++ seeding in Hamming space, then Lloyd iterations with majority centres.
+            seeds = [int(rng.integers(sub.shape[0]))]
+            dmin = _hamming(sub, sub[seeds]).min(axis=1).astype(np.float64)
+            for _ in range(1, branching):
+                p = dmin**2
+                if p.sum() <= 0:
+                    break
+                seeds.append(int(rng.choice(sub.shape[0], p=p / p.sum())))
+                dmin = np.minimum(dmin, _hamming(sub, sub[seeds[-1:]])[:, 0])
+            cent = sub[seeds].copy()
+            assign = None
+            for _ in range(iterations):
+                new_assign = np.argmin(_hamming(sub, cent), axis=1)
+                if assign is not None and np.array_equal(new_assign, assign):
+                    break
+                assign = new_assign
+                for c in range(cent.shape[0]):
+                    members = sub[assign == c]
+                    if members.shape[0]:
+                        cent[c] = _majority(members)
+            for c in range(cent.shape[0]):
+                member_idx = idx[assign == c]
+                if member_idx.shape[0] == 0:
+                    continue
+                child = len(centers)
+                centers.append(cent[c])
+                children.append([-1] * branching)
+                children[node][c] = child
+                todo.append((child, member_idx, level + 1))
+        centers_a = np.array(centers, dtype=np.uint64)
+        children_a = np.array(children, dtype=np.int32)
+        is_leaf = (children_a < 0).all(axis=1)
+        is_leaf[0] = False if (children_a[0] >= 0).any() else True
+        words = np.full(len(centers), -1, np.int32)
+        words[is_leaf] = np.arange(int(is_leaf.sum()), dtype=np.int32)
+        vocab = cls(centers_a, children_a, words, np.zeros(int(is_leaf.sum())))
+        # IDF from the training keyframes (Galvez-Lopez 2012, section IV-A).
+        docs = np.zeros(vocab.size)
+        for d in descriptors:
+            docs[np.unique(vocab.transform(d))] += 1
+        vocab.idf = np.log(len(descriptors) / np.maximum(docs, 1.0)) + 1e-3
+        return vocab
+
+    def transform(self, desc: np.ndarray) -> np.ndarray:
+        """Word id of each (N, 4) descriptor: descend the tree to the nearest child each level."""
+        node = np.zeros(desc.shape[0], np.int64)
+        while True:
+            ch = self.children[node]  # (N, k)
+            active = (ch >= 0).any(axis=1)
+            if not active.any():
+                break
+            a = np.nonzero(active)[0]
+            cha = ch[a]
+            d = np.bitwise_count(self.centers[np.maximum(cha, 0)] ^ desc[a, None, :]).sum(axis=-1, dtype=np.int32)
+            d[cha < 0] = 1 << 20
+            node[a] = cha[np.arange(a.shape[0]), np.argmin(d, axis=1)]
+        return self.words[node]
+
+    def bow(self, desc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """L1-normalised TF-IDF vector as (word ids sorted, weights)."""
+        if desc.shape[0] == 0:
+            return np.zeros(0, np.int32), np.zeros(0)
+        words, counts = np.unique(self.transform(desc), return_counts=True)
+        w = counts / desc.shape[0] * self.idf[words]
+        return words.astype(np.int32), w / max(w.sum(), 1e-300)
+
+    def state(self) -> dict:
+        return {"centers": self.centers, "children": self.children, "words": self.words, "idf": self.idf}
+
+
+class InvertedIndex:
+    """word -> (keyframe ids, weights), growing arrays with amortised doubling."""
+
+    def __init__(self, n_words: int):
+        self._ids = [np.zeros(0, np.int32) for _ in range(n_words)]
+        self._w = [np.zeros(0) for _ in range(n_words)]
+        self._n = np.zeros(n_words, np.int64)
+
+    def add(self, kf: int, words: np.ndarray, weights: np.ndarray) -> None:
+        for word, weight in zip(words.tolist(), weights.tolist()):
+            n = self._n[word]
+            if n == self._ids[word].shape[0]:
+                cap = max(8, 2 * n)
+                self._ids[word] = np.resize(self._ids[word], cap)
+                self._w[word] = np.resize(self._w[word], cap)
+            self._ids[word][n] = kf
+            self._w[word][n] = weight
+            self._n[word] = n + 1
+
+    def scores(self, words: np.ndarray, weights: np.ndarray, n_keyframes: int) -> np.ndarray:
+        """(n_keyframes,) L1 score of the query against every keyframe; only shared words are visited.
+
+        For L1-normalised non-negative vectors 1 - |v - w|_1 / 2 = sum over shared words of min(v, w).
+        """
+        if words.shape[0] == 0:
+            return np.zeros(n_keyframes)
+        lengths = self._n[words]
+        keep = lengths > 0
+        if not keep.any():
+            return np.zeros(n_keyframes)
+        ids = np.concatenate([self._ids[w][:n] for w, n in zip(words[keep].tolist(), lengths[keep].tolist())])
+        ws = np.concatenate([self._w[w][:n] for w, n in zip(words[keep].tolist(), lengths[keep].tolist())])
+        q = np.repeat(weights[keep], lengths[keep])
+        return np.bincount(ids, weights=np.minimum(q, ws), minlength=n_keyframes)
+
+
+# ---- geometry ----------------------------------------------------------------------------------
+
+def _umeyama_batch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Rigid dst ~ R src + t for a batch (M, n, 3) of point sets (Umeyama 1991, eqs. 34-41)."""
+    ms, md = src.mean(axis=1, keepdims=True), dst.mean(axis=1, keepdims=True)
+    cov = np.einsum("mni,mnj->mij", dst - md, src - ms)  # eq. 38 (unscaled)
+    U, _, Vt = np.linalg.svd(cov)
+    S = np.tile(np.eye(3), (src.shape[0], 1, 1))
+    S[:, 2, 2] = np.sign(np.linalg.det(U) * np.linalg.det(Vt))  # eq. 39
+    S[S[:, 2, 2] == 0, 2, 2] = 1.0
+    R = U @ S @ Vt  # eq. 40
+    t = md[:, 0, :] - np.einsum("mij,mj->mi", R, ms[:, 0, :])  # eq. 41
+    T = np.tile(np.eye(4), (src.shape[0], 1, 1))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = t
+    return T
+
+
+def ransac_rigid(src: np.ndarray, dst: np.ndarray, threshold: float, iterations: int,
+                 rng: np.random.Generator, confidence: float = 0.999) -> tuple[np.ndarray, np.ndarray]:
+    """3D-3D RANSAC: T with dst ~ T src, and the inlier mask (residual < threshold metres).
+
+    Hypotheses from random minimal samples of 3 are scored in one batch; the best is refitted on
+    its inliers (Umeyama) and the inliers recounted. The number of hypotheses adapts to the
+    inlier ratio seen so far (the standard bound log(1 - confidence) / log(1 - w^3)).
+    """
+    from dynslam.geometry import umeyama
+
+    n = src.shape[0]
+    if n < 3:
+        return np.eye(4), np.zeros(n, bool)
+    best_T, best_in = np.eye(4), np.zeros(n, bool)
+    done, batch = 0, 64
+    needed = iterations
+    while done < min(needed, iterations):
+        m = min(batch, iterations - done)
+        idx = np.stack([rng.choice(n, 3, replace=False) for _ in range(m)])
+        Ts = _umeyama_batch(src[idx], dst[idx])
+        pred = np.einsum("mij,nj->mni", Ts[:, :3, :3], src) + Ts[:, None, :3, 3]
+        inl = np.linalg.norm(pred - dst[None], axis=2) < threshold
+        counts = inl.sum(axis=1)
+        k = int(np.argmax(counts))
+        if counts[k] > best_in.sum():
+            best_T, best_in = Ts[k], inl[k]
+            w = best_in.sum() / n
+            needed = int(np.ceil(np.log(1 - confidence) / np.log(max(1 - w**3, 1e-12)))) if w < 1 else 0
+        done += m
+    for _ in range(2):
+        if best_in.sum() < 3:
+            break
+        R, t, _ = umeyama(src[best_in], dst[best_in])
+        T = make_transform(R, t)
+        inl = np.linalg.norm(src @ R.T + t - dst, axis=1) < threshold
+        if inl.sum() < best_in.sum():
+            break
+        best_T, best_in = T, inl
+    return best_T, best_in
+
+
+def point_information(points_j: np.ndarray, T_i_j: np.ndarray, sigma: float) -> np.ndarray:
+    """6x6 information (rotation first, right perturbation) of T_i_j from 3D-3D inliers.
+
+    Residual r = T_i_j exp(xi) p - q; with T exp(xi) p ~ T p + R (w x p + v) the Jacobian is
+    R [-hat(p), I], so H = sum J^T J / sigma^2 (point noise isotropic with sigma metres).
+    """
+    R = T_i_j[:3, :3]
+    H = np.zeros((6, 6))
+    for p in points_j:
+        J = R @ np.hstack([-hat(p), np.eye(3)])
+        H += J.T @ J
+    return H / sigma**2
+
+
+# ---- the detector ------------------------------------------------------------------------------
+
+class LoopDetector:
+    """ORB keyframe database with bag-of-words retrieval and depth-based verification."""
+
+    def __init__(self, cfg: LoopConfig | None = None, intrinsics: CameraIntrinsics | None = None):
+        if intrinsics is None:
+            raise LoopError("LoopDetector needs the camera intrinsics")
+        self.cfg = cfg if cfg is not None else LoopConfig()
+        self.cam = intrinsics
+        self._orb = cv2.ORB_create(nfeatures=self.cfg.orb_features, scaleFactor=1.2, nlevels=8,
+                                   fastThreshold=self.cfg.fast_threshold)
+        self._reset()
+
+    def _reset(self) -> None:
+        self.vocabulary: Vocabulary | None = None
+        self._index: InvertedIndex | None = None
+        self._ids: list[int] = []  # keyframe ids in insertion order (row of each in the index)
+        self._row: dict[int, int] = {}
+        self._features: dict[int, _Features] = {}
+        self._bows: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._poses: dict[int, np.ndarray] = {}
+        self._times: dict[int, float] = {}
+        self._keyframes: dict[int, Keyframe] = {}
+        self._hypotheses: list[dict] = []  # verified, not yet confirmed loops of recent keyframes
+        self._accepted: set[tuple[int, int]] = set()
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    # ---- features ------------------------------------------------------------------------------
+
+    def features(self, frame: RGBDFrame, mask: np.ndarray | None) -> _Features:
+        """ORB on static pixels with depth; keeps each keypoint's 3D point (camera frame)."""
+        gray = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2GRAY)
+        allowed = frame.depth > 0
+        if mask is not None:
+            if mask.shape != frame.depth.shape:
+                raise LoopError(f"frame {frame.index}: mask shape {mask.shape} differs from the image "
+                                f"{frame.depth.shape}")
+            dynamic = mask.astype(np.uint8)
+            if self.cfg.mask_dilate_px > 0:
+                k = 2 * self.cfg.mask_dilate_px + 1
+                dynamic = cv2.dilate(dynamic, np.ones((k, k), np.uint8))
+            allowed &= dynamic == 0
+        kps, desc = self._orb.detectAndCompute(gray, allowed.astype(np.uint8) * 255)
+        if desc is None or not kps:
+            return _Features(np.zeros((0, 4), np.uint64), np.zeros((0, 3)), np.zeros((0, 2), np.float32))
+        px = np.array([k.pt for k in kps], dtype=np.float32)
+        u = np.clip(np.rint(px[:, 0]).astype(int), 0, frame.depth.shape[1] - 1)
+        v = np.clip(np.rint(px[:, 1]).astype(int), 0, frame.depth.shape[0] - 1)
+        z = frame.depth[v, u].astype(np.float64)
+        ok = z > 0
+        c = self.cam
+        pts = np.stack([(px[:, 0] - c.cx) / c.fx * z, (px[:, 1] - c.cy) / c.fy * z, z], axis=1)
+        desc = np.ascontiguousarray(desc[ok]).view(np.uint64)
+        return _Features(desc, pts[ok], px[ok])
+
+    # ---- database ------------------------------------------------------------------------------
+
+    def _train_if_ready(self) -> None:
+        if self.vocabulary is not None or len(self._ids) < self.cfg.vocabulary_keyframes:
+            return
+        rng = np.random.default_rng(self.cfg.seed)
+        descs = [self._features[k].desc for k in self._ids if self._features[k].desc.shape[0]]
+        if not descs:
+            return
+        self.vocabulary = Vocabulary.train(descs, self.cfg.vocabulary_branching, self.cfg.vocabulary_depth,
+                                           self.cfg.vocabulary_iterations, rng)
+        self._index = InvertedIndex(self.vocabulary.size)
+        for k in self._ids:
+            self._index_keyframe(k)
+
+    def _index_keyframe(self, k: int) -> None:
+        words, weights = self.vocabulary.bow(self._features[k].desc)
+        self._bows[k] = (words, weights)
+        self._index.add(self._row[k], words, weights)
+
+    def _scores(self, words, weights) -> np.ndarray:
+        return self._index.scores(words, weights, len(self._ids))
+
+    def update_poses(self, poses: dict[int, np.ndarray]) -> None:
+        """Refresh the stored keyframe poses (e.g. with the back end's optimised ones)."""
+        for k, T in poses.items():
+            if k in self._poses:
+                self._poses[k] = np.asarray(T, dtype=np.float64).copy()
+
+    # ---- per keyframe --------------------------------------------------------------------------
+
+    def add_keyframe(self, keyframe: Keyframe, refine=None) -> LoopResult:
+        """Store ``keyframe`` and look for loops to older keyframes.
+
+        refine: optional ``refine(kf_i, kf_j, T_i_j_init) -> OdometryEstimate`` (dense alignment of
+        keyframe j to keyframe i, T_ref_cur = T_i_j). Returns accepted loops (usually confirmed by
+        this keyframe, so they may end at an earlier one) and rejected candidates with reasons.
+        """
+        kid = int(keyframe.id)
+        if kid in self._row:
+            raise LoopError(f"keyframe {kid} was already added to the loop detector")
+        result = LoopResult()
+        feats = self.features(keyframe.frame, keyframe.mask)
+        self._row[kid] = len(self._ids)
+        self._ids.append(kid)
+        self._features[kid] = feats
+        self._poses[kid] = np.asarray(keyframe.T_world_cam, dtype=np.float64).copy()
+        self._times[kid] = float(keyframe.timestamp)
+        self._keyframes[kid] = keyframe
+        result.timestamps = self._times
+        if not self.cfg.enabled:
+            return result
+        if self.vocabulary is None:
+            self._train_if_ready()
+            return result
+        self._index_keyframe(kid)
+        # Hypotheses older than the consistency window can no longer be confirmed.
+        self._hypotheses = [h for h in self._hypotheses
+                            if self._row[kid] - self._row[h["j"]] <= self.cfg.consistency_window]
+        verified = []
+        for i, score in self._candidates(kid):
+            loop, reason = self._verify(i, kid, refine)
+            if loop is None:
+                result.rejected.append(((i, kid), reason))
+            else:
+                verified.append(loop)
+        new_hyp = []
+        for loop in verified:
+            h = {"i": loop.i, "j": loop.j, "T": loop.T_i_j, "loop": loop, "confirmed": False}
+            if self.cfg.consistency_window == 0:
+                self._accept(h, result)
+                continue
+            for old in self._hypotheses:
+                if self._consistent(old, h):
+                    self._accept(old, result)
+                    self._accept(h, result)
+            if not h["confirmed"]:
+                new_hyp.append(h)
+        self._hypotheses.extend(new_hyp)
+        return result
+
+    def _accept(self, h: dict, result: LoopResult) -> None:
+        h["confirmed"] = True
+        key = (h["i"], h["j"])
+        if key in self._accepted:
+            return
+        self._accepted.add(key)
+        result.accepted.append(h["loop"])
+
+    def _consistent(self, a: dict, b: dict) -> bool:
+        """Cycle check of two loops (i, j) and (i', j') through the stored keyframe poses.
+
+        The relative poses T_i_i' and T_j_j' between keyframes close in time are accurate even
+        when the world poses have drifted, so T_i_j must equal T_i_i' T_i'_j' T_j'_j.
+        """
+        if b["j"] == a["j"]:
+            return False
+        P = self._poses
+        T_i_ip = inverse(P[a["i"]]) @ P[b["i"]]
+        T_jp_j = inverse(P[b["j"]]) @ P[a["j"]]
+        pred = T_i_ip @ b["T"] @ T_jp_j
+        err = inverse(a["T"]) @ pred
+        return (np.linalg.norm(err[:3, 3]) <= self.cfg.consistency_translation
+                and np.degrees(rotation_angle(err[:3, :3])) <= self.cfg.consistency_rotation_deg)
+
+    def _candidates(self, kid: int) -> list[tuple[int, float]]:
+        """Older keyframes (outside the recent window) whose normalised score is high enough."""
+        cfg = self.cfg
+        words, weights = self._bows[kid]
+        scores = self._scores(words, weights)
+        row = self._row[kid]
+        if row == 0:
+            return []
+        # DBoW2's normaliser: the score against the previous keyframe, which sees the same place.
+        prev = scores[row - 1]
+        if prev <= 0:
+            return []
+        limit = row - cfg.skip_recent
+        if limit <= 0:
+            return []
+        s = scores[:limit] / prev
+        order = np.argsort(-s, kind="stable")
+        out: list[tuple[int, float]] = []
+        for r in order:
+            if s[r] < cfg.min_normalized_score or len(out) >= cfg.candidates:
+                break
+            if any(abs(int(r) - self._row[c]) <= cfg.island_size for c, _ in out):
+                continue  # same place as a better candidate
+            out.append((self._ids[int(r)], float(s[r])))
+        return out
+
+    def _verify(self, i: int, j: int, refine, feats_j: _Features | None = None):
+        """Geometric verification of keyframe j (or a query frame) against keyframe i.
+
+        Returns (LoopConstraint, '') or (None, reason).
+        """
+        cfg = self.cfg
+        fi = self._features[i]
+        fj = self._features[j] if feats_j is None else feats_j
+        if fi.desc.shape[0] < cfg.min_inliers or fj.desc.shape[0] < cfg.min_inliers:
+            return None, f"too few features ({fi.desc.shape[0]}, {fj.desc.shape[0]})"
+        m_i, m_j = self._match(fi.desc, fj.desc)
+        if m_i.shape[0] < cfg.min_inliers:
+            return None, f"{m_i.shape[0]} descriptor matches < {cfg.min_inliers}"
+        rng = np.random.default_rng([cfg.seed, i, max(j, 0), 0 if feats_j is None else 1])
+        T, inl = ransac_rigid(fj.points[m_j], fi.points[m_i], cfg.ransac_threshold, cfg.ransac_iterations, rng)
+        n_in = int(inl.sum())
+        if n_in < cfg.min_inliers:
+            return None, f"{n_in} RANSAC inliers < {cfg.min_inliers}"
+        ratio = n_in / m_i.shape[0]
+        if ratio < cfg.min_inlier_ratio:
+            return None, f"inlier ratio {ratio:.2f} < {cfg.min_inlier_ratio}"
+        info = point_information(fj.points[m_j][inl], T, cfg.ransac_threshold / 2.0)
+        if refine is not None and feats_j is None and i in self._keyframes and j in self._keyframes:
+            est = refine(self._keyframes[i], self._keyframes[j], T)
+            if not isinstance(est, OdometryEstimate) or not est.ok:
+                why = getattr(est, "reason", "") or "not ok"
+                return None, f"dense refinement failed ({why})"
+            delta = inverse(T) @ est.T_ref_cur
+            if (np.linalg.norm(delta[:3, 3]) > cfg.refine_max_translation
+                    or np.degrees(rotation_angle(delta[:3, :3])) > cfg.refine_max_rotation_deg):
+                return None, (f"dense refinement moved the pose {np.linalg.norm(delta[:3, 3]):.3f} m / "
+                              f"{np.degrees(rotation_angle(delta[:3, :3])):.1f} deg from the RANSAC pose")
+            T, info = est.T_ref_cur, est.information
+        loop = LoopConstraint(i, j, T, info, n_in, self._times.get(i, 0.0), self._times.get(j, 0.0))
+        return loop, ""
+
+    def _match(self, di: np.ndarray, dj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mutual nearest neighbours that pass Lowe's ratio test and the distance limit."""
+        matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+        bi, bj = di.view(np.uint8), dj.view(np.uint8)
+        knn = matcher.knnMatch(bj, bi, k=2)
+        mi, mj = [], []
+        for pair in knn:
+            if len(pair) < 2:
+                continue
+            a, b = pair
+            if a.distance <= self.cfg.max_descriptor_distance and a.distance < self.cfg.ratio_test * b.distance:
+                mi.append(a.trainIdx)
+                mj.append(a.queryIdx)
+        mi, mj = np.array(mi, dtype=np.int64), np.array(mj, dtype=np.int64)
+        # One match per keypoint of i: keep the first (queries are unique already).
+        _, first = np.unique(mi, return_index=True)
+        first.sort()
+        return mi[first], mj[first]
+
+    # ---- relocalisation ------------------------------------------------------------------------
+
+    def query(self, frame: RGBDFrame, mask: np.ndarray | None = None) -> Relocalization | None:
+        """Relocalise a frame: the best verified keyframe and T_kf_cur, or None."""
+        if self.vocabulary is None or not self._ids:
+            return None
+        feats = self.features(frame, mask)
+        words, weights = self.vocabulary.bow(feats.desc)
+        scores = self._scores(words, weights)
+        order = np.argsort(-scores, kind="stable")
+        best = None
+        tried: list[int] = []
+        for r in order[: 4 * self.cfg.candidates]:
+            if scores[r] <= 0 or len(tried) >= self.cfg.candidates:
+                break
+            if any(abs(int(r) - t) <= self.cfg.island_size for t in tried):
+                continue
+            tried.append(int(r))
+            loop, _ = self._verify(self._ids[int(r)], -1, None, feats_j=feats)
+            if loop is not None and (best is None or loop.inliers > best.inliers):
+                best = Relocalization(self._ids[int(r)], loop.T_i_j, loop.inliers, float(scores[r]))
+        return best
+
+    # ---- checkpoint / resume -------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        """Everything needed to continue identically (keyframes included, for refinement)."""
+        return {
+            "version": STATE_VERSION,
+            "ids": list(self._ids),
+            "features": {k: (f.desc, f.points, f.pixels) for k, f in self._features.items()},
+            "poses": dict(self._poses), "times": dict(self._times), "keyframes": dict(self._keyframes),
+            "vocabulary": None if self.vocabulary is None else self.vocabulary.state(),
+            "hypotheses": [{k: v for k, v in h.items()} for h in self._hypotheses],
+            "accepted": sorted(self._accepted),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if not isinstance(state, dict) or state.get("version") != STATE_VERSION:
+            raise LoopError("loop detector state: unknown version (expected "
+                            f"{STATE_VERSION})")
+        self._reset()
+        self._ids = list(state["ids"])
+        self._row = {k: r for r, k in enumerate(self._ids)}
+        self._features = {k: _Features(*v) for k, v in state["features"].items()}
+        self._poses = dict(state["poses"])
+        self._times = dict(state["times"])
+        self._keyframes = dict(state["keyframes"])
+        if state["vocabulary"] is not None:
+            v = state["vocabulary"]
+            self.vocabulary = Vocabulary(v["centers"], v["children"], v["words"], v["idf"])
+            self._index = InvertedIndex(self.vocabulary.size)
+            for k in self._ids:
+                self._index_keyframe(k)
+        self._hypotheses = list(state["hypotheses"])
+        self._accepted = {tuple(a) for a in state["accepted"]}

@@ -1,0 +1,162 @@
+"""Loop closure (dynslam.loops): retrieval index == brute force, RANSAC, loops on real frames
+against ground truth, masked pixels ignored, no false loops on a repeated texture, exact resume."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dynslam.config import LoopConfig
+from dynslam.geometry import inverse, rotation_angle, se3_exp, transform_points
+from dynslam.loops import InvertedIndex, LoopDetector, LoopError, Vocabulary, point_information, ransac_rigid
+from dynslam.types import Keyframe, OdometryEstimate
+
+
+def _cam(rpy):
+    return rpy[0].intrinsics
+
+
+def _error(T_est, T_gt):
+    e = inverse(T_gt) @ T_est
+    return float(np.linalg.norm(e[:3, 3])), float(np.degrees(rotation_angle(e[:3, :3])))
+
+
+@pytest.fixture(scope="module")
+def rpy_keyframes():
+    """Every 3rd of the first 150 fr1_rpy frames as keyframes at their ground-truth poses."""
+    from conftest import shared_path
+    from dynslam.io.tum import TumSequence
+
+    seq = TumSequence(str(shared_path("rgbd_dataset_freiburg1_rpy")))
+    gt, valid = seq.groundtruth_at()
+    kfs = []
+    for n, fi in enumerate(range(0, 150, 3)):
+        assert valid[fi]
+        f = seq[fi]
+        kfs.append(Keyframe(n, fi, f.timestamp, f, gt[fi]))
+    return seq, kfs
+
+
+def test_inverted_index_scores_equal_brute_force_l1(rng):
+    descs = [rng.integers(0, 2**63, size=(200, 4), dtype=np.uint64) for _ in range(6)]
+    # Make keyframes share descriptors so scores are not all zero.
+    descs[3][:100] = descs[1][:100]
+    vocab = Vocabulary.train(descs, branching=10, depth=3, iterations=4, rng=rng)
+    index = InvertedIndex(vocab.size)
+    dense = np.zeros((len(descs), vocab.size))
+    for k, d in enumerate(descs):
+        words, w = vocab.bow(d)
+        index.add(k, words, w)
+        dense[k, words] = w
+        assert w.sum() == pytest.approx(1.0)
+    qw, qv = vocab.bow(descs[1])
+    q = np.zeros(vocab.size)
+    q[qw] = qv
+    brute = 1.0 - 0.5 * np.abs(dense - q).sum(axis=1)  # Galvez-Lopez 2012, eq. 2
+    assert np.allclose(index.scores(qw, qv, len(descs)), brute, atol=1e-12)
+    assert brute[1] == pytest.approx(1.0)
+    assert brute[3] > max(brute[[0, 2, 4, 5]]) + 0.2  # keyframe 3 shares half of its descriptors
+
+
+def test_ransac_recovers_transform_with_outliers(rng):
+    T = se3_exp([0.2, -0.1, 0.3, 0.5, -0.2, 0.1])
+    src = rng.uniform(-2, 2, size=(200, 3)) + [0, 0, 3]
+    dst = transform_points(T, src) + rng.normal(0, 0.005, size=src.shape)
+    outliers = rng.choice(200, 100, replace=False)
+    dst[outliers] = rng.uniform(-2, 2, size=(100, 3)) + [0, 0, 3]
+    T_est, inl = ransac_rigid(src, dst, 0.03, 400, np.random.default_rng(0))
+    t_err, r_err = _error(T_est, T)
+    assert t_err < 0.005 and r_err < 0.2
+    assert inl.sum() >= 95 and not inl[outliers].sum() > 5
+
+
+def test_point_information_matches_numeric_hessian(rng):
+    T = se3_exp([0.1, 0.2, -0.1, 0.3, 0.0, 0.2])
+    p = rng.uniform(-1, 1, size=(20, 3)) + [0, 0, 2]
+    H = point_information(p, T, 0.01)
+    J = np.zeros((60, 6))
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = 1e-6
+        J[:, k] = ((transform_points(T @ se3_exp(d), p) - transform_points(T @ se3_exp(-d), p)) / 2e-6).ravel()
+    A = J.T @ J / 0.01**2
+    assert np.allclose(H, A, rtol=1e-5, atol=1e-9 * np.abs(A).max())
+
+
+def test_loops_on_real_frames_match_ground_truth(rpy_keyframes):
+    _, kfs = rpy_keyframes
+    det = LoopDetector(LoopConfig(skip_recent=8), _cam(rpy_keyframes))
+    accepted = []
+    for kf in kfs:
+        accepted += det.add_keyframe(kf).accepted
+    assert len(accepted) >= 10
+    for loop in accepted:
+        assert loop.j - loop.i >= 8
+        T_gt = inverse(kfs[loop.i].T_world_cam) @ kfs[loop.j].T_world_cam
+        t_err, r_err = _error(loop.T_i_j, T_gt)
+        # fr1_rpy turns fast (motion blur, rolling shutter, mocap sync): a few cm / degrees.
+        assert t_err < 0.15 and r_err < 8.0, (loop.i, loop.j, t_err, r_err)
+    # Relocalisation of a frame that is not a keyframe.
+    seq, _ = rpy_keyframes
+    gt, _ = seq.groundtruth_at()
+    frame = seq[70]
+    reloc = det.query(frame)
+    assert reloc is not None and reloc.inliers >= det.cfg.min_inliers
+    kf = kfs[reloc.keyframe_id]
+    t_err, r_err = _error(reloc.T_kf_cur, inverse(kf.T_world_cam) @ gt[70])
+    assert t_err < 0.1 and r_err < 6.0
+
+
+def test_refine_is_used_and_can_reject(rpy_keyframes):
+    _, kfs = rpy_keyframes
+    calls = []
+
+    def refine(kf_i, kf_j, T_init):
+        calls.append((kf_i.id, kf_j.id))
+        # A dense aligner that "converges" 0.5 m away: the loop must be rejected.
+        return OdometryEstimate(T_init @ se3_exp([0, 0, 0, 0.5, 0, 0]), np.eye(6) * 1e4, ok=True)
+
+    det = LoopDetector(LoopConfig(skip_recent=8), _cam(rpy_keyframes))
+    results = [det.add_keyframe(kf, refine=refine) for kf in kfs]
+    assert calls
+    assert not any(r.accepted for r in results)
+    reasons = [reason for r in results for _, reason in r.rejected]
+    assert any("dense refinement moved" in reason for reason in reasons)
+    # Every result is JSON-serialisable.
+    import json
+
+    json.dumps([r.to_dict() for r in results])
+
+
+def test_features_avoid_masked_pixels(rpy_keyframes):
+    _, kfs = rpy_keyframes
+    det = LoopDetector(LoopConfig(), _cam(rpy_keyframes))
+    frame = kfs[0].frame
+    mask = np.zeros(frame.depth.shape, bool)
+    mask[:, :320] = True
+    feats = det.features(frame, mask)
+    assert feats.desc.shape[0] > 100
+    assert feats.pixels[:, 0].min() >= 320 + det.cfg.mask_dilate_px - 1
+    with pytest.raises(LoopError, match="mask shape"):
+        det.features(frame, mask[:10])
+
+
+def test_resume_gives_same_loops(rpy_keyframes):
+    _, kfs = rpy_keyframes
+    cfg = LoopConfig(skip_recent=8)
+    full = LoopDetector(cfg, _cam(rpy_keyframes))
+    ref = [full.add_keyframe(kf).to_dict() for kf in kfs]
+    half = LoopDetector(cfg, _cam(rpy_keyframes))
+    out = [half.add_keyframe(kf).to_dict() for kf in kfs[:25]]
+    resumed = LoopDetector(cfg, _cam(rpy_keyframes))
+    resumed.load_state_dict(half.state_dict())
+    out += [resumed.add_keyframe(kf).to_dict() for kf in kfs[25:]]
+    assert out == ref
+
+
+def test_disabled_detects_nothing(rpy_keyframes):
+    _, kfs = rpy_keyframes
+    det = LoopDetector(LoopConfig(enabled=False, skip_recent=8), _cam(rpy_keyframes))
+    assert not any(det.add_keyframe(kf).accepted for kf in kfs[:40])
+    with pytest.raises(LoopError, match="already"):
+        det.add_keyframe(kfs[0])
