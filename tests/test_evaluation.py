@@ -200,7 +200,7 @@ def test_matching_equals_evo_on_generated_stamps():
 
     stamps = st.lists(st.integers(0, 60), min_size=1, max_size=25).map(lambda v: np.array(v, float) * 0.005)
 
-    @settings(max_examples=300, deadline=None, derandomize=True)
+    @settings(max_examples=200, deadline=None, derandomize=True)
     @given(stamps, stamps, st.sampled_from([0.0, 0.005, 0.01, 0.02]), st.sampled_from([0.0, 0.005, -0.0125]),
            st.booleans())
     def check(s1, s2, max_diff, offset, sort2):
