@@ -42,11 +42,17 @@ def matching_time_indices(stamps_1: np.ndarray, stamps_2: np.ndarray, max_diff: 
     if s1.size == 0 or s2.size == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     if not np.all(np.diff(s2) >= 0):
-        # Unsorted: nearest by linear search, as evo does (argmin takes the first on ties).
-        diffs = np.abs(s2[None, :] - s1[:, None])
-        best = np.argmin(diffs, axis=1)
-        keep = diffs[np.arange(s1.size), best] <= max_diff
-        return np.nonzero(keep)[0].astype(np.int64), best[keep].astype(np.int64)
+        # Unsorted: nearest by linear search, as evo does (argmin takes the first on ties). In
+        # blocks of rows so that two 20k-pose trajectories need ~10 MB, not 3 GB.
+        block = max(1, 2**20 // s2.size)
+        best = np.empty(s1.size, dtype=np.int64)
+        keep = np.empty(s1.size, dtype=bool)
+        for lo in range(0, s1.size, block):
+            diffs = np.abs(s2[None, :] - s1[lo:lo + block, None])
+            b = np.argmin(diffs, axis=1)
+            best[lo:lo + block] = b
+            keep[lo:lo + block] = diffs[np.arange(b.size), b] <= max_diff
+        return np.nonzero(keep)[0].astype(np.int64), best[keep]
     in_range = (s1 >= s2[0] - max_diff) & (s1 <= s2[-1] + max_diff)
     upper = np.minimum(np.searchsorted(s2, s1, side="right"), s2.size - 1)
     diff_ub = s2[upper] - s1
