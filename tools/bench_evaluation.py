@@ -158,9 +158,9 @@ def _median_time(fn, repeat: int) -> float:
 
 
 def timing_table(data: Path, repeat: int) -> list[str]:
-    from dynslam.evaluation import ate
+    from dynslam.evaluation import ate, rpe
     from dynslam.io.tum import read_trajectory
-    from evo import main_ape
+    from evo import main_ape, main_rpe
     from evo.core import metrics, sync
     from evo.tools import file_interface
 
@@ -178,6 +178,11 @@ def timing_table(data: Path, repeat: int) -> list[str]:
         r, s = sync.associate_trajectories(copy.deepcopy(eg), copy.deepcopy(ee), max_diff=0.02)
         main_ape.ape(r, s, metrics.PoseRelation.translation_part, align=True)
 
+    def evo_rpe():
+        r, s = sync.associate_trajectories(copy.deepcopy(eg), copy.deepcopy(ee), max_diff=0.02)
+        for relation in (metrics.PoseRelation.translation_part, metrics.PoseRelation.rotation_angle_deg):
+            main_rpe.rpe(copy.deepcopy(r), copy.deepcopy(s), relation, delta=1, delta_unit=metrics.Unit.frames)
+
     rows = [
         ("read both files", _median_time(lambda: (read_trajectory(str(g)), read_trajectory(str(e))), repeat),
          _median_time(evo_read, repeat)),
@@ -185,8 +190,10 @@ def timing_table(data: Path, repeat: int) -> list[str]:
          _median_time(evo_ate, repeat)),
         ("whole: files -> ATE", _median_time(lambda: ate(str(g), str(e), align="se3"), repeat),
          _median_time(lambda: (evo_read(), evo_ate()), repeat)),
+        ("associate + RPE (delta 1 frame, translation and rotation; evo: two runs)",
+         _median_time(lambda: rpe(og, oe, delta=1), repeat), _median_time(evo_rpe, repeat)),
     ]
-    lines = ["| fr2_desk ATE, 2893 vs 20957 poses | dynslam (ms) | evo 1.38.1 (ms) | evo / dynslam |",
+    lines = ["| fr2_desk, 2893 vs 20957 poses (max_diff 0.02) | dynslam (ms) | evo 1.38.1 (ms) | evo / dynslam |",
              "|---|---:|---:|---:|"]
     for name, ours, theirs in rows:
         lines.append(f"| {name} | {1000 * ours:.1f} | {1000 * theirs:.1f} | {theirs / ours:.1f}x |")
