@@ -1,0 +1,73 @@
+"""Keyframe policy: when the tracker starts a new keyframe, and the edge it hands the back end.
+
+A frame becomes the new keyframe when, relative to the current keyframe, the camera moved more
+than keyframes.max_translation or turned more than keyframes.max_rotation_deg, when fewer than
+keyframes.min_valid_fraction of the keyframe's selected pixels still match (overlap), or when
+keyframes.max_frames frames were tracked against it. Each new keyframe comes with a
+KeyframeEdge to the previous one: the odometry constraint of the back end's pose graph.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from dynslam.config import KeyframeConfig
+from dynslam.geometry import rotation_angle
+from dynslam.types import OdometryEstimate
+
+__all__ = ["KeyframeEdge", "KeyframePolicy"]
+
+
+@dataclass(frozen=True)
+class KeyframeEdge:
+    """Relative pose constraint between consecutive keyframes ``prev_id`` -> ``new_id``.
+
+    T_prev_new: 4x4 pose of the new keyframe in the previous keyframe's camera frame.
+    information: 6x6, rotation first, right perturbation (T_prev_new exp(eps)), like
+        OdometryEstimate.information: use it as BetweenFactor<Pose3>(prev, new).
+    reliable: False when tracking was lost and the new keyframe was started at the last known
+        pose (the information is then a weak placeholder: keyframes.reset_sigma_*).
+    """
+
+    prev_id: int
+    new_id: int
+    T_prev_new: np.ndarray
+    information: np.ndarray
+    reliable: bool = True
+
+
+class KeyframePolicy:
+    """Decides, per tracked frame, whether it becomes the next keyframe."""
+
+    def __init__(self, cfg: KeyframeConfig):
+        self.cfg = cfg
+
+    def decide(self, T_kf_cur: np.ndarray, estimate: OdometryEstimate, frames_since_keyframe: int) -> str:
+        """Why the current frame should become a keyframe ('' = it should not).
+
+        T_kf_cur: the current camera in the keyframe's frame; estimate: its (ok) odometry;
+        frames_since_keyframe: frames tracked against the keyframe, this one included.
+        """
+        cfg = self.cfg
+        dist = float(np.linalg.norm(T_kf_cur[:3, 3]))
+        angle = math.degrees(rotation_angle(T_kf_cur[:3, :3]))
+        if dist > cfg.max_translation:
+            return f"moved {dist:.3f} m > keyframes.max_translation {cfg.max_translation}"
+        if angle > cfg.max_rotation_deg:
+            return f"turned {angle:.1f} deg > keyframes.max_rotation_deg {cfg.max_rotation_deg}"
+        if estimate.valid_fraction < cfg.min_valid_fraction:
+            return (f"overlap {estimate.valid_fraction:.2f} < keyframes.min_valid_fraction "
+                    f"{cfg.min_valid_fraction}")
+        if frames_since_keyframe >= cfg.max_frames:
+            return f"{frames_since_keyframe} frames >= keyframes.max_frames {cfg.max_frames}"
+        return ""
+
+    def reset_information(self) -> np.ndarray:
+        """The weak information of an edge created after tracking was lost."""
+        cfg = self.cfg
+        rot = 1.0 / math.radians(cfg.reset_sigma_rot_deg) ** 2
+        trans = 1.0 / cfg.reset_sigma_trans ** 2
+        return np.diag([rot, rot, rot, trans, trans, trans])

@@ -1,0 +1,622 @@
+"""Masked dense RGB-D odometry: the current frame's pose relative to a reference (key)frame.
+
+Method ``dvo`` (default) follows Kerl, Sturm, Cremers, "Robust Odometry Estimation for RGB-D
+Cameras" (ICRA 2013) and its extension to depth, "Dense Visual SLAM for RGB-D Cameras"
+(IROS 2013). For every selected reference pixel x with depth Z1(x):
+
+    p   = pi^-1(x, Z1(x))                       back-projection (ICRA eq. 3)
+    q   = T_cur_ref p                           the point in the current camera (ICRA eq. 4)
+    x'  = pi(q)                                 the warp (ICRA eqs. 7-9)
+    r_I = I2(x') - I1(x)                        photometric residual (ICRA eq. 10)
+    r_Z = Z2(x') - [q]_z                        depth residual (IROS Sec. III-A)
+
+The residual pair r = (r_I, r_Z) is modelled by a bivariate Student-t distribution with nu
+degrees of freedom and scale matrix Sigma (IROS Sec. III-B). Iteratively re-weighted least
+squares gives each pixel the weight
+
+    w = (nu + 2) / (nu + r^T Sigma^-1 r)
+
+and Sigma is re-estimated in every iteration by the fixed point
+Sigma = 1/n sum_i w_i r_i r_i^T (for one residual this is ICRA's sigma^2 update with weight
+(nu + 1) / (nu + r^2 / sigma^2)). The twist increment solves the normal equations
+
+    (sum_i J_i^T w_i Sigma^-1 J_i + Lambda) delta = -(sum_i J_i^T w_i Sigma^-1 r_i + Lambda e_prior)
+
+(ICRA Sec. IV-C, eqs. 19-21 with the motion prior), applied as T_cur_ref <- exp(delta) T_cur_ref,
+coarse to fine over image pyramids (ICRA Sec. IV-D). Lambda is the information of the
+constant-velocity motion prior around T_init (``odometry.prior_sigma_*``).
+
+Masked (dynamic) pixels never enter the cost: they are never selected as reference pixels,
+and a warped point whose bilinear footprint, or the support of the gradients there, touches a
+masked pixel of the current frame is dropped. Pyramids are built so that a coarse pixel is
+masked when any fine pixel under it is.
+
+API the pipeline calls::
+
+    odo = make_odometry(cfg.odometry, intrinsics, depth_range=(cfg.input.min_depth, cfg.input.max_depth))
+    ref = odo.prepare(keyframe_frame, keyframe_mask)      # cache: reused for every frame it tracks
+    cur = odo.prepare(frame, mask)
+    est = odo.track(ref, cur, T_init=T_ref_cur_predicted)   # -> dynslam.types.OdometryEstimate
+
+``est.T_ref_cur`` is the current camera in the reference camera frame; ``est.information`` is
+the 6x6 matrix of the final (finest level) normal equations, rotation first, for the right
+perturbation T_ref_cur exp(eps) -- what gtsam's BetweenFactor<Pose3>(ref, cur) expects. Pixels
+are treated as independent, so it is optimistic by a large factor (``odometry.information_scale``
+scales it). ``est.residual`` is the robust photometric scale sqrt(Sigma_II) (intensity in
+[0, 1]) of the final iteration; ``est.ok`` is False with a ``reason`` when too few pixels are
+valid, the normal equations are degenerate, or the result is implausible.
+
+Methods ``open3d-hybrid``, ``open3d-p2plane`` and ``open3d-intensity`` wrap Open3D's tensor
+RGB-D odometry as baselines, with the mask applied by zeroing masked depth.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from dynslam.config import OdometryConfig
+from dynslam.errors import ConfigError, InputError
+from dynslam.geometry import adjoint, inverse, rotation_angle, se3_exp, se3_log
+from dynslam.types import CameraIntrinsics, OdometryEstimate, RGBDFrame
+
+__all__ = ["make_odometry", "Odometry", "Prepared", "DvoOdometry", "Open3DOdometry", "METHODS"]
+
+METHODS = ("dvo", "open3d-hybrid", "open3d-p2plane", "open3d-intensity")
+
+
+def make_odometry(cfg: OdometryConfig, intrinsics: CameraIntrinsics,
+                  depth_range: tuple[float, float] = (0.1, 6.0)) -> "Odometry":
+    """Build the odometry method ``cfg.method`` for images of ``intrinsics``.
+
+    depth_range: (min, max) metres; depth readings outside it are invalid (the pipeline passes
+    input.min_depth / input.max_depth). ``groundtruth`` is the pipeline's, not an odometry.
+    """
+    if cfg.method == "dvo":
+        return DvoOdometry(cfg, intrinsics, depth_range)
+    if cfg.method.startswith("open3d-"):
+        return Open3DOdometry(cfg, intrinsics, depth_range)
+    if cfg.method == "groundtruth":
+        raise ConfigError("odometry.method groundtruth is handled by the pipeline (it reads the ground truth), "
+                          "not by make_odometry")
+    raise ConfigError(f"odometry.method {cfg.method!r}: expected one of {', '.join(METHODS)}")
+
+
+class Prepared:
+    """One frame made ready for tracking (pyramids, gradients, lazily the selected pixels).
+
+    Build it with ``Odometry.prepare``; keep the keyframe's to reuse it for every frame
+    tracked against that keyframe. ``valid_fraction`` is the fraction of full-resolution
+    pixels with valid depth outside the mask.
+    """
+
+    def __init__(self, method: str, index: int, timestamp: float, levels: list, valid_fraction: float, data=None):
+        self.method = method
+        self.index = index
+        self.timestamp = timestamp
+        self.levels = levels
+        self.valid_fraction = valid_fraction
+        self.data = data  # method-specific (Open3D images)
+
+
+class Odometry:
+    """Interface of every odometry method."""
+
+    cfg: OdometryConfig
+    intrinsics: CameraIntrinsics
+
+    def prepare(self, frame: RGBDFrame, mask: np.ndarray | None = None) -> Prepared:
+        raise NotImplementedError
+
+    def track(self, ref: Prepared, cur: Prepared, T_init: np.ndarray | None = None) -> OdometryEstimate:
+        raise NotImplementedError
+
+
+def _check_inputs(frame: RGBDFrame, mask, cam: CameraIntrinsics) -> np.ndarray:
+    """Validate shapes; return the mask as HxW bool (all False when None)."""
+    where = frame.rgb_path or f"frame {frame.index}"
+    shape = (cam.height, cam.width)
+    if frame.rgb.shape[:2] != shape or frame.rgb.ndim != 3 or frame.rgb.shape[2] != 3:
+        raise InputError(where, f"colour image is {frame.rgb.shape}, expected {shape + (3,)} for these intrinsics")
+    if frame.depth.shape != shape:
+        raise InputError(frame.depth_path or where, f"depth image is {frame.depth.shape}, expected {shape}")
+    if mask is None:
+        return np.zeros(shape, dtype=bool)
+    mask = np.asarray(mask)
+    if mask.shape != shape:
+        raise InputError(where, f"dynamic mask is {mask.shape}, expected {shape}")
+    return mask.astype(bool, copy=False)
+
+
+def _clean_depth(depth: np.ndarray, depth_range: tuple[float, float]) -> np.ndarray:
+    d = np.asarray(depth, dtype=np.float32)
+    lo, hi = depth_range
+    ok = np.isfinite(d) & (d >= lo) & (d <= hi)
+    return np.where(ok, d, np.float32(0.0)).astype(np.float32, copy=False)
+
+
+# ---- dvo ------------------------------------------------------------------------------------
+
+class _Level:
+    """One pyramid level of a prepared frame.
+
+    gray HxW float32 intensity in [0, 1]; depth HxW float32 metres, 0 = invalid or masked;
+    usable HxW bool (depth valid, not within one pixel of the mask); stack (H*W, 6) float32
+    rows (I, Z, dI/du, dI/dv, dZ/du, dZ/dv) with NaN in Z wherever the pixel must not be used,
+    so that a bilinear sample touching such a pixel comes out NaN and is dropped.
+    """
+
+    def __init__(self, cam: CameraIntrinsics, gray: np.ndarray, depth: np.ndarray, usable: np.ndarray):
+        self.cam = cam
+        self.gray = gray
+        self.depth = depth
+        self.usable = usable
+        h, w = gray.shape
+        gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+        gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+        zn = np.where(usable, depth, np.float32(np.nan))
+        # Sobel spreads NaN over its 3x3 support: depth gradients next to holes or the mask are
+        # unreliable and the sample is dropped rather than trusted.
+        zx = cv2.Sobel(zn, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+        zy = cv2.Sobel(zn, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+        self.stack = cv2.merge([gray, zn, gx, gy, zx, zy]).reshape(h * w, 6)
+        self.selected: tuple[np.ndarray, np.ndarray] | None = None
+
+
+class DvoOdometry(Odometry):
+    """Dense robust photometric + depth odometry (see the module docstring)."""
+
+    method = "dvo"
+
+    def __init__(self, cfg: OdometryConfig, intrinsics: CameraIntrinsics, depth_range=(0.1, 6.0)):
+        self.cfg = cfg
+        self.intrinsics = intrinsics
+        self.depth_range = (float(depth_range[0]), float(depth_range[1]))
+        if self.depth_range[0] >= self.depth_range[1]:
+            raise ConfigError(f"odometry depth range {self.depth_range}: the minimum must be below the maximum")
+        prior = np.zeros(6)
+        if cfg.prior_sigma_rot_deg > 0:
+            prior[:3] = 1.0 / math.radians(cfg.prior_sigma_rot_deg) ** 2
+        if cfg.prior_sigma_trans > 0:
+            prior[3:] = 1.0 / cfg.prior_sigma_trans ** 2
+        self._prior_info = np.diag(prior)
+        self._kernel = np.ones((3, 3), np.uint8)
+
+    # -- preparation --
+
+    def prepare(self, frame: RGBDFrame, mask: np.ndarray | None = None) -> Prepared:
+        cam = self.intrinsics
+        mask = _check_inputs(frame, mask, cam)
+        gray = cv2.cvtColor(np.ascontiguousarray(frame.rgb), cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(1 / 255)
+        depth = _clean_depth(frame.depth, self.depth_range)
+        valid = depth > 0
+        masked = mask.copy()
+        levels = []
+        for lvl in range(self.cfg.levels):
+            if lvl > 0:
+                # 2x2 box averages (INTER_AREA at exactly half size) keep the pixel-centre
+                # convention of CameraIntrinsics.scaled. A coarse pixel is masked when any fine
+                # pixel under it is, and its depth is valid only when all four are (no averaging
+                # across holes).
+                h2, w2 = gray.shape[0] // 2, gray.shape[1] // 2
+                half = (w2, h2)
+                gray = cv2.resize(gray[: 2 * h2, : 2 * w2], half, interpolation=cv2.INTER_AREA)
+                if masked.any():
+                    masked = cv2.resize(masked[: 2 * h2, : 2 * w2].astype(np.float32), half,
+                                        interpolation=cv2.INTER_AREA) > 0.0
+                else:
+                    masked = np.zeros((h2, w2), dtype=bool)
+                vf = cv2.resize(valid[: 2 * h2, : 2 * w2].astype(np.float32), half, interpolation=cv2.INTER_AREA)
+                valid = vf > 0.999
+                depth = np.where(valid, cv2.resize(depth[: 2 * h2, : 2 * w2], half, interpolation=cv2.INTER_AREA),
+                                 np.float32(0.0))
+                cam = cam.scaled(0.5)
+            # Dilate the mask by the 3x3 gradient support, so no gradient or bilinear sample
+            # used in the cost reads a masked pixel.
+            near_mask = cv2.dilate(masked.view(np.uint8), self._kernel).view(bool) if masked.any() else masked
+            usable = valid & ~near_mask
+            levels.append(_Level(cam, gray, np.where(usable, depth, np.float32(0.0)), usable))
+        valid_fraction = float(np.count_nonzero(levels[0].usable)) / levels[0].usable.size
+        return Prepared(self.method, frame.index, frame.timestamp, levels, valid_fraction)
+
+    def _selection(self, level: _Level) -> tuple[np.ndarray, np.ndarray]:
+        """Reference pixels of a level: 3D points (N, 3) float64 and intensities (N,).
+
+        Pixels with valid depth whose intensity gradient exceeds odometry.min_gradient; when
+        there are more than odometry.max_points, odometry.selection picks which to keep.
+        """
+        if level.selected is not None:
+            return level.selected
+        cfg = self.cfg
+        gx = level.stack[:, 2]
+        gy = level.stack[:, 3]
+        mag2 = gx * gx + gy * gy
+        cand = level.usable.reshape(-1) & (mag2 >= np.float32(cfg.min_gradient ** 2))
+        idx = np.flatnonzero(cand)
+        if idx.size > cfg.max_points:
+            if cfg.selection == "strongest":
+                # the max_points strongest gradients (O(n) partition)
+                keep = np.argpartition(mag2[idx], idx.size - cfg.max_points)[idx.size - cfg.max_points:]
+                idx = np.sort(idx[keep])
+            else:
+                # an even raster-order subsample: keeps the spatial spread of all candidates
+                idx = idx[np.linspace(0, idx.size - 1, cfg.max_points).astype(np.int64)]
+        h, w = level.gray.shape
+        v, u = np.divmod(idx, w)
+        z = level.depth.reshape(-1)[idx].astype(np.float64)
+        cam = level.cam
+        pts = np.empty((idx.size, 3))
+        pts[:, 0] = (u - cam.cx) / cam.fx * z
+        pts[:, 1] = (v - cam.cy) / cam.fy * z
+        pts[:, 2] = z
+        level.selected = (pts, level.gray.reshape(-1)[idx].astype(np.float64))
+        return level.selected
+
+    # -- tracking --
+
+    def track(self, ref: Prepared, cur: Prepared, T_init: np.ndarray | None = None) -> OdometryEstimate:
+        if ref.method != self.method or cur.method != self.method:
+            raise ConfigError(f"dvo odometry got frames prepared by {ref.method!r}/{cur.method!r}")
+        cfg = self.cfg
+        T_ref_cur0 = np.eye(4) if T_init is None else np.asarray(T_init, dtype=np.float64)
+        T = inverse(T_ref_cur0)  # T_cur_ref, the variable of the warp
+        T_prior = T.copy()
+        use_prior = T_init is not None and np.any(self._prior_info > 0)
+        Sigma = None
+        total_iters = 0
+        converged = False
+        H = None
+        n_valid = 0
+        n_sel = 0
+        finest = min(cfg.finest_level, cfg.levels - 1)
+        for lvl in range(cfg.levels - 1, finest - 1, -1):
+            pts, intens = self._selection(ref.levels[lvl])
+            n_sel = pts.shape[0]
+            clevel = cur.levels[lvl]
+            if n_sel < 6:
+                continue
+            converged = False
+            prev_cost = np.inf
+            Sigma = None  # the residual scale differs between levels: re-estimate from scratch
+            T_best, H_best, n_best, S_best = T, None, 0, None
+            for _ in range(cfg.iterations):
+                res = self._linearize(T, pts, intens, clevel, Sigma)
+                total_iters += 1
+                if res is None:
+                    break
+                Hl, g, cost_before, cost, n, Sigma_new = res
+                if cost_before > prev_cost * (1.0 + 1e-9):
+                    # The robust cost went up: keep the previous estimate (ICRA Sec. IV-D).
+                    T = T_best
+                    converged = True
+                    break
+                prev_cost = cost
+                T_best, H_best, n_best, S_best = T, Hl, n, Sigma_new
+                Sigma = Sigma_new
+                A = Hl.copy()
+                b = g.copy()
+                if use_prior:
+                    # Constant-velocity prior (ICRA Sec. IV-C): e = log(T T_prior^-1) ~ delta.
+                    e = se3_log(T @ inverse(T_prior))
+                    A += self._prior_info
+                    b += self._prior_info @ e
+                try:
+                    delta = -np.linalg.solve(A, b)
+                except np.linalg.LinAlgError:
+                    break
+                if not np.all(np.isfinite(delta)):
+                    break
+                T = se3_exp(delta) @ T
+                if float(np.linalg.norm(delta)) < cfg.epsilon:
+                    converged = True
+                    break
+            if H_best is not None:
+                H, n_valid = H_best, n_best
+                Sigma = S_best
+        T_ref_cur = inverse(T)
+        return self._verdict(T_ref_cur, T_ref_cur0, H, n_valid, n_sel, Sigma, converged, total_iters, ref, cur)
+
+    def _linearize(self, T: np.ndarray, pts: np.ndarray, intens: np.ndarray, level: _Level, Sigma):
+        """Residuals, weights and normal equations at T_cur_ref for one level.
+
+        Returns (H 6x6, g 6, cost under the given Sigma, cost under the re-estimated Sigma,
+        number of valid pixels, re-estimated Sigma 2x2) or None when too few pixels are valid.
+        The first cost compares this T with the previous one on the same scale.
+        """
+        cfg = self.cfg
+        cam = level.cam
+        h, w = level.gray.shape
+        have = Sigma is not None
+        S0 = np.asarray(Sigma, dtype=np.float64) if have else np.eye(2)
+        out = _kernels()(pts, intens, T[:3, :3].copy(), T[:3, 3].copy(), cam.fx, cam.fy, cam.cx, cam.cy, w, h,
+                         level.stack, S0, have, float(cfg.dof), int(cfg.scale_iterations), bool(cfg.use_depth))
+        H, g, cost_before, cost, n, Sigma_new = out
+        if n < 6:
+            return None
+        return H, g, (cost_before if have else np.inf), cost, int(n), Sigma_new
+
+    def _verdict(self, T_ref_cur, T_init, H, n_valid, n_sel, Sigma, converged, iters, ref, cur) -> OdometryEstimate:
+        cfg = self.cfg
+        info = np.zeros((6, 6))
+        reason = ""
+        residual = float("nan")
+        frac = n_valid / n_sel if n_sel else 0.0
+        if H is None or n_valid == 0:
+            reason = (f"no valid pixels (reference {ref.valid_fraction:.1%}, current {cur.valid_fraction:.1%} "
+                      f"of pixels with valid depth outside the mask)")
+        else:
+            residual = float(math.sqrt(max(Sigma[0, 0], 0.0)))
+            # Right perturbation of T_ref_cur: T_cur_ref' = exp(d) T_cur_ref gives
+            # T_ref_cur' = T_ref_cur exp(-d), so the normal matrix carries over unchanged.
+            info = 0.5 * (H + H.T) * cfg.information_scale
+            eig = np.linalg.eigvalsh(info)
+            if n_valid < cfg.min_valid_points:
+                reason = f"only {n_valid} valid pixels (need {cfg.min_valid_points})"
+            elif frac < cfg.min_valid_fraction:
+                reason = f"only {frac:.1%} of the reference pixels matched (need {cfg.min_valid_fraction:.0%})"
+            elif not np.all(np.isfinite(T_ref_cur)) or eig[0] <= 0 or eig[0] < eig[-1] * 1e-12:
+                reason = "degenerate normal equations (the scene constrains the motion in too few directions)"
+            else:
+                step = inverse(T_init) @ T_ref_cur
+                dt = float(np.linalg.norm(step[:3, 3]))
+                dr = math.degrees(rotation_angle(step[:3, :3]))
+                if dt > cfg.max_step_translation or dr > cfg.max_step_rotation_deg:
+                    reason = f"implausible correction of {dt:.3f} m / {dr:.1f} deg from the initial guess"
+        ok = reason == ""
+        if not np.all(np.isfinite(T_ref_cur)):
+            T_ref_cur = np.asarray(T_init, dtype=np.float64).copy()
+        return OdometryEstimate(T_ref_cur=T_ref_cur, information=info, ok=ok, converged=bool(converged),
+                                residual=residual, valid_fraction=float(frac), iterations=int(iters), reason=reason)
+
+
+# ---- Open3D baselines --------------------------------------------------------------------------
+
+class Open3DOdometry(Odometry):
+    """Open3D's tensor RGB-D odometry (multi-scale), masked by zeroing masked depth.
+
+    Open3D aligns source = current onto target = reference, so its transformation is
+    T_ref_cur. Its information matrix (point-to-point, Open3D's left perturbation in the
+    target frame, rotation first) is moved to the right perturbation by the adjoint:
+    T exp(eps) = exp(Ad_T eps) T, so info_right = Ad_T^T info_left Ad_T.
+    """
+
+    _METHOD_NAMES = {"open3d-hybrid": "Hybrid", "open3d-p2plane": "PointToPlane", "open3d-intensity": "Intensity"}
+
+    def __init__(self, cfg: OdometryConfig, intrinsics: CameraIntrinsics, depth_range=(0.1, 6.0)):
+        import open3d as o3d
+
+        if cfg.method not in self._METHOD_NAMES:
+            raise ConfigError(f"odometry.method {cfg.method!r}: expected one of {', '.join(METHODS)}")
+        self.cfg = cfg
+        self.method = cfg.method
+        self.intrinsics = intrinsics
+        self.depth_range = (float(depth_range[0]), float(depth_range[1]))
+        self._o3d = o3d
+        odo = o3d.t.pipelines.odometry
+        self._method = getattr(odo.Method, self._METHOD_NAMES[cfg.method])
+        self._K = o3d.core.Tensor(intrinsics.K, o3d.core.Dtype.Float64)
+        self._criteria = [odo.OdometryConvergenceCriteria(n) for n in (10, 5, 3)]
+
+    def prepare(self, frame: RGBDFrame, mask: np.ndarray | None = None) -> Prepared:
+        o3d = self._o3d
+        mask = _check_inputs(frame, mask, self.intrinsics)
+        depth = _clean_depth(frame.depth, self.depth_range)
+        depth[mask] = 0.0
+        color = np.ascontiguousarray(frame.rgb.astype(np.float32) * np.float32(1 / 255))
+        rgbd = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3d.core.Tensor(color)),
+                                        o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(depth))))
+        valid_fraction = float(np.count_nonzero(depth > 0)) / depth.size
+        return Prepared(self.method, frame.index, frame.timestamp, [], valid_fraction, data=rgbd)
+
+    def track(self, ref: Prepared, cur: Prepared, T_init: np.ndarray | None = None) -> OdometryEstimate:
+        o3d = self._o3d
+        odo = o3d.t.pipelines.odometry
+        T0 = np.eye(4) if T_init is None else np.asarray(T_init, dtype=np.float64)
+        if ref.valid_fraction == 0.0 or cur.valid_fraction == 0.0:
+            return OdometryEstimate(T0.copy(), np.zeros((6, 6)), ok=False, converged=False, residual=float("nan"),
+                                    valid_fraction=0.0, reason="no valid depth in the reference or current frame")
+        try:
+            result = odo.rgbd_odometry_multi_scale(
+                cur.data, ref.data, self._K, o3d.core.Tensor(T0), 1.0, self.depth_range[1],
+                self._criteria, self._method)
+            T = result.transformation.numpy().astype(np.float64)
+            info_left = odo.compute_odometry_information_matrix(
+                cur.data.depth, ref.data.depth, self._K, result.transformation, 0.07, 1.0,
+                self.depth_range[1]).numpy().astype(np.float64)
+        except RuntimeError as exc:  # Open3D raises RuntimeError when too few correspondences remain
+            return OdometryEstimate(T0.copy(), np.zeros((6, 6)), ok=False, converged=False, residual=float("nan"),
+                                    valid_fraction=0.0, reason=f"Open3D odometry failed ({str(exc).splitlines()[0]})")
+        A = adjoint(T)
+        info = A.T @ info_left @ A * self.cfg.information_scale
+        info = 0.5 * (info + info.T)
+        fitness = float(result.fitness)
+        ok, reason = True, ""
+        if not np.all(np.isfinite(T)):
+            ok, reason, T = False, "non-finite transformation", T0.copy()
+        elif fitness < self.cfg.min_valid_fraction:
+            ok, reason = False, f"only {fitness:.1%} of the pixels matched (need {self.cfg.min_valid_fraction:.0%})"
+        return OdometryEstimate(T, info, ok=ok, converged=True, residual=float(result.inlier_rmse),
+                                valid_fraction=fitness, iterations=0, reason=reason)
+
+
+# ---- the per-iteration kernel (compiled with numba) ---------------------------------------------
+
+def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, have_prev, nu, scale_iters,
+                   use_depth):
+    """One IRLS step of the dvo cost (see the module docstring), in three passes.
+
+    1. warp each reference point (pts (N, 3) float64, ref camera) by (R, t) = T_cur_ref, sample
+       the current level's stack bilinearly, form r = (r_I, r_Z) and its 2x6 Jacobian for the
+       left perturbation q <- exp(delta) q (rotation first): with a = grad^T d pi/dq,
+       dr/d delta = [q x a, a], and for r_Z the row a_Z gets -1 in z (it is minus [q]_z);
+    2. re-estimate the Student-t scale Sigma by ``scale_iters`` fixed-point steps
+       Sigma = 1/n sum w_i r_i r_i^T, w_i = (nu + 2) / (nu + r_i^T Sigma^-1 r_i) (IROS 2013 Sec. III-B);
+    3. accumulate H = sum w J^T Sigma^-1 J and g = sum w J^T Sigma^-1 r.
+
+    Returns (H, g, cost under Sigma_prev, cost under the new Sigma, n valid, new Sigma); the
+    cost is the mean of log(1 + r^T Sigma^-1 r / nu), the t-distribution's negative log-likelihood.
+    A sample whose footprint holds a NaN (invalid depth, or near the mask) is dropped.
+    """
+    N = pts.shape[0]
+    r = np.empty((N, 2))
+    J = np.empty((N, 2, 6))
+    n = 0
+    for k in range(N):
+        X = R[0, 0] * pts[k, 0] + R[0, 1] * pts[k, 1] + R[0, 2] * pts[k, 2] + t[0]
+        Y = R[1, 0] * pts[k, 0] + R[1, 1] * pts[k, 1] + R[1, 2] * pts[k, 2] + t[1]
+        Z = R[2, 0] * pts[k, 0] + R[2, 1] * pts[k, 1] + R[2, 2] * pts[k, 2] + t[2]
+        if Z <= 1e-6:
+            continue
+        zi = 1.0 / Z
+        u = fx * X * zi + cx
+        v = fy * Y * zi + cy
+        if not (u >= 0.0 and v >= 0.0 and u < w - 1.0 and v < h - 1.0):
+            continue
+        x0 = int(u)
+        y0 = int(v)
+        ax = u - x0
+        ay = v - y0
+        i00 = y0 * w + x0
+        w00 = (1.0 - ax) * (1.0 - ay)
+        w01 = ax * (1.0 - ay)
+        w10 = (1.0 - ax) * ay
+        w11 = ax * ay
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        s3 = 0.0
+        s4 = 0.0
+        s5 = 0.0
+        for idx, wt in ((i00, w00), (i00 + 1, w01), (i00 + w, w10), (i00 + w + 1, w11)):
+            s0 += wt * stack[idx, 0]
+            s1 += wt * stack[idx, 1]
+            s2 += wt * stack[idx, 2]
+            s3 += wt * stack[idx, 3]
+            s4 += wt * stack[idx, 4]
+            s5 += wt * stack[idx, 5]
+        if not (np.isfinite(s1) and np.isfinite(s4) and np.isfinite(s5)):
+            continue
+        r[n, 0] = s0 - intens[k]
+        # photometric row: a = (gx fx / Z, gy fy / Z, -(gx fx X + gy fy Y) / Z^2)
+        a0 = s2 * fx * zi
+        a1 = s3 * fy * zi
+        a2 = -(a0 * X + a1 * Y) * zi
+        J[n, 0, 0] = Y * a2 - Z * a1
+        J[n, 0, 1] = Z * a0 - X * a2
+        J[n, 0, 2] = X * a1 - Y * a0
+        J[n, 0, 3] = a0
+        J[n, 0, 4] = a1
+        J[n, 0, 5] = a2
+        if use_depth:
+            r[n, 1] = s1 - Z
+            b0 = s4 * fx * zi
+            b1 = s5 * fy * zi
+            b2 = -(b0 * X + b1 * Y) * zi - 1.0
+            J[n, 1, 0] = Y * b2 - Z * b1
+            J[n, 1, 1] = Z * b0 - X * b2
+            J[n, 1, 2] = X * b1 - Y * b0
+            J[n, 1, 3] = b0
+            J[n, 1, 4] = b1
+            J[n, 1, 5] = b2
+        else:
+            r[n, 1] = 0.0
+            for c in range(6):
+                J[n, 1, c] = 0.0
+        n += 1
+    H = np.zeros((6, 6))
+    g = np.zeros(6)
+    Sigma = Sigma_prev.copy()
+    if n < 6:
+        return H, g, np.inf, np.inf, n, Sigma
+    # cost of this T under the previous scale (for step acceptance)
+    cost_before = np.inf
+    if have_prev:
+        det = Sigma[0, 0] * Sigma[1, 1] - Sigma[0, 1] * Sigma[1, 0]
+        ia, ib, ic = Sigma[1, 1] / det, -Sigma[0, 1] / det, Sigma[0, 0] / det
+        acc = 0.0
+        for k in range(n):
+            m = ia * r[k, 0] ** 2 + 2.0 * ib * r[k, 0] * r[k, 1] + ic * r[k, 1] ** 2
+            acc += np.log1p(m / nu)
+        cost_before = acc / n
+    else:
+        s00 = 0.0
+        s01 = 0.0
+        s11 = 0.0
+        for k in range(n):
+            s00 += r[k, 0] * r[k, 0]
+            s01 += r[k, 0] * r[k, 1]
+            s11 += r[k, 1] * r[k, 1]
+        Sigma[0, 0] = s00 / n + 1e-12
+        Sigma[0, 1] = s01 / n
+        Sigma[1, 0] = s01 / n
+        Sigma[1, 1] = s11 / n + 1e-12
+    if not use_depth:
+        Sigma[0, 1] = 0.0
+        Sigma[1, 0] = 0.0
+        Sigma[1, 1] = 1.0
+    for _ in range(scale_iters):
+        det = Sigma[0, 0] * Sigma[1, 1] - Sigma[0, 1] * Sigma[1, 0]
+        ia, ib, ic = Sigma[1, 1] / det, -Sigma[0, 1] / det, Sigma[0, 0] / det
+        s00 = 0.0
+        s01 = 0.0
+        s11 = 0.0
+        for k in range(n):
+            m = ia * r[k, 0] ** 2 + 2.0 * ib * r[k, 0] * r[k, 1] + ic * r[k, 1] ** 2
+            wk = (nu + 2.0) / (nu + m)
+            s00 += wk * r[k, 0] * r[k, 0]
+            s01 += wk * r[k, 0] * r[k, 1]
+            s11 += wk * r[k, 1] * r[k, 1]
+        Sigma[0, 0] = s00 / n + 1e-12
+        Sigma[0, 1] = s01 / n
+        Sigma[1, 0] = s01 / n
+        Sigma[1, 1] = s11 / n + 1e-12
+        if not use_depth:
+            Sigma[0, 1] = 0.0
+            Sigma[1, 0] = 0.0
+            Sigma[1, 1] = 1.0
+    det = Sigma[0, 0] * Sigma[1, 1] - Sigma[0, 1] * Sigma[1, 0]
+    ia, ib, ic = Sigma[1, 1] / det, -Sigma[0, 1] / det, Sigma[0, 0] / det
+    if not use_depth:
+        ib = 0.0
+        ic = 0.0
+    acc = 0.0
+    for k in range(n):
+        r0 = r[k, 0]
+        r1 = r[k, 1]
+        m = ia * r0 * r0 + 2.0 * ib * r0 * r1 + ic * r1 * r1
+        acc += np.log1p(m / nu)
+        wk = (nu + 2.0) / (nu + m)
+        # W = w Sigma^-1; H += J^T W J, g += J^T W r
+        wa = wk * ia
+        wb = wk * ib
+        wc = wk * ic
+        e0 = wa * r0 + wb * r1
+        e1 = wb * r0 + wc * r1
+        for i in range(6):
+            ji0 = J[k, 0, i]
+            ji1 = J[k, 1, i]
+            p0 = wa * ji0 + wb * ji1
+            p1 = wb * ji0 + wc * ji1
+            g[i] += ji0 * e0 + ji1 * e1
+            for j in range(i, 6):
+                H[i, j] += p0 * J[k, 0, j] + p1 * J[k, 1, j]
+    for i in range(6):
+        for j in range(i):
+            H[i, j] = H[j, i]
+    return H, g, cost_before, acc / n, n, Sigma
+
+
+_KERNEL = None
+
+
+def _kernels():
+    """The compiled kernel; numba is imported and the kernel compiled (or loaded from the
+    on-disk cache) on first use, so importing dynslam stays fast."""
+    global _KERNEL
+    if _KERNEL is None:
+        import numba
+
+        _KERNEL = numba.njit(cache=True, fastmath=False, nogil=True)(_dvo_linearize)
+    return _KERNEL

@@ -1,0 +1,255 @@
+"""dynslam.odometry: exact recovery on rendered frames, masking, failure detection, information."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dynslam.config import OdometryConfig
+from dynslam.errors import ConfigError, InputError
+from dynslam.geometry import inverse, rotation_angle, se3_exp, se3_log
+from dynslam.odometry import _dvo_linearize, _kernels, make_odometry
+from dynslam.types import CameraIntrinsics, RGBDFrame
+
+# Half VGA keeps the tests fast; the method does not depend on the image size.
+CAM = CameraIntrinsics(262.5, 262.5, 159.5, 119.5, 320, 240)
+ROOM = ((-2.0, 2.0), (-1.5, 1.5), (-1.0, 3.0))
+
+
+def _texture(points: np.ndarray, seed: int) -> np.ndarray:
+    """Smooth random texture on 3D points: a sum of 12 random plane waves."""
+    r = np.random.default_rng(seed)
+    out = np.zeros(points.shape[:-1])
+    for k in range(12):
+        f = r.normal(size=3) * r.uniform(2.0, 12.0)
+        out += np.sin(points @ f + r.uniform(0.0, 2 * np.pi)) / (1.0 + 0.3 * k)
+    return out
+
+
+def render_room(T_world_cam: np.ndarray, cam: CameraIntrinsics = CAM, seed: int = 0, index: int = 0,
+                box=None) -> tuple[RGBDFrame, np.ndarray]:
+    """Ray-cast a textured box-shaped room (inside view) and optionally an object.
+
+    box: None or (T_world_obj, half_size, seed): a textured axis-aligned cube in object
+    coordinates. Returns the frame and the object's pixel mask.
+    """
+    v, u = np.mgrid[0:cam.height, 0:cam.width].astype(np.float64)
+    rays = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones_like(u)], -1)  # z = 1: s is depth
+    R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]
+    d = rays @ R.T
+    depth = np.full(u.shape, np.inf)
+    for ax in range(3):
+        for bound in ROOM[ax]:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s = (bound - t[ax]) / d[..., ax]
+            depth = np.minimum(depth, np.where(s > 0, s, np.inf))
+    gray = 0.5 + 0.12 * _texture(t + d * depth[..., None], seed)
+    mask = np.zeros(u.shape, dtype=bool)
+    if box is not None:
+        T_world_obj, half, obj_seed = box
+        T_obj_cam = inverse(T_world_obj) @ T_world_cam
+        o = T_obj_cam[:3, 3]
+        do = rays @ T_obj_cam[:3, :3].T
+        # slab method for the ray/cube intersection
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1 = (-half - o) / do
+            t2 = (half - o) / do
+        tnear = np.nanmax(np.minimum(t1, t2), axis=-1)
+        tfar = np.nanmin(np.maximum(t1, t2), axis=-1)
+        hit = (tnear <= tfar) & (tnear > 0) & (tnear < depth)
+        depth = np.where(hit, tnear, depth)
+        gray = np.where(hit, 0.5 + 0.2 * _texture(o + do * tnear[..., None], obj_seed), gray)
+        mask = hit
+    g8 = (np.clip(gray, 0.0, 1.0) * 255).round().astype(np.uint8)
+    frame = RGBDFrame(index, index / 30.0, np.repeat(g8[..., None], 3, axis=2), depth.astype(np.float32))
+    return frame, mask
+
+
+def _cfg(**kw) -> OdometryConfig:
+    cfg = OdometryConfig()
+    cfg.levels = 3
+    for k, v in kw.items():
+        setattr(cfg, k, v)
+    return cfg
+
+
+def _errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    E = inverse(T_true) @ T_est
+    return float(np.linalg.norm(E[:3, 3])), float(rotation_angle(E[:3, :3]))
+
+
+XI = np.array([0.01, -0.02, 0.005, 0.02, -0.01, 0.03])  # ~1.3 deg, 3.7 cm
+
+
+def test_recovers_known_motion_exactly():
+    odo = make_odometry(_cfg(), CAM)
+    T_true = se3_exp(XI)
+    ref, _ = render_room(np.eye(4))
+    cur, _ = render_room(T_true)
+    est = odo.track(odo.prepare(ref), odo.prepare(cur))
+    dt, dr = _errors(est.T_ref_cur, T_true)
+    assert est.ok and est.converged, est.reason
+    assert dt < 5e-4 and dr < 2e-4, (dt, dr)
+    assert est.valid_fraction > 0.8
+    # The reverse problem gives the inverse motion.
+    back = odo.track(odo.prepare(cur), odo.prepare(ref))
+    dt, dr = _errors(back.T_ref_cur, inverse(T_true))
+    assert dt < 5e-4 and dr < 2e-4, (dt, dr)
+
+
+def test_initial_guess_and_prior_do_not_bias_a_well_constrained_estimate():
+    odo = make_odometry(_cfg(), CAM)
+    T_true = se3_exp(XI)
+    ref, _ = render_room(np.eye(4))
+    cur, _ = render_room(T_true)
+    guess = T_true @ se3_exp(np.array([0.005, -0.004, 0.003, 0.01, 0.01, -0.01]))
+    est = odo.track(odo.prepare(ref), odo.prepare(cur), T_init=guess)
+    dt, dr = _errors(est.T_ref_cur, T_true)
+    assert dt < 5e-4 and dr < 2e-4, (dt, dr)
+
+
+def _moving_box_frames(obj_seed: int, obj_shift: float):
+    """Reference/current frames where a cube moves independently of the camera."""
+    T_true = se3_exp(XI)
+    box_ref = (se3_exp(np.array([0, 0, 0, 0.25, 0.1, 1.6])), 0.35, obj_seed)
+    box_cur = (se3_exp(np.array([0.2, 0.3, 0, 0.25 + obj_shift, 0.1 - obj_shift, 1.6])), 0.35, obj_seed)
+    ref, mref = render_room(np.eye(4), box=box_ref)
+    cur, mcur = render_room(T_true, box=box_cur, index=1)
+    return T_true, ref, mref, cur, mcur
+
+
+def test_masked_pixels_never_enter_the_cost():
+    odo = make_odometry(_cfg(), CAM)
+    T_true, ref, mref, cur, mcur = _moving_box_frames(obj_seed=5, obj_shift=0.15)
+    assert 0.1 < mref.mean() < 0.4 and 0.1 < mcur.mean() < 0.4
+    masked = odo.track(odo.prepare(ref, mref), odo.prepare(cur, mcur))
+    dt, dr = _errors(masked.T_ref_cur, T_true)
+    assert masked.ok and dt < 2e-3 and dr < 1e-3, (dt, dr)
+    # Other content under the same masks (different texture, moved further) changes nothing at all.
+    _, ref2, _, cur2, _ = _moving_box_frames(obj_seed=9, obj_shift=0.15)
+    ref2 = RGBDFrame(0, 0.0, np.where(mref[..., None], 255 - ref2.rgb, ref.rgb), np.where(mref, 0.5, ref.depth))
+    cur2 = RGBDFrame(1, 1 / 30, np.where(mcur[..., None], cur2.rgb // 2, cur.rgb), np.where(mcur, 9.0, cur.depth))
+    again = odo.track(odo.prepare(ref2, mref), odo.prepare(cur2, mcur))
+    np.testing.assert_array_equal(again.T_ref_cur, masked.T_ref_cur)
+    np.testing.assert_array_equal(again.information, masked.information)
+    # Without the mask the moving cube pulls the estimate away.
+    unmasked = odo.track(odo.prepare(ref), odo.prepare(cur))
+    dt_u, dr_u = _errors(unmasked.T_ref_cur, T_true)
+    assert dt_u > 5 * max(dt, 1e-3) or dr_u > 5 * max(dr, 5e-4), (dt_u, dr_u, dt, dr)
+
+
+def test_no_valid_depth_is_a_detected_failure():
+    odo = make_odometry(_cfg(), CAM)
+    ref, _ = render_room(np.eye(4))
+    cur, _ = render_room(se3_exp(XI))
+    empty = RGBDFrame(1, 0.1, cur.rgb, np.zeros_like(cur.depth))
+    for a, b in ((ref, empty), (empty, ref)):
+        est = odo.track(odo.prepare(a), odo.prepare(b))
+        assert not est.ok
+        assert "valid" in est.reason
+        assert np.all(est.information == 0)
+    # An all-dynamic mask is the same failure.
+    full = np.ones(ref.depth.shape, dtype=bool)
+    est = odo.track(odo.prepare(ref), odo.prepare(cur, full))
+    assert not est.ok and "valid" in est.reason
+    # Depth beyond the configured range counts as missing.
+    far = make_odometry(_cfg(), CAM, depth_range=(0.1, 0.5))
+    assert not far.track(far.prepare(ref), far.prepare(cur)).ok
+
+
+def test_textureless_flat_scene_is_not_ok():
+    """A uniform wall constrains only 3 of 6 directions: the verdict must say so, not guess."""
+    odo = make_odometry(_cfg(), CAM)
+    flat = RGBDFrame(0, 0.0, np.full((240, 320, 3), 128, np.uint8), np.full((240, 320), 2.0, np.float32))
+    est = odo.track(odo.prepare(flat), odo.prepare(flat))
+    assert not est.ok
+
+
+def test_information_is_symmetric_positive_definite_and_scales():
+    ref, _ = render_room(np.eye(4))
+    cur, _ = render_room(se3_exp(XI))
+    odo = make_odometry(_cfg(), CAM)
+    est = odo.track(odo.prepare(ref), odo.prepare(cur))
+    info = est.information
+    assert info.shape == (6, 6)
+    np.testing.assert_allclose(info, info.T, rtol=0, atol=1e-9 * np.abs(info).max())
+    assert np.linalg.eigvalsh(info)[0] > 0
+    half = make_odometry(_cfg(information_scale=0.5), CAM).track(odo.prepare(ref), odo.prepare(cur))
+    np.testing.assert_allclose(half.information, 0.5 * info, rtol=1e-9)
+
+
+def test_information_is_the_curvature_of_the_cost_in_the_right_perturbation():
+    """Perturb the result as T_ref_cur exp(eps) along the weakest and strongest eigen-directions
+    of the information: the robust cost must rise about 1/2 eps^T I eps / n in both."""
+    ref_f, _ = render_room(np.eye(4))
+    cur_f, _ = render_room(se3_exp(XI))
+    odo = make_odometry(_cfg(), CAM)
+    ref, cur = odo.prepare(ref_f), odo.prepare(cur_f)
+    est = odo.track(ref, cur)
+    pts, intens = odo._selection(ref.levels[0])
+    level = cur.levels[0]
+
+    def cost(T_ref_cur, Sigma):
+        T = inverse(T_ref_cur)
+        H, g, c_before, c, n, S = _kernels()(pts, intens, T[:3, :3].copy(), T[:3, 3].copy(), level.cam.fx,
+                                             level.cam.fy, level.cam.cx, level.cam.cy, level.gray.shape[1],
+                                             level.gray.shape[0], level.stack, Sigma, True, 5.0, 3, True)
+        return c_before, n, S
+
+    _, n, Sigma = cost(est.T_ref_cur, np.eye(2))
+    c0, n, _ = cost(est.T_ref_cur, Sigma)
+    w, V = np.linalg.eigh(est.information)
+    for k in (0, 5):
+        eps = V[:, k] * 0.5 / np.sqrt(w[k])  # half a standard deviation
+        # the mean of +eps and -eps cancels what remains of the gradient
+        c1 = 0.5 * (cost(est.T_ref_cur @ se3_exp(eps), Sigma)[0] + cost(est.T_ref_cur @ se3_exp(-eps), Sigma)[0])
+        # IRLS curvature of the t cost: d2/de2 mean log(1 + m/nu) ~ (2/(nu+2)) * e^T H e / n at the
+        # optimum, with H = sum w J^T Sigma^-1 J (weights (nu+2)/(nu+m)).
+        predicted = 0.5 * (2.0 / (5.0 + 2.0)) * float(eps @ est.information @ eps) / n
+        assert 0.3 * predicted < c1 - c0 < 3.0 * predicted, (k, c1 - c0, predicted)
+
+
+def test_compiled_kernel_matches_python():
+    ref_f, _ = render_room(np.eye(4))
+    cur_f, _ = render_room(se3_exp(XI))
+    odo = make_odometry(_cfg(), CAM)
+    ref, cur = odo.prepare(ref_f), odo.prepare(cur_f)
+    pts, intens = odo._selection(ref.levels[1])
+    pts, intens = pts[::10].copy(), intens[::10].copy()
+    level = cur.levels[1]
+    T = inverse(se3_exp(XI * 0.8))
+    args = (pts, intens, T[:3, :3].copy(), T[:3, 3].copy(), level.cam.fx, level.cam.fy, level.cam.cx,
+            level.cam.cy, level.gray.shape[1], level.gray.shape[0], level.stack, np.eye(2) * 0.01, True, 5.0, 3,
+            True)
+    fast = _kernels()(*args)
+    slow = _dvo_linearize(*args)
+    assert fast[4] == slow[4] and fast[4] > 100
+    for a, b in zip(fast, slow):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+
+
+def test_bad_inputs_raise():
+    odo = make_odometry(_cfg(), CAM)
+    frame, _ = render_room(np.eye(4))
+    with pytest.raises(InputError, match="dynamic mask"):
+        odo.prepare(frame, np.zeros((10, 10), bool))
+    small = RGBDFrame(0, 0.0, frame.rgb[:100], frame.depth[:100])
+    with pytest.raises(InputError, match="expected"):
+        odo.prepare(small)
+    with pytest.raises(ConfigError, match="pipeline"):
+        make_odometry(_cfg(method="groundtruth"), CAM)
+
+
+def test_open3d_baseline_recovers_motion_and_uses_the_mask():
+    # (point-to-plane alone is degenerate here: the rendered view is mostly one wall)
+    odo = make_odometry(_cfg(method="open3d-hybrid"), CAM)
+    T_true, ref, mref, cur, mcur = _moving_box_frames(obj_seed=5, obj_shift=0.15)
+    est = odo.track(odo.prepare(ref, mref), odo.prepare(cur, mcur))
+    dt, dr = _errors(est.T_ref_cur, T_true)
+    assert est.ok and dt < 2e-3 and dr < 2e-3, (dt, dr)
+    unmasked = odo.track(odo.prepare(ref), odo.prepare(cur))
+    assert _errors(unmasked.T_ref_cur, T_true)[0] > 5 * dt
+    info = est.information
+    assert np.allclose(info, info.T) and np.linalg.eigvalsh(info)[0] > 0
+    empty = RGBDFrame(1, 0.1, cur.rgb, np.zeros_like(cur.depth))
+    assert not odo.track(odo.prepare(ref), odo.prepare(empty)).ok
