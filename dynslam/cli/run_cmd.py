@@ -1,0 +1,53 @@
+"""`dynslam run`: the whole pipeline on one sequence, into one run folder."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "run", help="track, close loops and map one RGB-D sequence",
+        description="Run dynslam on a TUM-layout RGB-D sequence (TUM, Bonn RGB-D Dynamic, or one made by "
+                    "'dynslam synth'). Writes into DIR: trajectory.txt (TUM format, T_world_cam per frame; evo "
+                    "reads it), keyframes.txt, frames.csv, config.yaml (the resolved config), timings.json, "
+                    "loops.json, map_mesh.ply, map_points.ply, map.png, report.md, and metrics.json (ATE/RPE) "
+                    "when the sequence has ground truth.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n"
+               "  dynslam run data/rgbd_dataset_freiburg1_rpy --out runs/rpy\n"
+               "  dynslam run SEQ --out runs/x --set masking.mode=none --set loops.enabled=false\n"
+               "  dynslam run SEQ --out runs/x --config configs/semantic.yaml --save-masks\n"
+               "  dynslam run SEQ --out runs/x --resume      # continue an interrupted run\n"
+               "List every config key with 'dynslam config'.")
+    p.add_argument("sequence", metavar="SEQUENCE", help="sequence folder (rgb.txt, depth.txt, ...)")
+    p.add_argument("--out", required=True, metavar="DIR", help="run folder to write")
+    p.add_argument("--config", metavar="FILE", help="YAML file of config overrides")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
+                   help="override one config key, e.g. --set odometry.method=open3d-p2plane (repeatable)")
+    p.add_argument("--max-frames", type=int, metavar="N", help="process only the first N frames")
+    p.add_argument("--save-masks", action="store_true", help="write each frame's final dynamic mask to DIR/masks/")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run in DIR from its last checkpoint")
+    p.add_argument("--overwrite", action="store_true", help="replace the dynslam outputs already in DIR")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from dynslam.cli.common import print_summary, setup_logging
+    from dynslam.config import load_config
+    from dynslam.errors import ConfigError
+    from dynslam.io.run_folder import prepare_run_folder
+    from dynslam.pipeline import run_sequence
+
+    if args.max_frames is not None and args.max_frames < 1:
+        raise ConfigError(f"--max-frames {args.max_frames}: expected a positive number of frames")
+    setup_logging(args.quiet)
+    cfg = load_config(args.config, args.overrides)
+    prepare_run_folder(args.out, overwrite=args.overwrite, resume=args.resume)
+    summary = run_sequence(args.sequence, args.out, cfg, max_frames=args.max_frames, save_masks=args.save_masks,
+                           resume=args.resume, progress=not args.quiet and sys.stderr.isatty())
+    if not args.quiet:
+        print_summary(args.out, summary)
+    return 0

@@ -1,0 +1,555 @@
+"""The dynslam pipeline: owns the stages and the per-frame loop.
+
+Per frame k (see Pipeline._process):
+  1. read frame k (a worker thread reads frame k+1 and runs detection + semantic masks on it
+     while frame k is tracked: onnxruntime and OpenCV release the GIL);
+  2. first pose estimate against the current keyframe, with the semantic mask;
+  3. model-free motion check with that estimate; moving pixels join the mask; pose re-estimated;
+  4. final mask (temporal carry) and commit: the frame's pose, maybe a new keyframe;
+  5. per new keyframe: pose graph (iSAM2), loop closure, map fusion with the optimised poses.
+Checkpoints are written every ``run.checkpoint_every`` frames so that ``--resume`` continues an
+interrupted run to the same result. All files are written atomically.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import pickle
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dynslam.config import DynSlamConfig, dump_config
+from dynslam.errors import DynSlamError, InputError, TrackingError
+from dynslam.io.files import atomic_open, write_json, write_png, write_text
+from dynslam.io.run_folder import write_marker
+from dynslam.io.tum import TumSequence, write_trajectory
+from dynslam.types import Trajectory
+
+log = logging.getLogger("dynslam")
+
+CHECKPOINT_VERSION = 1
+
+
+@dataclass
+class FrameRecord:
+    """What the run knows about one input frame (kept for every frame; small)."""
+
+    index: int
+    timestamp: float
+    keyframe_id: int  # -1 for a skipped frame
+    T_kf_cur: np.ndarray  # 4x4 pose relative to its keyframe
+    status: str  # ok | lost | skipped | keyframe
+
+
+@dataclass
+class StageTimer:
+    """Wall-clock milliseconds per stage and per frame."""
+
+    samples: dict = field(default_factory=dict)
+
+    def add(self, stage: str, ms: float) -> None:
+        self.samples.setdefault(stage, []).append(float(ms))
+
+    def summary(self) -> dict:
+        out = {}
+        for stage, values in self.samples.items():
+            v = np.asarray(values)
+            out[stage] = {"mean_ms": float(v.mean()), "median_ms": float(np.median(v)),
+                          "max_ms": float(v.max()), "count": int(v.size)}
+        return out
+
+
+class _Clock:
+    def __init__(self, timer: StageTimer, stage: str):
+        self.timer, self.stage = timer, stage
+
+    def __enter__(self):
+        self.t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        self.timer.add(self.stage, (time.perf_counter() - self.t0) * 1000.0)
+        return False
+
+
+def open_sequence(path: str, cfg: DynSlamConfig) -> TumSequence:
+    """Open a sequence folder with the input section of the config."""
+    camera = None if cfg.input.camera == "auto" else cfg.input.camera
+    depth_factor = cfg.input.depth_factor or None
+    return TumSequence(path, intrinsics=camera, depth_factor=depth_factor, max_difference=cfg.input.max_difference)
+
+
+def configure_threads(n: int) -> None:
+    """Keep OpenMP/OpenCV/onnxruntime from oversubscribing the cores (two are easily swamped)."""
+    os.environ.setdefault("OMP_NUM_THREADS", str(max(1, n // 2)))
+    try:
+        import cv2
+
+        cv2.setNumThreads(max(1, n // 2))
+    except Exception:  # pragma: no cover - cv2 is a base dependency
+        pass
+
+
+class Pipeline:
+    """Runs dynslam on one sequence into one run folder."""
+
+    def __init__(self, cfg: DynSlamConfig, sequence: TumSequence, out_dir: str, save_masks: bool = False,
+                 progress: bool = False):
+        self.cfg = cfg
+        self.seq = sequence
+        self.out = os.path.abspath(out_dir)
+        self.save_masks = save_masks
+        self.progress = progress
+        self.cam = sequence.intrinsics
+        self.timer = StageTimer()
+        self.records: list[FrameRecord] = []
+        self.warnings: list[str] = []
+        self.loop_log: dict = {"accepted": [], "rejected": []}
+        self.keyframe_times: dict[int, float] = {}
+        self.keyframe_poses: dict[int, np.ndarray] = {}
+        self.next_index = 0
+        self.elapsed_s = 0.0
+        self._gt = None
+        configure_threads(cfg.run.threads)
+        self._build_stages()
+
+    # ---- stages -------------------------------------------------------------------------------
+
+    def _build_stages(self) -> None:
+        cfg = self.cfg
+        gt_T0 = None
+        if cfg.run.initial_pose == "groundtruth" or cfg.odometry.method == "groundtruth":
+            gt = self.seq.groundtruth_at()
+            if gt is None:
+                raise InputError(os.path.join(self.seq.folder, "groundtruth.txt"),
+                                 "not found (needed by run.initial_pose=groundtruth or odometry.method=groundtruth)")
+            self._gt = gt
+            gt_T0 = gt[0][0] if gt[1][0] else None
+            if gt_T0 is None:
+                raise InputError(os.path.join(self.seq.folder, "groundtruth.txt"),
+                                 "has no pose at the first frame's timestamp")
+        T0 = gt_T0 if cfg.run.initial_pose == "groundtruth" else np.eye(4)
+        if cfg.odometry.method == "groundtruth":
+            self.tracker = GroundTruthTracker(cfg, self._gt[0], self._gt[1])
+        else:
+            from dynslam.tracking import Tracker
+
+            self.tracker = Tracker(cfg, self.cam, T_world_first=T0)
+        self._keyframe = None  # the tracker's current keyframe (dynslam.types.Keyframe)
+        self.masker = None
+        if cfg.masking.mode != "none":
+            from dynslam.masking import Masker
+
+            self.masker = Masker(cfg, self.cam)
+        self.graph = None
+        self.loops = None
+        if cfg.odometry.method != "groundtruth":
+            from dynslam.backend import PoseGraph
+
+            self.graph = PoseGraph(cfg.backend)
+            if cfg.loops.enabled:
+                from dynslam.loops import LoopDetector
+
+                self.loops = LoopDetector(cfg.loops, self.cam)
+        self.map = None
+        if cfg.mapping.enabled:
+            from dynslam.mapping import StaticMap
+
+            self.map = StaticMap(cfg.mapping, self.cam, (cfg.input.min_depth, cfg.input.max_depth))
+
+    # ---- frames -------------------------------------------------------------------------------
+
+    def _read(self, index: int):
+        """Read frame ``index`` and its semantic mask (runs in the worker thread)."""
+        t0 = time.perf_counter()
+        try:
+            frame = self.seq.frame(index)
+        except InputError as exc:
+            return index, None, None, exc, (time.perf_counter() - t0) * 1000.0, 0.0
+        frame = self._clip_depth(frame)
+        t1 = time.perf_counter()
+        semantic = None
+        if self.masker is not None and self.cfg.masking.mode in ("semantic", "semantic+motion"):
+            semantic = self.masker.semantic(frame)
+        return index, frame, semantic, None, (t1 - t0) * 1000.0, (time.perf_counter() - t1) * 1000.0
+
+    def _clip_depth(self, frame):
+        from dataclasses import replace
+
+        d = frame.depth
+        bad = (d < self.cfg.input.min_depth) | (d > self.cfg.input.max_depth) | ~np.isfinite(d)
+        if bad.any():
+            d = np.where(bad, np.float32(0.0), d).astype(np.float32)
+            frame = replace(frame, depth=d)
+        return frame
+
+    # ---- the loop -----------------------------------------------------------------------------
+
+    def run(self, max_frames: int | None = None) -> dict:
+        """Process the sequence (from the checkpoint, if resumed) and write every output."""
+        n = len(self.seq) if max_frames is None else min(len(self.seq), max_frames)
+        write_text(os.path.join(self.out, "config.yaml"), dump_config(self.cfg))
+        write_marker(self.out, "running", sequence=os.path.abspath(self.seq.folder), frames=n)
+        bar = self._progress_bar(n)
+        start = time.perf_counter() - self.elapsed_s
+        executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dynslam-read")
+        try:
+            pending = executor.submit(self._read, self.next_index) if self.next_index < n else None
+            while pending is not None:
+                index, frame, semantic, error, read_ms, sem_ms = pending.result()
+                pending = executor.submit(self._read, index + 1) if index + 1 < n else None
+                t_frame = time.perf_counter()
+                self.timer.add("read", read_ms)
+                if semantic is not None:
+                    self.timer.add("detect+semantic_mask", sem_ms)
+                if error is not None:
+                    self._skip(index, error)
+                else:
+                    self._process(frame, semantic)
+                self.timer.add("frame_total", (time.perf_counter() - t_frame) * 1000.0)
+                self.next_index = index + 1
+                self.elapsed_s = time.perf_counter() - start
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix_str(self._status_text(), refresh=False)
+                if self.next_index % self.cfg.run.checkpoint_every == 0 and self.next_index < n:
+                    self._write_checkpoint()
+        except BaseException:
+            executor.shutdown(wait=True, cancel_futures=True)
+            if self.next_index > 0:
+                self._write_checkpoint()
+                self._write_trajectory_files()
+            write_marker(self.out, "interrupted", next_frame=self.next_index)
+            raise
+        finally:
+            if bar is not None:
+                bar.close()
+        executor.shutdown(wait=True)
+        self.elapsed_s = time.perf_counter() - start
+        summary = self._finish(n)
+        write_marker(self.out, "complete", next_frame=self.next_index, summary=summary)
+        return summary
+
+    def _status_text(self) -> str:
+        fps = self.next_index / max(self.elapsed_s, 1e-9)
+        return f"{fps:.1f} fps, {len(self.keyframe_times)} keyframes, {len(self.loop_log['accepted'])} loops"
+
+    def _progress_bar(self, n: int):
+        if not self.progress:
+            return None
+        from tqdm import tqdm
+
+        return tqdm(total=n, initial=self.next_index, unit="frame", dynamic_ncols=True, desc="dynslam")
+
+    def _skip(self, index: int, error: DynSlamError) -> None:
+        if self.cfg.input.on_bad_frame == "stop":
+            raise error
+        message = f"skipped frame {index}: {error}"
+        log.warning(message)
+        self.warnings.append(message)
+        self.records.append(FrameRecord(index, self.seq.records[index].timestamp, -1, np.eye(4), "skipped"))
+
+    def _process(self, frame, semantic) -> None:
+        cfg = self.cfg
+        mask = None
+        if semantic is not None:
+            mask = semantic.mask
+        # 2. first estimate against the current keyframe
+        with _Clock(self.timer, "odometry"):
+            estimate = self.tracker.estimate(frame, mask)
+        # 3. model-free motion check, then re-estimate with the moving pixels masked
+        motion_mask = None
+        if self.masker is not None and cfg.masking.mode in ("motion", "semantic+motion"):
+            keyframe = self._keyframe
+            if keyframe is not None and estimate.ok:
+                with _Clock(self.timer, "motion_check"):
+                    motion_mask = self.masker.motion(keyframe.frame, keyframe.mask, frame, estimate.T_ref_cur, mask)
+                if motion_mask is not None and motion_mask.any():
+                    mask = motion_mask if mask is None else (mask | motion_mask)
+                    with _Clock(self.timer, "odometry_refine"):
+                        estimate = self.tracker.estimate(frame, mask)
+        # 4. final mask and commit
+        if self.masker is not None:
+            with _Clock(self.timer, "mask_combine"):
+                sem = semantic.mask if semantic is not None else None
+                T_guess = self._world_pose_guess(estimate)
+                mask = self.masker.combine(frame.index, sem, motion_mask, T_guess, depth=frame.depth)
+        step = self.tracker.commit(frame, mask, estimate)
+        status = "lost" if step.lost else ("keyframe" if step.new_keyframe is not None else "ok")
+        self.records.append(FrameRecord(frame.index, frame.timestamp, step.keyframe_id, step.T_kf_cur, status))
+        if self.save_masks:
+            out = np.zeros(frame.depth.shape, np.uint8) if mask is None else (mask.astype(np.uint8) * 255)
+            write_png(os.path.join(self.out, "masks", frame.name + ".png"), out)
+        # 5. keyframe work: graph, loops, map
+        if step.new_keyframe is not None:
+            self._keyframe = step.new_keyframe
+            self._on_keyframe(step)
+
+    def _world_pose_guess(self, estimate) -> np.ndarray:
+        """World pose of the frame being tracked, from the current keyframe (before commit)."""
+        if self._keyframe is None:
+            return np.eye(4)
+        T_world_kf = self.keyframe_poses.get(self._keyframe.id, self._keyframe.T_world_cam)
+        return T_world_kf @ estimate.T_ref_cur
+
+    def _on_keyframe(self, step) -> None:
+        from dataclasses import replace
+
+        kf = step.new_keyframe
+        self.keyframe_times[kf.id] = kf.timestamp
+        self.keyframe_poses[kf.id] = kf.T_world_cam
+        if self.graph is not None:
+            with _Clock(self.timer, "backend"):
+                edge = step.edge
+                if edge is None:
+                    self.graph.add_keyframe(kf.id, kf.T_world_cam)
+                else:
+                    self.graph.add_keyframe(kf.id, kf.T_world_cam, prev_id=edge.prev_id,
+                                            T_prev_cur=edge.T_prev_new, information=edge.information)
+            if self.loops is not None:
+                with _Clock(self.timer, "loops"):
+                    result = self.loops.add_keyframe(kf, refine=self._refine)
+                for loop in result.accepted:
+                    self.graph.add_loop(loop)
+                self.loop_log["accepted"].extend(result.accepted_dicts())
+                self.loop_log["rejected"].extend(result.rejected_dicts())
+            with _Clock(self.timer, "backend"):
+                poses = self.graph.update()
+            self.keyframe_poses.update(poses)
+            self.tracker.set_keyframe_poses(poses)
+            if self.loops is not None:
+                self.loops.update_poses(poses)
+        if self.map is not None:
+            with _Clock(self.timer, "mapping"):
+                self.map.add_keyframe(replace(kf, T_world_cam=self.keyframe_poses[kf.id]))
+                self.map.update_poses(self.keyframe_poses)
+
+    def _refine(self, kf_i, kf_j, T_i_j):
+        """Dense alignment of keyframe j to keyframe i for loop verification (T_ref_cur = T_i_j)."""
+        odo = self.tracker.odometry
+        return odo.track(odo.prepare(kf_i.frame, kf_i.mask), odo.prepare(kf_j.frame, kf_j.mask), T_i_j)
+
+    # ---- outputs ------------------------------------------------------------------------------
+
+    def trajectory(self) -> Trajectory:
+        """One pose per processed (not skipped) frame: optimised keyframe pose @ T_kf_cur."""
+        times, poses = [], []
+        for r in self.records:
+            if r.keyframe_id < 0:
+                continue
+            times.append(r.timestamp)
+            poses.append(self.keyframe_poses[r.keyframe_id] @ r.T_kf_cur)
+        return Trajectory(np.array(times), np.array(poses).reshape(-1, 4, 4), "dynslam")
+
+    def keyframe_trajectory(self) -> Trajectory:
+        ids = sorted(self.keyframe_times)
+        return Trajectory(np.array([self.keyframe_times[i] for i in ids]),
+                          np.array([self.keyframe_poses[i] for i in ids]).reshape(-1, 4, 4), "keyframes")
+
+    def _write_trajectory_files(self) -> None:
+        header = f"dynslam trajectory of {self.seq.folder}: T_world_cam per frame"
+        write_trajectory(os.path.join(self.out, "trajectory.txt"), self.trajectory(), header)
+        write_trajectory(os.path.join(self.out, "keyframes.txt"), self.keyframe_trajectory(),
+                         "dynslam keyframes: T_world_cam (optimised)")
+        with atomic_open(os.path.join(self.out, "frames.csv")) as fh:
+            fh.write("index,timestamp,keyframe_id,status\n")
+            for r in self.records:
+                fh.write(f"{r.index},{r.timestamp:.6f},{r.keyframe_id},{r.status}\n")
+
+    def _finish(self, n: int) -> dict:
+        if self.map is not None:
+            with _Clock(self.timer, "mapping_finalize"):
+                self.map.update_poses(self.keyframe_poses)
+                self.map.finalize()
+                self.map.save(self.out)
+        if self.graph is not None and hasattr(self.graph, "save_g2o"):
+            self.graph.save_g2o(os.path.join(self.out, "pose_graph.g2o"))
+        self._write_trajectory_files()
+        write_json(os.path.join(self.out, "loops.json"), self.loop_log)
+        processed = sum(1 for r in self.records if r.keyframe_id >= 0)
+        timings = {"stages": self.timer.summary(), "frames": len(self.records), "processed_frames": processed,
+                   "wall_s": self.elapsed_s, "fps": len(self.records) / max(self.elapsed_s, 1e-9)}
+        write_json(os.path.join(self.out, "timings.json"), timings)
+        summary = {
+            "frames": len(self.records), "processed": processed,
+            "skipped": sum(1 for r in self.records if r.status == "skipped"),
+            "lost": sum(1 for r in self.records if r.status == "lost"),
+            "keyframes": len(self.keyframe_times), "loops": len(self.loop_log["accepted"]),
+            "fps": timings["fps"], "warnings": self.warnings[:50],
+        }
+        metrics = self._metrics()
+        if metrics is not None:
+            write_json(os.path.join(self.out, "metrics.json"), metrics)
+            summary["ate_rmse"] = metrics["ate"]["rmse"]
+            summary["rpe_trans_rmse"] = metrics["rpe"]["trans_rmse"]
+        if self.map is not None:
+            summary["map"] = self.map.stats()
+        from dynslam.report import write_report
+
+        write_report(self, summary, metrics)
+        self._remove_checkpoint()
+        return summary
+
+    def _metrics(self) -> dict | None:
+        gt = self.seq.groundtruth
+        traj = self.trajectory()
+        if gt is None or len(traj) < 3:
+            return None
+        from dynslam.evaluation import ate, rpe
+
+        try:
+            a = ate(gt, traj, align="se3")
+            r = rpe(gt, traj, delta=1, delta_unit="frames", align="none")
+        except DynSlamError as exc:
+            self.warnings.append(f"no metrics: {exc}")
+            return None
+        return {"ate": a.to_dict(), "rpe": r.to_dict(), "align": "se3", "rpe_delta": "1 frame"}
+
+    # ---- checkpoints --------------------------------------------------------------------------
+
+    def _checkpoint_path(self) -> str:
+        return os.path.join(self.out, "checkpoint", "state.pkl")
+
+    def _state(self) -> dict:
+        return {
+            "version": CHECKPOINT_VERSION,
+            "sequence": os.path.abspath(self.seq.folder),
+            "config": dump_config(self.cfg),
+            "next_index": self.next_index,
+            "elapsed_s": self.elapsed_s,
+            "records": self.records,
+            "warnings": self.warnings,
+            "loop_log": self.loop_log,
+            "keyframe_times": self.keyframe_times,
+            "keyframe_poses": self.keyframe_poses,
+            "keyframe": self._keyframe,
+            "timer": self.timer.samples,
+            **{name: (stage.state_dict() if stage is not None else None) for name, stage in self._stages().items()},
+        }
+
+    def _stages(self) -> dict:
+        """The stateful stages, by checkpoint key."""
+        return {"tracker": self.tracker, "masker": self.masker, "graph": self.graph, "loops": self.loops,
+                "map": self.map}
+
+    def _write_checkpoint(self) -> None:
+        with _Clock(self.timer, "checkpoint"):
+            with atomic_open(self._checkpoint_path(), "wb", encoding=None) as fh:
+                pickle.dump(self._state(), fh, protocol=pickle.HIGHEST_PROTOCOL)
+            self._write_trajectory_files()
+
+    def _remove_checkpoint(self) -> None:
+        try:
+            os.unlink(self._checkpoint_path())
+            os.rmdir(os.path.dirname(self._checkpoint_path()))
+        except OSError:
+            pass
+
+    def resume(self) -> None:
+        """Load the checkpoint of an interrupted run in this run folder."""
+        path = self._checkpoint_path()
+        if not os.path.isfile(path):
+            raise TrackingError(f"{path}: no checkpoint to resume from (the run stopped before its first "
+                                "checkpoint: start it again with --overwrite)")
+        try:
+            with open(path, "rb") as fh:
+                state = pickle.load(fh)
+        except Exception as exc:
+            raise InputError(path, f"unreadable checkpoint ({exc.__class__.__name__})") from None
+        if state.get("version") != CHECKPOINT_VERSION:
+            raise InputError(path, f"checkpoint version {state.get('version')} (expected {CHECKPOINT_VERSION})")
+        if state["config"] != dump_config(self.cfg):
+            raise InputError(path, "the checkpoint was written with another config (resume with the same "
+                                   "--config/--set as the interrupted run)")
+        if state["sequence"] != os.path.abspath(self.seq.folder):
+            raise InputError(path, f"the checkpoint belongs to sequence {state['sequence']}")
+        self.next_index = state["next_index"]
+        self.elapsed_s = state["elapsed_s"]
+        self.records = state["records"]
+        self.warnings = state["warnings"]
+        self.loop_log = state["loop_log"]
+        self.keyframe_times = state["keyframe_times"]
+        self.keyframe_poses = state["keyframe_poses"]
+        self._keyframe = state["keyframe"]
+        self.timer.samples = state["timer"]
+        for name, stage in self._stages().items():
+            if stage is not None:
+                stage.load_state_dict(state[name])
+
+
+def run_sequence(sequence_path: str, out_dir: str, cfg: DynSlamConfig, max_frames: int | None = None,
+                 save_masks: bool = False, resume: bool = False, progress: bool = False) -> dict:
+    """Library entry point of `dynslam run`: open, (resume,) run, return the summary."""
+    seq = open_sequence(sequence_path, cfg)
+    pipeline = Pipeline(cfg, seq, out_dir, save_masks=save_masks, progress=progress)
+    if resume:
+        pipeline.resume()
+    return pipeline.run(max_frames=max_frames)
+
+
+class GroundTruthTracker:
+    """odometry.method = groundtruth: poses from the sequence's ground truth, same keyframe policy.
+
+    Lets mapping (and masking) be judged on their own, with the tracker's interface.
+    """
+
+    def __init__(self, cfg: DynSlamConfig, poses: np.ndarray, valid: np.ndarray):
+        from dynslam.keyframes import KeyframePolicy
+
+        self.policy = KeyframePolicy(cfg.keyframes)
+        self.odometry = None
+        self._poses, self._valid = poses, valid
+        self._kf_poses: dict[int, np.ndarray] = {}
+        self._kf_id = -1
+        self._frames_since = 0
+
+    def estimate(self, frame, mask=None):
+        from dynslam.types import OdometryEstimate
+
+        if not self._valid[frame.index]:
+            return OdometryEstimate(np.eye(4), np.zeros((6, 6)), ok=False, converged=False,
+                                    reason="no ground-truth pose at this frame's timestamp")
+        if self._kf_id < 0:
+            return OdometryEstimate(np.eye(4), np.eye(6), ok=True)
+        from dynslam.geometry import inverse
+
+        T = inverse(self._kf_poses[self._kf_id]) @ self._poses[frame.index]
+        return OdometryEstimate(T, np.eye(6) * 1e6, ok=True)
+
+    def commit(self, frame, mask, estimate):
+        from dynslam.keyframes import KeyframeEdge
+        from dynslam.tracking import TrackStep
+        from dynslam.types import Keyframe
+
+        T_world = self._poses[frame.index]
+        if not estimate.ok:
+            T_kf = np.eye(4) if self._kf_id < 0 else estimate.T_ref_cur
+            return TrackStep(frame.index, frame.timestamp, T_world, T_kf, self._kf_id, None, None, True, estimate)
+        self._frames_since += 1
+        new = self._kf_id < 0 or bool(self.policy.decide(estimate.T_ref_cur, estimate, self._frames_since))
+        if not new:
+            return TrackStep(frame.index, frame.timestamp, T_world.copy(), estimate.T_ref_cur.copy(), self._kf_id,
+                             None, None, False, estimate)
+        prev = self._kf_id
+        self._kf_id += 1
+        self._frames_since = 0
+        self._kf_poses[self._kf_id] = T_world.copy()
+        kf = Keyframe(self._kf_id, frame.index, frame.timestamp, frame, T_world.copy(), mask)
+        edge = None if prev < 0 else KeyframeEdge(prev, self._kf_id, estimate.T_ref_cur.copy(), estimate.information)
+        return TrackStep(frame.index, frame.timestamp, T_world.copy(), np.eye(4), self._kf_id, kf, edge, False,
+                         estimate)
+
+    def set_keyframe_poses(self, poses) -> None:  # ground truth is not corrected
+        pass
+
+    def state_dict(self) -> dict:
+        return {"kf_poses": dict(self._kf_poses), "kf_id": self._kf_id, "frames_since": self._frames_since}
+
+    def load_state_dict(self, state: dict) -> None:
+        self._kf_poses = dict(state["kf_poses"])
+        self._kf_id = int(state["kf_id"])
+        self._frames_since = int(state["frames_since"])
