@@ -27,6 +27,7 @@ consistency step). All randomness is seeded from the keyframe ids, so a resumed 
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import cv2
@@ -340,6 +341,8 @@ class LoopDetector:
         self._keyframes: dict[int, Keyframe] = {}
         self._hypotheses: list[dict] = []  # verified, not yet confirmed loops of recent keyframes
         self._accepted: set[tuple[int, int]] = set()
+        self.last_timing: dict = {}
+        self.bow_ms = 0.0
 
     def __len__(self) -> int:
         return len(self._ids)
@@ -410,34 +413,49 @@ class LoopDetector:
         keyframe j to keyframe i, T_ref_cur = T_i_j). Returns accepted loops (usually confirmed by
         this keyframe, so they may end at an earlier one) and rejected candidates with reasons.
         """
-        kid = int(keyframe.id)
+        if int(keyframe.id) in self._row:
+            raise LoopError(f"keyframe {keyframe.id} was already added to the loop detector")
+        feats = self.features(keyframe.frame, keyframe.mask)
+        return self.add_features(int(keyframe.id), feats, keyframe.T_world_cam, keyframe.timestamp, keyframe,
+                                 refine)
+
+    def add_features(self, kid: int, feats: _Features, T_world_cam: np.ndarray, timestamp: float,
+                     keyframe: Keyframe | None = None, refine=None) -> LoopResult:
+        """``add_keyframe`` after feature extraction (benchmarks feed synthetic features here)."""
         if kid in self._row:
             raise LoopError(f"keyframe {kid} was already added to the loop detector")
         result = LoopResult()
-        feats = self.features(keyframe.frame, keyframe.mask)
         self._row[kid] = len(self._ids)
         self._ids.append(kid)
         self._features[kid] = feats
-        self._poses[kid] = np.asarray(keyframe.T_world_cam, dtype=np.float64).copy()
-        self._times[kid] = float(keyframe.timestamp)
-        self._keyframes[kid] = keyframe
+        self._poses[kid] = np.asarray(T_world_cam, dtype=np.float64).copy()
+        self._times[kid] = float(timestamp)
+        if keyframe is not None:
+            self._keyframes[kid] = keyframe
         result.timestamps = self._times
         if not self.cfg.enabled:
             return result
         if self.vocabulary is None:
             self._train_if_ready()
             return result
+        t_bow = time.perf_counter()
         self._index_keyframe(kid)
+        self.bow_ms = (time.perf_counter() - t_bow) * 1e3
         # Hypotheses older than the consistency window can no longer be confirmed.
         self._hypotheses = [h for h in self._hypotheses
                             if self._row[kid] - self._row[h["j"]] <= self.cfg.consistency_window]
         verified = []
-        for i, score in self._candidates(kid):
+        t0 = time.perf_counter()
+        candidates = self._candidates(kid)
+        t1 = time.perf_counter()
+        for i, score in candidates:
             loop, reason = self._verify(i, kid, refine)
             if loop is None:
                 result.rejected.append(((i, kid), reason))
             else:
                 verified.append(loop)
+        self.last_timing = {"retrieval_ms": (t1 - t0) * 1e3, "verification_ms": (time.perf_counter() - t1) * 1e3,
+                            "candidates": len(candidates)}
         new_hyp = []
         for loop in verified:
             h = {"i": loop.i, "j": loop.j, "T": loop.T_i_j, "loop": loop, "confirmed": False}

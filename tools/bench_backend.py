@@ -140,3 +140,192 @@ def position_ate(gt: np.ndarray, est: np.ndarray) -> float:
 
     t = np.arange(len(gt), dtype=np.float64)
     return ate(Trajectory(t, gt), Trajectory(t, est), align="se3").rmse
+
+
+# ---- parts -------------------------------------------------------------------------------------
+
+def part_graph(args) -> None:
+    """ATE on simulated drift: odometry only, + true loops, + true and injected false loops."""
+    from dynslam.config import BackendConfig
+
+    variants = [
+        ("robust (default: gate + warm start + Cauchy + outlier removal)", BackendConfig()),
+        ("Cauchy only (no gate, no warm start, no removal)",
+         BackendConfig(loop_gate_chi2=0.0, loop_warm_start=False, loop_outlier_chi2=0.0)),
+        ("no kernel (plain least squares)", BackendConfig(robust_kernel="none", loop_gate_chi2=0.0,
+                                                          loop_outlier_chi2=0.0)),
+    ]
+    print(f"\nSimulated pose graphs: {args.keyframes_graph} keyframes, 2 laps, yaw-biased odometry, "
+          f"{args.false_loops} false loops injected\n")
+    print("| seed | back end | ATE odometry (m) | ATE + loops (m) | ATE + loops + false (m) | false / loops |"
+          " mean / max update (ms) |")
+    print("|---|---|---|---|---|---|---|")
+    for seed in args.seeds:
+        for name, cfg in variants:
+            rng = np.random.default_rng(seed)
+            gt = revisiting_trajectory(args.keyframes_graph)
+            meas, info = simulate_odometry(gt, rng)
+            loops = simulate_loops(gt, rng)
+            wrong = false_loops(gt, rng, args.false_loops)
+            _, odo = build_graph(cfg, gt, meas, info, [])
+            _, closed = build_graph(cfg, gt, meas, info, loops)
+            times: list[float] = []
+            _, bad = build_graph(cfg, gt, meas, info, loops + wrong, times=times)
+            a0, a1, a2 = position_ate(gt, odo), position_ate(gt, closed), position_ate(gt, bad)
+            print(f"| {seed} | {name} | {a0:.3f} | {a1:.3f} | {a2:.3f} | {a2 / a1:.2f} | "
+                  f"{1e3 * np.mean(times):.2f} / {1e3 * np.max(times):.1f} |")
+
+
+def synthetic_place_features(n_keyframes: int, rng, per_keyframe: int = 800, laps: float = 3.0):
+    """Features of keyframes on a multi-lap path: each keyframe sees the landmarks near its place.
+
+    Landmarks (3D point + a 256-bit descriptor) are laid on a ring; a keyframe observes the
+    ``per_keyframe`` landmarks nearest its heading, with descriptors corrupted by ~10 % bit
+    flips (as viewpoint changes do to ORB), so revisits share descriptors and words.
+    """
+    from dynslam.loops import _Features
+
+    poses = revisiting_trajectory(n_keyframes, laps=laps)
+    n_land = 20000
+    ang = rng.uniform(0, 2 * np.pi, n_land)
+    land = np.stack([3.5 * np.cos(ang), 3.5 * np.sin(ang), rng.uniform(0.0, 3.0, n_land)], axis=1)
+    land_desc = rng.integers(0, 2**64, size=(n_land, 4), dtype=np.uint64, endpoint=False)
+    out = []
+    for T in poses:
+        pc = (land - T[:3, 3]) @ T[:3, :3]
+        vis = np.nonzero((pc[:, 2] > 0.5) & (np.abs(pc[:, 0]) < pc[:, 2] * 0.6) & (np.abs(pc[:, 1]) < pc[:, 2] * 0.45))[0]
+        vis = vis[np.argsort(pc[vis, 2])[:per_keyframe]]
+        d = land_desc[vis].copy()
+        flips = rng.random((vis.shape[0], 256)) < 0.1
+        d ^= np.packbits(flips, axis=1).view(np.uint64)
+        pts = pc[vis] + rng.normal(0, 0.005, (vis.shape[0], 3))
+        out.append(_Features(d, pts, np.zeros((vis.shape[0], 2), np.float32)))
+    return poses, out
+
+
+def part_speed(args) -> None:
+    """Back-end update and loop query cost at args.keyframes keyframes, vs a brute-force matcher."""
+    import cv2
+
+    from dynslam.config import BackendConfig, LoopConfig
+    from dynslam.loops import LoopDetector
+    from dynslam.types import CameraIntrinsics
+
+    n = args.keyframes
+    rng = np.random.default_rng(0)
+    gt = revisiting_trajectory(n, laps=3.0)
+    meas, info = simulate_odometry(gt, rng)
+    loops = simulate_loops(gt, rng, every=5)
+    times: list[float] = []
+    build_graph(BackendConfig(), gt, meas, info, loops, times=times)
+    t = np.array(times) * 1e3
+    last = t[-100:]
+    print(f"\nBack end at {n} keyframes ({len(loops)} loops, 3 laps)\n")
+    print("| measure | ms |")
+    print("|---|---|")
+    print(f"| update, mean over all keyframes | {t.mean():.2f} |")
+    print(f"| update, mean over the last 100 keyframes | {last.mean():.2f} |")
+    print(f"| update, median / 95th percentile / max | {np.median(t):.2f} / {np.percentile(t, 95):.2f} / {t.max():.1f} |")
+
+    poses, feats = synthetic_place_features(n, rng)
+    cam = CameraIntrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
+    det = LoopDetector(LoopConfig(), cam)
+    retr, ver, bow, found = [], [], [], 0
+    for k, (T, f) in enumerate(zip(poses, feats)):
+        r = det.add_features(k, f, T, float(k))
+        found += len(r.accepted)
+        if det.last_timing:
+            retr.append(det.last_timing["retrieval_ms"])
+            ver.append(det.last_timing["verification_ms"])
+            bow.append(det.bow_ms)
+    # Peer: linear scan, matching the query's descriptors against every keyframe's (what the
+    # index avoids).
+    matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+    q = feats[-1].desc.view(np.uint8)
+    t0 = time.perf_counter()
+    for f in feats[:-det.cfg.skip_recent]:
+        matcher.knnMatch(q, f.desc.view(np.uint8), k=2)
+    brute = (time.perf_counter() - t0) * 1e3
+    r_last = np.array(retr[-100:])
+    b_last = np.array(bow[-100:])
+    v_last = np.array(ver[-100:])
+    print(f"\nLoop query at {n} keyframes (synthetic descriptors, {feats[-1].desc.shape[0]} per keyframe, "
+          f"vocabulary {det.vocabulary.size} words; {found} loops accepted)\n")
+    print("| measure (last 100 keyframes) | ms |")
+    print("|---|---|")
+    print(f"| words + index insert | {b_last.mean():.2f} |")
+    print(f"| retrieval (inverted-index scores, candidates) | {r_last.mean():.2f} |")
+    print(f"| verification of <= {det.cfg.candidates} candidates (match + RANSAC) | {v_last.mean():.2f} |")
+    print(f"| query total (words + retrieval + verification) | {(b_last + r_last + v_last).mean():.2f} |")
+    print(f"| peer: brute-force kNN matching against every keyframe | {brute:.1f} |")
+    print(f"| ratio peer / query total | {brute / (b_last + r_last + v_last).mean():.0f}x |")
+
+
+def part_synth(args) -> None:
+    """Loop detection on rendered `synth room` images; odometry between keyframes simulated
+    (ground-truth relative pose with noise and a yaw bias), so ATE isolates the back end + loops."""
+    from dynslam.config import BackendConfig, LoopConfig
+    from dynslam.geometry import rotation_angle
+    from dynslam.io.tum import TumSequence
+    from dynslam.io.tum import read_mask
+    from dynslam.loops import LoopDetector
+    from dynslam.types import Keyframe
+
+    print("\nRendered sequences (real loop detection on the images; simulated drifting odometry)\n")
+    print("| sequence | keyframes | ATE loops off (m) | ATE loops on (m) | ratio | accepted loops | false accepted |"
+          " rejected candidates | mean add_keyframe (ms) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for folder in args.sequences:
+        seq = TumSequence(folder)
+        gt, valid = seq.groundtruth_at()
+        idx = [k for k in range(0, len(seq), args.every) if valid[k]]
+        rng = np.random.default_rng(0)
+        gtk = gt[idx]
+        meas, info = simulate_odometry(gtk, rng, rot_sigma=0.002, trans_sigma=0.004, rot_bias=0.004)
+        det = LoopDetector(LoopConfig(), seq.intrinsics)
+        loops, false, rejected, ms = [], 0, 0, []
+        import os
+
+        for n, fi in enumerate(idx):
+            f = seq[fi]
+            mask_path = os.path.join(folder, "masks", os.path.basename(f.rgb_path))
+            mask = read_mask(mask_path, f.depth.shape) if os.path.isfile(mask_path) else None
+            T = gtk[n]
+            t0 = time.perf_counter()
+            r = det.add_keyframe(Keyframe(n, fi, f.timestamp, f, T, mask))
+            ms.append((time.perf_counter() - t0) * 1e3)
+            rejected += len(r.rejected)
+            for loop in r.accepted:
+                e = inverse(inverse(gtk[loop.i]) @ gtk[loop.j]) @ loop.T_i_j
+                bad = np.linalg.norm(e[:3, 3]) > 0.2 or np.degrees(rotation_angle(e[:3, :3])) > 10
+                false += int(bad)
+                loops.append(loop)
+        cfg = BackendConfig()
+        _, odo = build_graph(cfg, gtk, meas, info, [])
+        _, closed = build_graph(cfg, gtk, meas, info, loops)
+        a0, a1 = position_ate(gtk, odo), position_ate(gtk, closed)
+        print(f"| {os.path.basename(os.path.normpath(folder))} | {len(idx)} | {a0:.3f} | {a1:.3f} | {a1 / a0:.2f} | "
+              f"{len(loops)} | {false} | {rejected} | {np.mean(ms):.1f} |")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--part", choices=("all", "graph", "speed", "synth"), default="all")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--keyframes-graph", type=int, default=250, help="keyframes of the simulated graphs")
+    parser.add_argument("--false-loops", type=int, default=3, help="false loops injected per run")
+    parser.add_argument("--keyframes", type=int, default=1000, help="keyframes of the speed part")
+    parser.add_argument("--sequences", nargs="*", default=[], help="synth room folders for --part synth")
+    parser.add_argument("--every", type=int, default=10, help="synth part: every Nth frame is a keyframe")
+    args = parser.parse_args(argv)
+    if args.part in ("all", "graph"):
+        part_graph(args)
+    if args.part in ("all", "speed"):
+        part_speed(args)
+    if args.part in ("all", "synth") and args.sequences:
+        part_synth(args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
