@@ -17,8 +17,14 @@ class InputError(DynSlamError):
     def __init__(self, path, message: str, line: int | None = None):
         self.path = str(path)
         self.line = line
+        self.reason = message
         where = f"{self.path}:{line}" if line is not None else self.path
         super().__init__(f"{where}: {message}")
+
+    def __reduce__(self):
+        # Rebuild from the original arguments (the default would pass the formatted message
+        # alone), so the error survives pickling and copying between worker processes.
+        return (type(self), (self.path, self.reason, self.line))
 
 
 class BadFrameError(InputError):
@@ -38,7 +44,9 @@ class BadFrameError(InputError):
         super().__init__(path, message, line)
         self.kind = kind
         self.index = index
-        self.reason = message
+
+    def __reduce__(self):
+        return (type(self), (self.path, self.reason, self.line, self.kind, self.index))
 
 
 class ConfigError(DynSlamError):

@@ -407,3 +407,15 @@ def test_cli_reports_config_errors_in_one_line(args, expected):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("dynslam: error: ") and expected in lines[0], proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_errors_survive_pickling_and_copying():
+    import copy
+    import pickle
+
+    exc = BadFrameError("/seq/depth/1.png", "depth image is uint8", kind="format", index=7)
+    for clone in (pickle.loads(pickle.dumps(exc)), copy.copy(exc)):
+        assert type(clone) is BadFrameError and str(clone) == str(exc)
+        assert (clone.path, clone.kind, clone.index, clone.reason) == (exc.path, "format", 7, exc.reason)
+    line_error = pickle.loads(pickle.dumps(InputError("/seq/rgb.txt", "duplicate timestamp", 12)))
+    assert line_error.line == 12 and str(line_error) == "/seq/rgb.txt:12: duplicate timestamp"
