@@ -419,3 +419,29 @@ def test_errors_survive_pickling_and_copying():
         assert (clone.path, clone.kind, clone.index, clone.reason) == (exc.path, "format", 7, exc.reason)
     line_error = pickle.loads(pickle.dumps(InputError("/seq/rgb.txt", "duplicate timestamp", 12)))
     assert line_error.line == 12 and str(line_error) == "/seq/rgb.txt:12: duplicate timestamp"
+
+
+@pytest.mark.parametrize("damage, expected", [
+    ("no_folder", "sequence folder not found"),
+    ("no_rgb_list", "rgb.txt: file not found"),
+    ("empty_depth_list", "depth.txt: no entries"),
+    ("duplicate_timestamp", "rgb.txt:4: duplicate timestamp"),
+    ("no_pairs", "no rgb/depth pairs within"),
+])
+def test_cli_run_reports_sequence_errors_in_one_line(tmp_path, damage, expected):
+    folder, rgb, _ = make_sequence(tmp_path / "seq", n=3, dt=0.1, with_files=False)
+    if damage == "no_folder":
+        folder = tmp_path / "missing"
+    elif damage == "no_rgb_list":
+        os.remove(folder / "rgb.txt")
+    elif damage == "empty_depth_list":
+        (folder / "depth.txt").write_text("# nothing\n")
+    elif damage == "duplicate_timestamp":
+        write_file_list(str(folder / "rgb.txt"), [rgb[0], (rgb[0][0], rgb[1][1]), rgb[2]], "dup")
+    else:
+        (folder / "depth.txt").write_text("5.0 depth/x.png\n")
+    proc = subprocess.run([sys.executable, "-m", "dynslam", "run", str(folder), "--out", str(tmp_path / "run"),
+                           "--quiet"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("dynslam: error: ") and expected in lines[0], proc.stderr
