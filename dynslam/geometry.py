@@ -191,17 +191,23 @@ def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
 
 
 def slerp(q0: np.ndarray, q1: np.ndarray, alpha: float) -> np.ndarray:
-    """Spherical linear interpolation between unit quaternions (x, y, z, w)."""
+    """Spherical linear interpolation between unit quaternions (x, y, z, w).
+
+    The angle between the quaternions is taken as 2 atan2(|q1 - q0|, |q1 + q0|), which stays
+    accurate for nearly equal quaternions where arccos(q0 . q1) does not; so the exact SLERP
+    formula can be used down to tiny angles (no linear fallback, which is off by ~1e-6 rad at
+    a 3-degree step).
+    """
     q0 = np.asarray(q0, dtype=np.float64) / np.linalg.norm(q0)
     q1 = np.asarray(q1, dtype=np.float64) / np.linalg.norm(q1)
-    dot = float(np.dot(q0, q1))
-    if dot < 0.0:  # take the short way round
-        q1, dot = -q1, -dot
-    if dot > 0.9995:
+    if float(np.dot(q0, q1)) < 0.0:  # take the short way round
+        q1 = -q1
+    theta = 2.0 * float(np.arctan2(np.linalg.norm(q1 - q0), np.linalg.norm(q1 + q0)))
+    if theta < 1e-12:
         q = q0 + alpha * (q1 - q0)
         return q / np.linalg.norm(q)
-    theta = np.arccos(dot)
-    return (np.sin((1 - alpha) * theta) * q0 + np.sin(alpha * theta) * q1) / np.sin(theta)
+    q = (np.sin((1.0 - alpha) * theta) * q0 + np.sin(alpha * theta) * q1) / np.sin(theta)
+    return q / np.linalg.norm(q)
 
 
 def interpolate_poses(timestamps: np.ndarray, poses: np.ndarray, query: np.ndarray,

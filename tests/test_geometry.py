@@ -138,16 +138,17 @@ def test_quaternion_of_each_shepperd_branch():
 # ---- SLERP and interpolation ------------------------------------------------------------------
 
 def test_slerp_turns_at_constant_rate_and_takes_the_short_way(rng):
-    for angle in (1e-4, 0.5, 2.0, 3.1):
+    # 0.01-0.06 rad steps are where a linear (nlerp) shortcut would be off by up to 1e-6 rad.
+    for angle in (1e-9, 1e-4, 0.01, 0.05, 0.06, 0.5, 2.0, 3.1):
         a = random_axis(rng)
         R0 = random_rotation(rng)
         q0 = g.matrix_to_quat_xyzw(R0)
         q1 = g.matrix_to_quat_xyzw(R0 @ g.so3_exp(a * angle))
         for alpha in (0.0, 0.25, 0.5, 0.9, 1.0):
             expected = R0 @ g.so3_exp(a * angle * alpha)
-            np.testing.assert_allclose(g.quat_xyzw_to_matrix(g.slerp(q0, q1, alpha)), expected, atol=1e-9)
+            np.testing.assert_allclose(g.quat_xyzw_to_matrix(g.slerp(q0, q1, alpha)), expected, atol=1e-13)
             # -q1 is the same rotation: the result must not take the long way round.
-            np.testing.assert_allclose(g.quat_xyzw_to_matrix(g.slerp(q0, -q1, alpha)), expected, atol=1e-9)
+            np.testing.assert_allclose(g.quat_xyzw_to_matrix(g.slerp(q0, -q1, alpha)), expected, atol=1e-13)
 
 
 def test_interpolate_poses_follows_a_constant_twist(rng):
