@@ -1,0 +1,199 @@
+"""The whole pipeline on small generated sequences: outputs, resume, bad frames, run folders."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from dynslam.config import load_config
+from dynslam.errors import DynSlamError
+from dynslam.io.run_folder import prepare_run_folder
+from dynslam.io.tum import read_trajectory
+from dynslam.pipeline import Pipeline, open_sequence, run_sequence
+
+FAST = ["mapping.voxel_size=0.04", "run.threads=1"]
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    """A small synthetic room (160x120, 48 frames, a loop, one mover) with exact ground truth."""
+    from dynslam.synth import generate_room
+
+    out = tmp_path_factory.mktemp("seq") / "room"
+    generate_room(str(out), frames=48, loop=True, movers=1, seed=7, scale=0.25)
+    return str(out)
+
+
+def _run(seq, out, overrides, **kw):
+    cfg = load_config(None, FAST + overrides)
+    prepare_run_folder(out, overwrite=True)
+    return run_sequence(seq, out, cfg, **kw)
+
+
+def test_groundtruth_poses_give_zero_ate_and_valid_outputs(room, tmp_path):
+    out = str(tmp_path / "run")
+    summary = _run(room, out, ["odometry.method=groundtruth", "masking.mode=none"], save_masks=True)
+    assert summary["frames"] == 48 and summary["skipped"] == 0 and summary["lost"] == 0
+    traj = read_trajectory(os.path.join(out, "trajectory.txt"))
+    gt = read_trajectory(os.path.join(room, "groundtruth.txt"))
+    assert len(traj) == 48
+    # Ground-truth poses pass through keyframes and relative poses unchanged.
+    from dynslam.evaluation import ate
+
+    assert ate(gt, traj, align="none").rmse < 1e-6
+    metrics = json.load(open(os.path.join(out, "metrics.json")))
+    assert metrics["ate"]["pairs"] == 48 and metrics["ate"]["rmse"] < 1e-6
+    assert set(metrics["rpe"]) >= {"trans_rmse", "rot_rmse_deg", "pairs"}
+    timings = json.load(open(os.path.join(out, "timings.json")))
+    assert timings["frames"] == 48 and timings["fps"] > 0
+    assert "odometry" in timings["stages"]
+    assert len(os.listdir(os.path.join(out, "masks"))) == 48
+    import open3d as o3d
+
+    mesh = o3d.io.read_triangle_mesh(os.path.join(out, "map_mesh.ply"))
+    assert len(mesh.triangles) > 1000 and mesh.has_vertex_colors()
+    pcd = o3d.io.read_point_cloud(os.path.join(out, "map_points.ply"))
+    assert len(pcd.points) > 1000 and pcd.has_colors()
+    report = open(os.path.join(out, "report.md")).read()
+    assert "ATE RMSE" in report and "map.png" in report
+    assert json.load(open(os.path.join(out, "run.json")))["status"] == "complete"
+    # The checkpoint is removed once the run is complete.
+    assert not os.path.exists(os.path.join(out, "checkpoint"))
+
+
+def test_dvo_tracks_the_room(room, tmp_path):
+    out = str(tmp_path / "run")
+    summary = _run(room, out, ["masking.mode=motion", "mapping.enabled=false"])
+    assert summary["lost"] == 0
+    # 48 frames, 1.6 s of a handheld path: the dense tracker must stay within a few cm.
+    assert summary["ate_rmse"] < 0.05
+
+
+def test_interrupted_run_resumes_to_the_same_trajectory(room, tmp_path, monkeypatch):
+    overrides = ["masking.mode=motion", "run.checkpoint_every=10", "mapping.voxel_size=0.05"]
+    full = str(tmp_path / "full")
+    _run(room, full, overrides)
+    part = str(tmp_path / "part")
+
+    calls = {"n": 0}
+    original = Pipeline._process
+
+    def dying(self, frame, semantic):
+        calls["n"] += 1
+        if calls["n"] == 27:
+            raise KeyboardInterrupt
+        return original(self, frame, semantic)
+
+    monkeypatch.setattr(Pipeline, "_process", dying)
+    with pytest.raises(KeyboardInterrupt):
+        _run(room, part, overrides)
+    monkeypatch.setattr(Pipeline, "_process", original)
+    marker = json.load(open(os.path.join(part, "run.json")))
+    assert marker["status"] == "interrupted" and marker["next_frame"] == 26
+    # What the interrupted run wrote is valid: its trajectory so far reads back.
+    assert len(read_trajectory(os.path.join(part, "trajectory.txt"))) == 26
+    cfg = load_config(None, FAST + overrides)
+    prepare_run_folder(part, resume=True)
+    run_sequence(room, part, cfg, resume=True)
+    a = read_trajectory(os.path.join(full, "trajectory.txt"))
+    b = read_trajectory(os.path.join(part, "trajectory.txt"))
+    assert len(a) == len(b) == 48
+    np.testing.assert_allclose(b.poses, a.poses, atol=1e-9, rtol=0)
+    assert open(os.path.join(full, "keyframes.txt")).read() == open(os.path.join(part, "keyframes.txt")).read()
+
+
+def test_killed_process_resumes_to_the_same_trajectory(room, tmp_path):
+    """SIGKILL (no chance to clean up) after a checkpoint; --resume must finish identically."""
+    args = ["--set", "masking.mode=motion", "--set", "run.checkpoint_every=8", "--set", "mapping.enabled=false",
+            "--set", "run.threads=1", "--quiet"]
+    cmd = [sys.executable, "-m", "dynslam", "run", room]
+    full = str(tmp_path / "full")
+    subprocess.run(cmd + ["--out", full] + args, check=True, timeout=600)
+    part = str(tmp_path / "part")
+    proc = subprocess.Popen(cmd + ["--out", part] + args)
+    ckpt = os.path.join(part, "checkpoint", "state.pkl")
+    deadline = time.time() + 300
+    while not os.path.exists(ckpt) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert os.path.exists(ckpt), "the run ended before its first checkpoint"
+    # Every file present after the kill is complete: no temporary files are left behind
+    # under their final names, and the trajectory reads back.
+    if os.path.exists(os.path.join(part, "trajectory.txt")):
+        read_trajectory(os.path.join(part, "trajectory.txt"))
+    subprocess.run(cmd + ["--out", part, "--resume"] + args, check=True, timeout=600)
+    a = read_trajectory(os.path.join(full, "trajectory.txt"))
+    b = read_trajectory(os.path.join(part, "trajectory.txt"))
+    np.testing.assert_allclose(b.poses, a.poses, atol=1e-9, rtol=0)
+    assert np.array_equal(a.timestamps, b.timestamps)
+
+
+def test_resume_refuses_another_config(room, tmp_path, monkeypatch):
+    part = str(tmp_path / "part")
+    original = Pipeline._process
+
+    def dying(self, frame, semantic):
+        if frame.index == 12:
+            raise KeyboardInterrupt
+        return original(self, frame, semantic)
+
+    monkeypatch.setattr(Pipeline, "_process", dying)
+    with pytest.raises(KeyboardInterrupt):
+        _run(room, part, ["odometry.method=groundtruth", "mapping.enabled=false"])
+    monkeypatch.setattr(Pipeline, "_process", original)
+    cfg = load_config(None, FAST + ["odometry.method=groundtruth", "mapping.enabled=true"])
+    with pytest.raises(DynSlamError, match="another config"):
+        run_sequence(room, part, cfg, resume=True)
+
+
+def test_bad_frame_is_skipped_and_counted_or_stops(room, tmp_path):
+    seq = tmp_path / "broken"
+    shutil.copytree(room, seq)
+    first = sorted(os.listdir(seq / "depth"))[5]
+    (seq / "depth" / first).write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    out = str(tmp_path / "run")
+    summary = _run(str(seq), out, ["odometry.method=groundtruth", "masking.mode=none", "mapping.enabled=false"])
+    assert summary["skipped"] == 1 and summary["frames"] == 48
+    assert len(read_trajectory(os.path.join(out, "trajectory.txt"))) == 47
+    assert "skipped frame 5" in open(os.path.join(out, "report.md")).read()
+    with pytest.raises(DynSlamError, match=first):
+        _run(str(seq), str(tmp_path / "run2"),
+             ["odometry.method=groundtruth", "masking.mode=none", "mapping.enabled=false", "input.on_bad_frame=stop"])
+
+
+def test_cli_errors_are_one_line(room, tmp_path):
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "thesis.tex").write_text("keep me")
+    cmd = [sys.executable, "-m", "dynslam", "run", room, "--quiet"]
+    cases = [
+        (cmd + ["--out", str(foreign)], 1, "not a dynslam run"),
+        (cmd + ["--out", str(tmp_path / "x"), "--set", "odometry.metod=dvo"], 1, "odometry.method"),
+        (cmd + ["--out", str(tmp_path / "x"), "--set", "mapping.voxel_size=-1"], 1, "minimum"),
+        ([sys.executable, "-m", "dynslam", "run", str(tmp_path / "nope"), "--out", str(tmp_path / "y")], 1,
+         "sequence folder not found"),
+        ([sys.executable, "-m", "dynslam", "run", room], 2, "--out"),
+    ]
+    for argv, code, text in cases:
+        p = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+        assert p.returncode == code, (argv, p.stderr)
+        assert text in p.stderr
+        assert "Traceback" not in p.stderr
+        if code == 1:
+            assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert (foreign / "thesis.tex").read_text() == "keep me"
+
+
+def test_open_sequence_uses_input_config(room):
+    cfg = load_config(None, ["input.camera=freiburg2"])
+    seq = open_sequence(room, cfg)
+    assert seq.intrinsics.fx == pytest.approx(520.9)
