@@ -72,17 +72,21 @@ class MaskingConfig:
                                        min=0.0)
     motion_search_px: int = _f(1, "the reference depth compared is the nearest within this radius (pixels at "
                                   "motion_scale), so small pose errors do not look like motion", min=0)
+    motion_mad_factor: float = _f(3.0, "the depth threshold is at least this many robust standard deviations of "
+                                       "the frame's residuals (0 = fixed threshold only)", min=0.0)
     motion_intensity_threshold: float = _f(0.15, "intensity residual (0..1) that, with half the depth "
                                                  "residual, also marks motion (0 = depth only)", min=0.0, max=1.0)
-    motion_min_area: float = _f(0.002, "moving regions smaller than this fraction of the image are noise",
+    motion_min_area: float = _f(0.0005, "moving regions smaller than this fraction of the image are noise",
                                 min=0.0, max=1.0)
-    motion_grow_max: float = _f(12.0, "a moving seed grown over its depth region may grow at most this many "
+    motion_grow_max: float = _f(6.0, "a moving seed grown over its depth region may grow at most this many "
                                       "times its area", min=1.0)
+    motion_confirm: bool = _f(True, "a moving region that touches neither the semantic mask nor an earlier "
+                                    "region joins the final mask only when seen again in the next frame")
     carry_frames: int = _f(5, "a region not observed again is carried (warped) for at most this many frames",
                            min=0)
     carry_overlap: float = _f(0.3, "a carried region counts as observed again when this fraction of it is "
                                    "covered by the new observations", min=0.0, max=1.0)
-    carry_dilate_px: int = _f(3, "carried regions grow by this many pixels per frame since last seen", min=0)
+    carry_dilate_px: int = _f(2, "carried regions grow by this many pixels per frame since last seen", min=0)
 
 
 @dataclass
@@ -172,6 +176,8 @@ class BackendConfig:
                                "is not added (0 = no gate)", min=0.0)
     loop_warm_start: bool = _f(True, "solve with new loops at full (Gaussian) weight before switching on their "
                                "robust kernel (else a true loop after long drift looks like an outlier)")
+    warm_start_chi2: float = _f(9.0, "a new loop whose squared whitened residual at the current estimate is "
+                                "at most this already agrees: it skips the gate and the warm start", min=0.0)
     loop_outlier_chi2: float = _f(40.0, "after optimising, a loop whose squared whitened residual is above this is "
                                   "removed from the graph (0 = keep every loop)", min=0.0)
     odometry_information_scale: float = _f(0.05, "multiplies the information the odometry reports (dense "

@@ -331,18 +331,26 @@ class Masker:
         # Positive residual: the current point lies in front of what the reference camera saw.
         r = np.where(valid, np.where(valid, d_meas, 0.0) - Zr, 0.0)
         thr = cfg.motion_depth_threshold + cfg.motion_depth_quadratic * Zr * Zr
+        if cfg.motion_mad_factor > 0 and np.count_nonzero(valid) > 100:
+            # Residuals must stay large RELATIVE to the frame's: when the first pose estimate is
+            # off, static pixels have large residuals too, and the threshold rises with them
+            # (robust scale: 1.4826 x the median absolute residual, Hampel 1974).
+            rv = r[valid]
+            scale = 1.4826 * float(np.median(np.abs(rv - np.median(rv))))
+            thr = np.maximum(thr, cfg.motion_mad_factor * scale)
         flags = r > thr
         if cfg.motion_intensity_threshold > 0:
             g = self._small(cur_frame.gray, nearest=False)
             g_ref = self._small(ref_frame.gray, nearest=False)
             dI = np.abs(g - g_ref[v, u])
             flags |= (r > 0.5 * thr) & (dI > cfg.motion_intensity_threshold) & valid
+        static = valid & ~flags
         flags = cv2.morphologyEx(flags.view(np.uint8), cv2.MORPH_OPEN, _disk(1))
         n, labels, stats, _ = cv2.connectedComponentsWithStats(flags, connectivity=8)
-        # Verified static: compared, and the residual is small. A mover's region never grows over
-        # these (a person's feet touch the floor at the same depth, but the floor matches the
-        # reference view and the person does not).
-        static = valid & (np.abs(r) < 0.5 * thr)
+        # ``static``: compared and not flagged. A mover's region never grows over these (a
+        # person's feet touch the floor at the same depth, but the floor matches the reference
+        # view); it grows over the pixels that could not be compared (the reference's own mask,
+        # missing depth) and over flags the opening removed.
         static_full = None
         out = np.zeros((H, W), bool)
         min_area = cfg.motion_min_area * h * w
@@ -350,7 +358,12 @@ class Masker:
         for k in range(1, n):
             if stats[k, cv2.CC_STAT_AREA] < min_area:
                 continue
+            bw_k, bh_k = stats[k, cv2.CC_STAT_WIDTH], stats[k, cv2.CC_STAT_HEIGHT]
+            if stats[k, cv2.CC_STAT_AREA] < 0.2 * bw_k * bh_k:
+                continue  # a thin diagonal band: the trace of a pose error along a depth edge
             seed = labels == k
+            if np.median(r[seed]) < 1.5 * np.median(thr[seed] if np.ndim(thr) else thr):
+                continue  # barely above the threshold: noise or a small pose error
             zs = z[seed]
             d_med = float(np.median(zs))
             # Depth-consistent: one object, not a smear across depth edges.
@@ -394,46 +407,75 @@ class Masker:
         """The final mask of frame ``frame_index``: observations plus regions carried over misses.
 
         Call in frame order. ``depth`` (the frame's depth, metres) lets carried regions be warped
-        by the camera motion in 3-D; without it they are carried unwarped.
+        by the camera motion in 3-D; without it they are carried unwarped. With
+        ``masking.motion_confirm`` a moving region that neither touches the semantic mask nor a
+        region of the previous frames is held back one frame: real movers persist, the residue
+        of one bad pose estimate does not.
         """
         H, W = self._shape
-        obs = np.zeros((H, W), bool)
+        masks = []
         for m in (semantic_mask, motion_mask):
-            if m is not None:
-                if m.shape != (H, W):
-                    raise InputError(f"frame {frame_index}", f"mask is {m.shape[1]}x{m.shape[0]}, expected {W}x{H}")
-                obs |= m
+            if m is not None and m.shape != (H, W):
+                raise InputError(f"frame {frame_index}", f"mask is {m.shape[1]}x{m.shape[0]}, expected {W}x{H}")
+            masks.append(np.zeros((H, W), bool) if m is None else m)
+        sem, mot = masks
         if self.cfg.mode == "none":
-            return obs
+            return sem | mot
+        cfg = self.cfg
         gap = 1 if self._last_index is None else max(1, int(frame_index) - self._last_index)
         self._last_index = int(frame_index)
         T_world_cam = np.asarray(T_world_cam, dtype=np.float64)
-        obs_small = self._small(obs.view(np.uint8), nearest=True).astype(bool)
+        sem_small = self._small(sem.view(np.uint8), nearest=True).astype(bool)
+        mot_small = self._small(mot.view(np.uint8), nearest=True).astype(bool)
         z_small = self._small(depth, nearest=True) if depth is not None else None
-        carried = np.zeros((H, W), bool)
-        kept = []
+        # 1. the earlier regions, warped into this camera
+        warped_tracks = []
         for tr in self._tracks:
             age = tr["age"] + gap
-            if age > self.cfg.carry_frames:
+            if age > (cfg.carry_frames if tr["confirmed"] else 2):
                 continue
             warped, zbuf = self._warp_track(tr, T_world_cam)
+            if warped.any():
+                warped_tracks.append((tr, age, warped, zbuf))
+        # 2. moving regions: confirmed by the semantic mask or by an earlier region
+        mot_ok = mot_small
+        if cfg.motion_confirm and mot_small.any():
+            support = sem_small.copy()
+            for _, age, warped, _ in warped_tracks:
+                support |= _dilate(warped, 1 + age)
+            n, labels = cv2.connectedComponents(mot_small.view(np.uint8), connectivity=8)
+            good = np.unique(labels[support & mot_small])
+            mot_ok = np.isin(labels, good[good > 0])
+            up = cv2.resize(mot_ok.view(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
+            mot = mot & _dilate(up, int(np.ceil(W / mot_ok.shape[1])))
+        obs = sem | mot
+        obs_small = sem_small | mot_ok
+        # 3. confirmed regions not observed again are carried
+        carried = np.zeros((H, W), bool)
+        kept = []
+        for tr, age, warped, zbuf in warped_tracks:
+            if not tr["confirmed"]:
+                continue
             area = int(warped.sum())
-            if area == 0:
-                continue  # left the view
-            if (warped & obs_small).sum() >= self.cfg.carry_overlap * area:
+            if (warped & obs_small).sum() >= cfg.carry_overlap * area:
                 continue  # observed again this frame: a new track replaces it below
             if z_small is not None:
                 # The object has left the places where the wall behind it is now visible.
-                behind = (z_small > 0) & (z_small > zbuf + self.cfg.depth_band)
-                warped &= ~behind
+                behind = (z_small > 0) & (z_small > zbuf + cfg.depth_band)
+                warped = warped & ~behind
             grown = cv2.resize(warped.view(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
-            carried |= _dilate(grown, self.cfg.margin_px + self.cfg.carry_dilate_px * age)
+            carried |= _dilate(grown, cfg.margin_px + cfg.carry_dilate_px * age)
             kept.append(dict(tr, age=age))
-        self._tracks = kept + self._new_tracks(obs_small, z_small, T_world_cam)
+        # 4. this frame's regions become tracks; held-back moving regions wait for confirmation
+        self._tracks = (kept + self._new_tracks(obs_small, z_small, T_world_cam, True)
+                        + self._new_tracks(mot_small & ~mot_ok, z_small, T_world_cam, False))
         return obs | carried
 
-    def _new_tracks(self, obs_small: np.ndarray, z_small: np.ndarray | None, T_world_cam: np.ndarray) -> list[dict]:
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(obs_small.view(np.uint8), connectivity=8)
+    def _new_tracks(self, obs_small: np.ndarray, z_small: np.ndarray | None, T_world_cam: np.ndarray,
+                    confirmed: bool) -> list[dict]:
+        if not obs_small.any():
+            return []
+        n, labels = cv2.connectedComponents(obs_small.view(np.uint8), connectivity=8)
         tracks = []
         for k in range(1, n):
             sel = labels == k
@@ -446,7 +488,7 @@ class Masker:
             else:
                 zs = np.zeros(vs.size, np.float32)
             tracks.append({"uv": np.stack([us, vs], axis=1).astype(np.int16), "z": zs.astype(np.float32),
-                           "T_world_cam": T_world_cam.copy(), "age": 0})
+                           "T_world_cam": T_world_cam.copy(), "age": 0, "confirmed": bool(confirmed)})
         return tracks
 
     def _warp_track(self, tr: dict, T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -488,7 +530,7 @@ class Masker:
         return {
             "last_index": -1 if self._last_index is None else int(self._last_index),
             "tracks": [{"uv": t["uv"].copy(), "z": t["z"].copy(), "T_world_cam": t["T_world_cam"].copy(),
-                        "age": int(t["age"])} for t in self._tracks],
+                        "age": int(t["age"]), "confirmed": bool(t["confirmed"])} for t in self._tracks],
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -496,7 +538,7 @@ class Masker:
             last = int(state["last_index"])
             tracks = [{"uv": np.asarray(t["uv"], np.int16).reshape(-1, 2), "z": np.asarray(t["z"], np.float32),
                        "T_world_cam": np.asarray(t["T_world_cam"], np.float64).reshape(4, 4),
-                       "age": int(t["age"])} for t in state["tracks"]]
+                       "age": int(t["age"]), "confirmed": bool(t["confirmed"])} for t in state["tracks"]]
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError("masker state", f"not a Masker.state_dict() ({exc})") from None
         self._last_index = None if last < 0 else last

@@ -226,3 +226,37 @@ def test_errors(data, tmp_path):
         masker.motion(small, None, small, np.eye(4))
     with pytest.raises(InputError, match="not a Masker.state_dict"):
         masker.load_state_dict({"tracks": []})
+
+
+def test_motion_regions_need_confirmation(data):
+    seq, poses, person, _ = data
+    masker = make_masker(seq, mode="motion")
+    frame, true = paste(seq[120], person, 250, 150, 230, 0.75)
+    # A moving region seen once, touching nothing earlier, is held back ...
+    first = masker.combine(120, None, true, poses[120], depth=frame.depth)
+    assert not first.any()
+    # ... and joins the mask when it is seen again in the next frame.
+    frame2, true2 = paste(seq[121], person, 254, 150, 230, 0.75)
+    second = masker.combine(121, None, true2, poses[121], depth=frame2.depth)
+    r, p = recall_precision(second, true2)
+    assert r > 0.97 and p > 0.8
+    # Without confirmation it is taken at once.
+    eager = make_masker(seq, mode="motion", motion_confirm=False)
+    r, _ = recall_precision(eager.combine(120, None, true, poses[120], depth=frame.depth), true)
+    assert r > 0.97
+
+
+def test_semantic_config_file_builds_a_masker(data, monkeypatch):
+    from conftest import REPO, SHARED_DATA
+    from dynslam.config import load_config
+
+    seq, _, _, model = data
+    # The model path in the file is relative to the working directory (the repository root),
+    # pointing at ../shared/data; the test's shared data may live elsewhere, so override it.
+    cfg = load_config(str(REPO / "configs" / "semantic.yaml"), [f"detection.model={model}"])
+    assert cfg.masking.mode == "semantic+motion" and cfg.detection.format == "fastestv2"
+    masker = Masker(cfg, seq.intrinsics)
+    assert masker.use_semantic and masker.use_motion
+    if (SHARED_DATA / "models").resolve() == (REPO.parent / "shared" / "data" / "models").resolve():
+        monkeypatch.chdir(REPO)
+        assert Masker(load_config(str(REPO / "configs" / "semantic.yaml")), seq.intrinsics).detector is not None

@@ -1,0 +1,334 @@
+#!/usr/bin/env python
+"""Benchmark of the masking stage (issue 5): mask quality, time per frame, and ATE per masking.mode.
+
+Sequences: either given (``--sequence DIR``, e.g. made by ``dynslam synth people``; they need
+masks/ with the true dynamic masks) or made here (``--seeds``): real people cut-outs
+(shared people/person_01.png) pasted into freiburg1_rpy as billboards that walk in the WORLD
+(back and forth along a random horizontal line), projected with the ground-truth camera poses,
+drawn only where they are in front of the scene, with their depth; masks/ holds the true masks.
+
+For every sequence and mode the same small loop runs (the pipeline's recipe, see dynslam.masking):
+  1. semantic mask of frame k;  2. Open3D hybrid RGB-D odometry frame k -> k-1 with the mask
+  (masked pixels get depth 0, which Open3D ignores), constant-velocity initial guess;
+  3. motion check against the frame ``--motion-gap`` frames back (a stand-in for the keyframe),
+  re-estimate if it found movers;  4. combine (temporal carry).  Poses are chained frame to
+  frame; ATE (SE(3)-aligned RMSE, dynslam.evaluation.ate) against the ground truth. The same loop
+  on the original person-free sequence with mode none is the reference.
+
+Masking time = semantic (detection + box masks) + motion check + combine, per frame. Peers timed in
+the same run: the detector alone, and full-resolution GrabCut (5 iterations) from the true box on
+every 20th frame (the naive way to turn boxes into masks).
+
+Example (the figures in BENCHMARKS.md):
+  OMP_NUM_THREADS=1 python tools/bench_masking.py --seeds 1 2 3 --work /tmp/bench_masking
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+SHARED = os.environ.get("DYNSLAM_SHARED_DATA", os.path.join(HERE, "..", "..", "shared", "data"))
+MODES = ("none", "semantic", "motion", "semantic+motion")
+
+
+# ---- sequence with world-moving pasted people ---------------------------------------------------
+
+def make_people_sequence(src: str, out: str, seed: int, n_people: int = 2, person_png: str = "") -> str:
+    """Write a copy of the TUM sequence ``src`` with ``n_people`` walking billboards into ``out``."""
+    import cv2
+
+    from dynslam.geometry import inverse
+    from dynslam.io.files import write_png
+    from dynslam.io.tum import TumSequence, write_associations, write_camera_yaml, write_file_list
+
+    seq = TumSequence(src)
+    cam = seq.intrinsics
+    poses, ok = seq.groundtruth_at()
+    if not ok.all():
+        raise SystemExit(f"{src}: ground truth does not cover every frame")
+    sprite = cv2.imread(person_png or os.path.join(SHARED, "people", "person_01.png"), cv2.IMREAD_UNCHANGED)
+    rng = np.random.default_rng(seed)
+    t0 = seq.timestamps[0]
+    people = []
+    for _ in range(n_people):
+        # Start 0.75..1.05 m in front of the first camera, within the central part of its view.
+        z = rng.uniform(0.75, 1.05)
+        p_cam = np.array([rng.uniform(-0.25, 0.25) * z, rng.uniform(-0.15, 0.1) * z, z, 1.0])
+        p_world = (poses[0] @ p_cam)[:3]
+        ang = rng.uniform(0, 2 * np.pi)
+        direction = np.array([np.cos(ang), np.sin(ang), 0.0])  # mocap world: z up, so walk horizontally
+        people.append(dict(p=p_world, d=direction, amp=rng.uniform(0.15, 0.3), period=rng.uniform(3.0, 6.0),
+                           phase=rng.uniform(0, 2 * np.pi), height=rng.uniform(0.32, 0.42)))
+    os.makedirs(os.path.join(out, "rgb"), exist_ok=True)
+    os.makedirs(os.path.join(out, "depth"), exist_ok=True)
+    os.makedirs(os.path.join(out, "masks"), exist_ok=True)
+    rgb_list, depth_list, assoc = [], [], []
+    for k in range(len(seq)):
+        f = seq[k]
+        rgb, depth = f.rgb.copy(), f.depth.copy()
+        mask = np.zeros(depth.shape, bool)
+        T_cam_world = inverse(poses[k])
+        placed = []
+        for pp in people:
+            t = seq.timestamps[k] - t0
+            pw = pp["p"] + pp["d"] * pp["amp"] * np.sin(2 * np.pi * t / pp["period"] + pp["phase"])
+            pc = T_cam_world[:3, :3] @ pw + T_cam_world[:3, 3]
+            if pc[2] > 0.3:
+                placed.append((pc, pp["height"]))
+        for pc, height in sorted(placed, key=lambda q: -q[0][2]):  # far first; the z-test does the rest
+            z = pc[2]
+            h_px = cam.fy * height / z
+            if h_px < 20:
+                continue
+            s = h_px / sprite.shape[0]
+            spr = cv2.resize(sprite, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+            u = cam.fx * pc[0] / z + cam.cx
+            v = cam.fy * pc[1] / z + cam.cy
+            x, y = int(round(u - spr.shape[1] / 2)), int(round(v - spr.shape[0] / 2))
+            H, W = depth.shape
+            x0, y0, x1, y1 = max(x, 0), max(y, 0), min(x + spr.shape[1], W), min(y + spr.shape[0], H)
+            if x1 <= x0 or y1 <= y0:
+                continue
+            alpha = spr[y0 - y:y1 - y, x0 - x:x1 - x, 3] > 127
+            scene = depth[y0:y1, x0:x1]
+            vis = alpha & ((scene == 0) | (scene > z))
+            rgb[y0:y1, x0:x1][vis] = spr[y0 - y:y1 - y, x0 - x:x1 - x, 2::-1][vis]
+            depth[y0:y1, x0:x1][vis] = z
+            mask[y0:y1, x0:x1] |= vis
+        name = f.name
+        write_png(os.path.join(out, "rgb", name + ".png"), rgb[..., ::-1])
+        dname = os.path.splitext(os.path.basename(f.depth_path))[0]
+        write_png(os.path.join(out, "depth", dname + ".png"),
+                  np.round(depth * cam.depth_factor).astype(np.uint16))
+        write_png(os.path.join(out, "masks", name + ".png"), mask.astype(np.uint8) * 255)
+        r = seq.records[k]
+        rgb_list.append((r.timestamp, f"rgb/{name}.png"))
+        depth_list.append((r.depth_timestamp, f"depth/{dname}.png"))
+        assoc.append((r.timestamp, f"rgb/{name}.png", r.depth_timestamp, f"depth/{dname}.png"))
+    write_file_list(os.path.join(out, "rgb.txt"), rgb_list, f"pasted people (seed {seed}) on {seq.name}")
+    write_file_list(os.path.join(out, "depth.txt"), depth_list, f"pasted people (seed {seed}) on {seq.name}")
+    write_associations(os.path.join(out, "associations.txt"), assoc)
+    write_camera_yaml(os.path.join(out, "camera.yaml"), cam)
+    import shutil
+
+    shutil.copy(os.path.join(src, "groundtruth.txt"), os.path.join(out, "groundtruth.txt"))
+    return out
+
+
+# ---- the masked odometry loop -----------------------------------------------------------------
+
+class Open3DOdometry:
+    """Open3D tensor hybrid RGB-D odometry between two frames, masked pixels removed."""
+
+    def __init__(self, K: np.ndarray):
+        import open3d as o3d
+
+        self.o3d = o3d
+        self.K = o3d.core.Tensor(K)
+
+    def _image(self, frame, mask):
+        o3d = self.o3d
+        depth = frame.depth if mask is None else np.where(mask, 0.0, frame.depth).astype(np.float32)
+        return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(np.ascontiguousarray(frame.rgb)),
+                                        o3d.t.geometry.Image(np.ascontiguousarray(depth)))
+
+    def __call__(self, ref, ref_mask, cur, cur_mask, T_init: np.ndarray) -> np.ndarray:
+        """T_ref_cur (Open3D's source-to-target with source = cur, target = ref)."""
+        o3d = self.o3d
+        res = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
+            self._image(cur, cur_mask), self._image(ref, ref_mask), self.K,
+            o3d.core.Tensor(T_init), 1.0, 4.0)
+        T = res.transformation.numpy()
+        return T if np.all(np.isfinite(T)) else T_init
+
+
+def run_loop(seq_dir: str, mode: str, model: str, motion_gap: int, max_frames: int | None, overrides=()):
+    from dynslam.config import load_config
+    from dynslam.geometry import inverse
+    from dynslam.io.tum import TumSequence
+    from dynslam.masking import Masker
+    from dynslam.types import Trajectory
+
+    seq = TumSequence(seq_dir)
+    n = len(seq) if max_frames is None else min(len(seq), max_frames)
+    sets = [f"masking.mode={mode}"] + list(overrides)
+    if mode in ("semantic", "semantic+motion"):
+        sets.append(f"detection.model={model}")
+    cfg = load_config(None, sets)
+    masker = Masker(cfg, seq.intrinsics)
+    odo = Open3DOdometry(seq.intrinsics.K)
+    gt, _ = seq.groundtruth_at()
+    T_world = [gt[0].copy()]
+    frames, masks = [seq[0]], []
+    stats = dict(tp=0, fp=0, fn=0, sem=[], mot=[], comb=[], odo=[], recall=[], precision=[])
+    truth = seq.has_true_masks
+
+    def account(k, final):
+        if not truth:
+            return
+        true = seq.true_mask(k)
+        tp = int(np.count_nonzero(final & true))
+        stats["tp"] += tp
+        stats["fp"] += int(np.count_nonzero(final & ~true))
+        stats["fn"] += int(np.count_nonzero(~final & true))
+        if true.sum() > 500:
+            stats["recall"].append(tp / true.sum())
+            stats["precision"].append(tp / max(final.sum(), 1))
+
+    t = time.perf_counter()
+    sem0 = masker.semantic(frames[0])
+    stats["sem"].append(time.perf_counter() - t)
+    masks.append(masker.combine(0, sem0.mask, None, T_world[0], depth=frames[0].depth))
+    account(0, masks[0])
+    velocity = np.eye(4)
+    for k in range(1, n):
+        cur = seq[k]
+        t = time.perf_counter()
+        sem = masker.semantic(cur)
+        stats["sem"].append(time.perf_counter() - t)
+        mask = sem.mask if masker.use_semantic else None
+        t = time.perf_counter()
+        T_prev_cur = odo(frames[-1], masks[-1], cur, mask, velocity)
+        stats["odo"].append(time.perf_counter() - t)
+        motion = None
+        if masker.use_motion:
+            r = max(0, len(frames) - motion_gap)
+            T_ref_cur = inverse(T_world[r]) @ T_world[-1] @ T_prev_cur
+            t = time.perf_counter()
+            motion = masker.motion(frames[r], masks[r], cur, T_ref_cur, known_mask=mask)
+            stats["mot"].append(time.perf_counter() - t)
+            if motion.any():
+                full = motion if mask is None else (mask | motion)
+                T_prev_cur = odo(frames[-1], masks[-1], cur, full, T_prev_cur)
+        T_w = T_world[-1] @ T_prev_cur
+        t = time.perf_counter()
+        final = masker.combine(k, sem.mask, motion, T_w, depth=cur.depth)
+        stats["comb"].append(time.perf_counter() - t)
+        account(k, final)
+        velocity = T_prev_cur
+        T_world.append(T_w)
+        frames.append(cur)
+        masks.append(final)
+        # Keep only what the motion reference needs.
+        if len(frames) > motion_gap + 1:
+            frames[-motion_gap - 2] = None
+    traj = Trajectory(seq.timestamps[:n], np.array(T_world), f"{mode}")
+    return traj, seq.groundtruth, stats
+
+
+def peer_timings(seq_dir: str, model: str, every: int = 20):
+    """Detector alone (every frame sampled) and full-resolution GrabCut from the true box."""
+    import cv2
+
+    from dynslam.config import DetectionConfig
+    from dynslam.detection import Detector
+    from dynslam.io.tum import TumSequence
+
+    seq = TumSequence(seq_dir)
+    dcfg = DetectionConfig()
+    dcfg.model = model
+    det = Detector(dcfg)
+    t_det, t_gc = [], []
+    for k in range(0, len(seq), every):
+        f = seq[k]
+        t = time.perf_counter()
+        det.detect(f.rgb)
+        t_det.append(time.perf_counter() - t)
+        if seq.has_true_masks:
+            true = seq.true_mask(k)
+            if true.sum() < 500:
+                continue
+            ys, xs = np.nonzero(true)
+            rect = (int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1))
+            gc = np.zeros(true.shape, np.uint8)
+            bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
+            t = time.perf_counter()
+            cv2.grabCut(np.ascontiguousarray(f.rgb[..., ::-1]), gc, rect, bgd, fgd, 5, cv2.GC_INIT_WITH_RECT)
+            t_gc.append(time.perf_counter() - t)
+    return float(np.mean(t_det)), (float(np.mean(t_gc)) if t_gc else float("nan"))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--src", default=os.path.join(SHARED, "rgbd_dataset_freiburg1_rpy"),
+                   help="person-free TUM sequence the people are pasted into (default: shared fr1_rpy)")
+    p.add_argument("--sequence", action="append", default=[], metavar="DIR",
+                   help="use this dynamic sequence (with masks/) instead of making one (repeatable)")
+    p.add_argument("--seeds", type=int, nargs="*", default=[1, 2, 3], help="seeds of the sequences made here")
+    p.add_argument("--people", type=int, default=2, help="people per made sequence")
+    p.add_argument("--work", default="/tmp/bench_masking", help="folder for made sequences (not the repo)")
+    p.add_argument("--model", default=os.path.join(SHARED, "models", "yolo_fastestv2_onnx", "yolo-fastestv2_352.onnx"),
+                   help="YOLO ONNX model for the semantic modes")
+    p.add_argument("--modes", nargs="*", default=list(MODES), choices=MODES)
+    p.add_argument("--motion-gap", type=int, default=5, help="frames between the motion check's reference and "
+                                                             "the current frame (stand-in for the keyframe)")
+    p.add_argument("--max-frames", type=int, default=None)
+    p.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
+                   help="config override for every run, e.g. masking.grabcut_every=0")
+    args = p.parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import cv2
+
+    cv2.setNumThreads(1)
+    from dynslam.evaluation import ate
+
+    sequences = list(args.sequence)
+    for seed in ([] if args.sequence else args.seeds):
+        out = os.path.join(args.work, f"people_s{seed}")
+        if not os.path.isfile(os.path.join(out, "rgb.txt")):
+            print(f"making {out} ...", file=sys.stderr)
+            make_people_sequence(args.src, out, seed, args.people)
+        sequences.append(out)
+
+    print(f"reference: the person-free sequence {args.src}, mode none", file=sys.stderr)
+    ref_traj, gt_src, _ = run_loop(args.src, "none", args.model, args.motion_gap, args.max_frames, args.overrides)
+    ate_free = ate(gt_src, ref_traj).rmse
+
+    rows, timing = [], []
+    for seq_dir in sequences:
+        for mode in args.modes:
+            print(f"{os.path.basename(seq_dir)} {mode} ...", file=sys.stderr)
+            traj, gt, st = run_loop(seq_dir, mode, args.model, args.motion_gap, args.max_frames, args.overrides)
+            a = ate(gt, traj).rmse
+            tp, fp, fn = st["tp"], st["fp"], st["fn"]
+            recall = tp / max(tp + fn, 1)
+            precision = tp / max(tp + fp, 1) if mode != "none" else float("nan")
+            ms = 1e3 * (np.mean(st["sem"]) + (np.mean(st["mot"]) if st["mot"] else 0.0) + np.mean(st["comb"]))
+            rows.append((os.path.basename(seq_dir), mode, a, a / ate_free, recall, precision, ms,
+                         1e3 * np.mean(st["sem"]), 1e3 * (np.mean(st["mot"]) if st["mot"] else 0.0),
+                         1e3 * np.mean(st["comb"]), 1e3 * np.mean(st["odo"])))
+        timing.append(peer_timings(seq_dir, args.model))
+
+    print(f"\nPerson-free reference ({os.path.basename(os.path.normpath(args.src))}, mode none): "
+          f"ATE {ate_free:.4f} m\n")
+    print("| sequence | mode | ATE (m) | ATE / person-free | recall | precision | masking ms/frame "
+          "| semantic ms | motion ms | combine ms | odometry ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r[0]} | {r[1]} | {r[2]:.4f} | {r[3]:.2f} | {r[4]:.3f} | {r[5]:.3f} | {r[6]:.1f} | {r[7]:.1f} "
+              f"| {r[8]:.1f} | {r[9]:.1f} | {r[10]:.1f} |")
+    print("\nMean over sequences:\n")
+    print("| mode | ATE / person-free | recall | precision | masking ms/frame |")
+    print("|---|---|---|---|---|")
+    for mode in args.modes:
+        sel = [r for r in rows if r[1] == mode]
+        print(f"| {mode} | {np.mean([r[3] for r in sel]):.2f} | {np.mean([r[4] for r in sel]):.3f} "
+              f"| {np.mean([r[5] for r in sel]):.3f} | {np.mean([r[6] for r in sel]):.1f} |")
+    det_ms = 1e3 * np.mean([t[0] for t in timing])
+    gc_ms = 1e3 * np.nanmean([t[1] for t in timing])
+    sm = [r[6] for r in rows if r[1] == "semantic+motion"]
+    print(f"\nPeers in the same run: detector alone {det_ms:.1f} ms/frame; full-resolution GrabCut "
+          f"(5 iterations, true box) {gc_ms:.0f} ms per person"
+          + (f"; semantic+motion masking {np.mean(sm):.1f} ms/frame = {np.mean(sm) / det_ms:.2f}x the detector, "
+             f"{np.mean(sm) / gc_ms:.3f}x one full-res GrabCut" if sm else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
