@@ -43,6 +43,7 @@ class FrameRecord:
     keyframe_id: int  # -1 for a skipped frame
     T_kf_cur: np.ndarray  # 4x4 pose relative to its keyframe
     status: str  # ok | lost | skipped | keyframe
+    ms: float = 0.0  # wall-clock time the main loop spent on the frame
 
 
 @dataclass
@@ -210,7 +211,10 @@ class Pipeline:
                     self._skip(index, error)
                 else:
                     self._process(frame, semantic)
-                self.timer.add("frame_total", (time.perf_counter() - t_frame) * 1000.0)
+                frame_ms = (time.perf_counter() - t_frame) * 1000.0
+                self.timer.add("frame_total", frame_ms)
+                if self.records and self.records[-1].index == index:
+                    self.records[-1].ms = frame_ms
                 self.next_index = index + 1
                 self.elapsed_s = time.perf_counter() - start
                 if bar is not None:
@@ -356,9 +360,9 @@ class Pipeline:
         write_trajectory(os.path.join(self.out, "keyframes.txt"), self.keyframe_trajectory(),
                          "dynslam keyframes: T_world_cam (optimised)")
         with atomic_open(os.path.join(self.out, "frames.csv")) as fh:
-            fh.write("index,timestamp,keyframe_id,status\n")
+            fh.write("index,timestamp,keyframe_id,status,ms\n")
             for r in self.records:
-                fh.write(f"{r.index},{r.timestamp:.6f},{r.keyframe_id},{r.status}\n")
+                fh.write(f"{r.index},{r.timestamp:.6f},{r.keyframe_id},{r.status},{r.ms:.3f}\n")
 
     def _finish(self, n: int) -> dict:
         if self.map is not None:
@@ -484,7 +488,16 @@ class Pipeline:
 def run_sequence(sequence_path: str, out_dir: str, cfg: DynSlamConfig, max_frames: int | None = None,
                  save_masks: bool = False, resume: bool = False, progress: bool = False) -> dict:
     """Library entry point of `dynslam run`: open, (resume,) run, return the summary."""
+    from dynslam.io.tum import validate_sequence
+
     seq = open_sequence(sequence_path, cfg)
+    # Fail in a second, not after an hour: list files, files present, first frame's sizes, ground truth.
+    check = validate_sequence(seq, check_images="first", on_bad_frame=cfg.input.on_bad_frame)
+    for text in check.warnings:
+        log.warning(text)
+    if check.bad_frames:
+        log.warning(f"{len(check.bad_frames)} frame(s) have missing or unreadable files and will be skipped "
+                    f"(first: {check.bad_frames[0]})")
     pipeline = Pipeline(cfg, seq, out_dir, save_masks=save_masks, progress=progress)
     if resume:
         pipeline.resume()
