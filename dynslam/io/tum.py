@@ -526,7 +526,7 @@ class TumSequence:
                 raise BadFrameError(rgb_path, f"colour image is {_shape_text(rgb.shape)}, but the camera "
                                               f"({self.intrinsics_source}) is {_shape_text(self.shape)}", kind="size")
             depth = read_depth(depth_path, self.intrinsics.depth_factor, rgb.shape[:2], r.depth_listed)
-            if not allow_empty_depth and not np.any(depth > 0):
+            if not allow_empty_depth and not depth.any():  # depth is never negative
                 raise BadFrameError(depth_path, "depth image has no valid reading (all zeros)", kind="empty_depth")
         except BadFrameError as exc:
             exc.index = r.index
