@@ -59,7 +59,7 @@ import numpy as np
 
 from dynslam.config import OdometryConfig
 from dynslam.errors import ConfigError, InputError
-from dynslam.geometry import adjoint, inverse, rotation_angle, se3_exp, se3_log
+from dynslam.geometry import adjoint, inverse, orthonormalize, rotation_angle, se3_exp, se3_log
 from dynslam.types import CameraIntrinsics, OdometryEstimate, RGBDFrame
 
 __all__ = ["make_odometry", "Odometry", "Prepared", "DvoOdometry", "Open3DOdometry", "METHODS"]
@@ -128,6 +128,15 @@ def _check_inputs(frame: RGBDFrame, mask, cam: CameraIntrinsics) -> np.ndarray:
     if mask.shape != shape:
         raise InputError(where, f"dynamic mask is {mask.shape}, expected {shape}")
     return mask.astype(bool, copy=False)
+
+
+def _rigid(T) -> np.ndarray:
+    """T as float64 with its rotation re-orthonormalised: chained products drift off SO(3), and
+    geometry.inverse (transpose-based) would amplify the drift frame after frame."""
+    T = np.array(T, dtype=np.float64)
+    T[:3, :3] = orthonormalize(T[:3, :3])
+    T[3] = (0.0, 0.0, 0.0, 1.0)
+    return T
 
 
 def _clean_depth(depth: np.ndarray, depth_range: tuple[float, float]) -> np.ndarray:
@@ -260,7 +269,7 @@ class DvoOdometry(Odometry):
         if ref.method != self.method or cur.method != self.method:
             raise ConfigError(f"dvo odometry got frames prepared by {ref.method!r}/{cur.method!r}")
         cfg = self.cfg
-        T_ref_cur0 = np.eye(4) if T_init is None else np.asarray(T_init, dtype=np.float64)
+        T_ref_cur0 = np.eye(4) if T_init is None else _rigid(T_init)
         T = inverse(T_ref_cur0)  # T_cur_ref, the variable of the warp
         T_prior = T.copy()
         use_prior = T_init is not None and np.any(self._prior_info > 0)
@@ -413,7 +422,7 @@ class Open3DOdometry(Odometry):
     def track(self, ref: Prepared, cur: Prepared, T_init: np.ndarray | None = None) -> OdometryEstimate:
         o3d = self._o3d
         odo = o3d.t.pipelines.odometry
-        T0 = np.eye(4) if T_init is None else np.asarray(T_init, dtype=np.float64)
+        T0 = np.eye(4) if T_init is None else _rigid(T_init)
         if ref.valid_fraction == 0.0 or cur.valid_fraction == 0.0:
             return OdometryEstimate(T0.copy(), np.zeros((6, 6)), ok=False, converged=False, residual=float("nan"),
                                     valid_fraction=0.0, reason="no valid depth in the reference or current frame")

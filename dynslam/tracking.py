@@ -1,0 +1,307 @@
+"""Frame-to-keyframe tracking: every frame gets a pose, keyframes and their edges for the back end.
+
+The pipeline calls, per frame (two phases, so it can run a motion check in between)::
+
+    tracker = Tracker(cfg, intrinsics, T_world_first)
+    est = tracker.estimate(frame, mask)          # vs the current keyframe; no state change
+    est = tracker.estimate(frame, bigger_mask)   # (optional) again with a corrected mask
+    step = tracker.commit(frame, mask, est)      # -> TrackStep
+    if step.new_keyframe: backend.add(step.new_keyframe, step.edge)
+    tracker.set_keyframe_poses({kf_id: T_world_kf, ...})   # after the back end corrected them
+
+Each estimate starts from the constant-velocity prediction T_kf_prev @ T_prev_cur (Kerl et al.,
+ICRA 2013 Sec. IV-C). When it is not ok the tracker retries with zero velocity, then against
+the previous keyframe; if all fail the frame is flagged lost, keeps the last pose, and the
+next frames try again. After keyframes.reset_after_lost lost frames in a row a new keyframe is
+started at the last pose with a weak, unreliable edge (relocalisation by loop closure can then
+tie it back). ``state_dict()`` / ``load_state_dict()`` hold numpy arrays and plain values only,
+so a run can be checkpointed and resumed to identical results.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from dynslam.config import DynSlamConfig
+from dynslam.errors import TrackingError
+from dynslam.geometry import inverse
+from dynslam.keyframes import KeyframeEdge, KeyframePolicy
+from dynslam.odometry import Prepared, _rigid, make_odometry
+from dynslam.types import CameraIntrinsics, Keyframe, OdometryEstimate, RGBDFrame
+
+__all__ = ["Tracker", "TrackStep"]
+
+STATE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class TrackStep:
+    """What tracking one frame produced.
+
+    T_world_cam: 4x4 pose of the frame (keyframe pose @ T_kf_cur; the last pose when lost).
+    T_kf_cur: 4x4 pose of the frame in keyframe ``keyframe_id``'s camera frame (identity when
+        the frame itself became that keyframe).
+    new_keyframe: the keyframe this frame became, or None; edge: its constraint to the
+        previous keyframe (None for the first keyframe).
+    lost: tracking failed on this frame; estimate: the odometry used (or the failed one).
+    """
+
+    frame_index: int
+    timestamp: float
+    T_world_cam: np.ndarray
+    T_kf_cur: np.ndarray
+    keyframe_id: int
+    new_keyframe: Keyframe | None
+    edge: KeyframeEdge | None
+    lost: bool
+    estimate: OdometryEstimate
+
+
+@dataclass
+class _KeyframeSlot:
+    """A keyframe the tracker can track against (its prepared images are cached)."""
+
+    id: int
+    frame: RGBDFrame
+    mask: np.ndarray | None
+    prepared: Prepared
+
+
+class Tracker:
+    """Frame-to-keyframe tracker over one odometry method (cfg.odometry) and cfg.keyframes."""
+
+    def __init__(self, cfg: DynSlamConfig, intrinsics: CameraIntrinsics, T_world_first: np.ndarray = np.eye(4)):
+        if cfg.odometry.method == "groundtruth":
+            raise TrackingError("odometry.method groundtruth: the pipeline reads poses from the ground truth; "
+                                "the Tracker needs an odometry method")
+        self.cfg = cfg
+        self.intrinsics = intrinsics
+        self.odometry = make_odometry(cfg.odometry, intrinsics, (cfg.input.min_depth, cfg.input.max_depth))
+        self.policy = KeyframePolicy(cfg.keyframes)
+        self._T_world_first = np.asarray(T_world_first, dtype=np.float64).copy()
+        self._reset_state()
+
+    def _reset_state(self) -> None:
+        self._kf_poses: dict[int, np.ndarray] = {}      # id -> T_world_kf
+        self._kf_frames: dict[int, tuple[int, float]] = {}  # id -> (frame_index, timestamp)
+        self._current: _KeyframeSlot | None = None
+        self._previous: _KeyframeSlot | None = None
+        self._T_prev_cur_kf: np.ndarray | None = None   # current keyframe in the previous one
+        self._T_kf_last = np.eye(4)                     # last committed frame in the keyframe
+        self._velocity = np.eye(4)                      # T_{last-1}_{last}: motion of one frame
+        self._T_world_last = self._T_world_first.copy()
+        self._lost_count = 0
+        self._frames_since_kf = 0
+        self._next_id = 0
+        self._pending: tuple | None = None             # (frame index, mask, Prepared) from estimate()
+
+    # ---- public API -----------------------------------------------------------------------
+
+    @property
+    def keyframe_id(self) -> int:
+        """Id of the current keyframe (-1 before the first frame)."""
+        return self._current.id if self._current is not None else -1
+
+    @property
+    def lost(self) -> bool:
+        return self._lost_count > 0
+
+    def keyframe_poses(self) -> dict[int, np.ndarray]:
+        """{id: T_world_kf} as currently known (copies)."""
+        return {k: v.copy() for k, v in self._kf_poses.items()}
+
+    def estimate(self, frame: RGBDFrame, mask: np.ndarray | None = None) -> OdometryEstimate:
+        """Odometry of ``frame`` against the current keyframe (T_ref_cur = T_kf_cur); no state change."""
+        cur = self._prepare(frame, mask)
+        if self._current is None:
+            return OdometryEstimate(np.eye(4), np.zeros((6, 6)), ok=True, converged=True, residual=0.0,
+                                    valid_fraction=1.0, iterations=0, reason="first frame: becomes keyframe 0")
+        kf = self._current.prepared
+        # 1. constant-velocity prediction
+        est = self.odometry.track(kf, cur, self._T_kf_last @ self._velocity)
+        if est.ok:
+            return est
+        first = est
+        # 2. zero velocity (the motion model may be what failed)
+        if not np.allclose(self._velocity, np.eye(4)):
+            est = self.odometry.track(kf, cur, self._T_kf_last)
+            if est.ok:
+                return replace(est, reason="velocity reset")
+        # 3. the previous keyframe, expressed back in the current keyframe's frame: the
+        #    transform is fixed, so the right-perturbation information carries over unchanged.
+        if self._previous is not None and self._T_prev_cur_kf is not None:
+            T_prev_kf = self._T_prev_cur_kf
+            est = self.odometry.track(self._previous.prepared, cur, T_prev_kf @ self._T_kf_last)
+            if est.ok:
+                return replace(est, T_ref_cur=inverse(T_prev_kf) @ est.T_ref_cur,
+                               reason=f"tracked against the previous keyframe {self._previous.id}")
+        return first
+
+    def commit(self, frame: RGBDFrame, mask: np.ndarray | None, estimate: OdometryEstimate) -> TrackStep:
+        """Accept ``estimate`` for ``frame`` (from estimate()); advance the state."""
+        if self._current is None:
+            return self._start_keyframe(frame, mask, estimate, edge=None, T_world=self._T_world_first)
+        if not estimate.ok:
+            self._lost_count += 1
+            self._velocity = np.eye(4)
+            limit = self.cfg.keyframes.reset_after_lost
+            if limit and self._lost_count >= limit:
+                # Start over at the last known pose; the edge says only "somewhere near".
+                edge_T = self._T_kf_last.copy()
+                step = self._start_keyframe(
+                    frame, mask, estimate, T_world=self._T_world_last.copy(),
+                    edge=(edge_T, self.policy.reset_information(), False))
+                return replace(step, lost=True)
+            self._frames_since_kf += 1
+            return TrackStep(frame.index, frame.timestamp, self._T_world_last.copy(), self._T_kf_last.copy(),
+                             self._current.id, None, None, True, estimate)
+        T_kf_cur = _rigid(estimate.T_ref_cur)
+        # After lost frames the step since the last pose spans several frames: no velocity.
+        self._velocity = _rigid(inverse(self._T_kf_last) @ T_kf_cur) if self._lost_count == 0 else np.eye(4)
+        self._lost_count = 0
+        T_world_cur = self._kf_poses[self._current.id] @ T_kf_cur
+        why = self.policy.decide(T_kf_cur, estimate, self._frames_since_kf + 1)
+        if why:
+            return self._start_keyframe(frame, mask, estimate, T_world=T_world_cur,
+                                        edge=(T_kf_cur, estimate.information, True))
+        self._T_kf_last = T_kf_cur.copy()
+        self._T_world_last = T_world_cur
+        self._frames_since_kf += 1
+        return TrackStep(frame.index, frame.timestamp, T_world_cur.copy(), T_kf_cur.copy(), self._current.id,
+                         None, None, False, estimate)
+
+    def set_keyframe_poses(self, poses: dict[int, np.ndarray]) -> None:
+        """Replace keyframe poses (T_world_kf) after the back end corrected them."""
+        for kf_id, T in poses.items():
+            kf_id = int(kf_id)
+            if kf_id not in self._kf_poses:
+                raise TrackingError(f"set_keyframe_poses: unknown keyframe id {kf_id} "
+                                    f"(known: 0..{self._next_id - 1})")
+            T = np.asarray(T, dtype=np.float64)
+            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+                raise TrackingError(f"set_keyframe_poses: keyframe {kf_id} pose must be a finite 4x4 matrix")
+            self._kf_poses[kf_id] = T.copy()
+        if self._current is not None:
+            self._T_world_last = self._kf_poses[self._current.id] @ self._T_kf_last
+
+    # ---- internals ------------------------------------------------------------------------
+
+    def _prepare(self, frame: RGBDFrame, mask: np.ndarray | None) -> Prepared:
+        """Prepare a frame, reusing the last preparation when the same frame and mask come again."""
+        if self._pending is not None:
+            index, ts, pmask, prepared = self._pending
+            if index == frame.index and ts == frame.timestamp and _same_mask(pmask, mask):
+                return prepared
+        prepared = self.odometry.prepare(frame, mask)
+        self._pending = (frame.index, frame.timestamp, None if mask is None else np.array(mask, dtype=bool),
+                         prepared)
+        return prepared
+
+    def _start_keyframe(self, frame, mask, estimate, edge, T_world) -> TrackStep:
+        new_id = self._next_id
+        self._next_id += 1
+        prepared = self._prepare(frame, mask)
+        kf_mask = None if mask is None else np.array(mask, dtype=bool)
+        slot = _KeyframeSlot(new_id, frame, kf_mask, prepared)
+        kf_edge = None
+        if edge is not None:
+            T_prev_new, info, reliable = edge
+            kf_edge = KeyframeEdge(self._current.id, new_id, np.asarray(T_prev_new, dtype=np.float64).copy(),
+                                   np.asarray(info, dtype=np.float64).copy(), reliable)
+            # Fall back to the previous keyframe only across a reliable edge.
+            self._previous = self._current if reliable else None
+            self._T_prev_cur_kf = kf_edge.T_prev_new.copy() if reliable else None
+        self._current = slot
+        self._kf_poses[new_id] = np.asarray(T_world, dtype=np.float64).copy()
+        self._kf_frames[new_id] = (frame.index, frame.timestamp)
+        self._T_kf_last = np.eye(4)
+        self._T_world_last = self._kf_poses[new_id].copy()
+        self._frames_since_kf = 0
+        self._lost_count = 0
+        keyframe = Keyframe(new_id, frame.index, frame.timestamp, frame, self._kf_poses[new_id].copy(), kf_mask)
+        return TrackStep(frame.index, frame.timestamp, self._kf_poses[new_id].copy(), np.eye(4), new_id,
+                         keyframe, kf_edge, False, estimate)
+
+    # ---- checkpoints ----------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        """The tracker state as a flat dict of numpy arrays and plain values (np.savez-able)."""
+        ids = sorted(self._kf_poses)
+        state = {
+            "version": STATE_VERSION,
+            "kf_ids": np.array(ids, dtype=np.int64),
+            "kf_poses": np.array([self._kf_poses[i] for i in ids]).reshape(-1, 4, 4),
+            "kf_frame_index": np.array([self._kf_frames[i][0] for i in ids], dtype=np.int64),
+            "kf_timestamp": np.array([self._kf_frames[i][1] for i in ids], dtype=np.float64),
+            "T_kf_last": self._T_kf_last.copy(),
+            "velocity": self._velocity.copy(),
+            "T_world_last": self._T_world_last.copy(),
+            "T_world_first": self._T_world_first.copy(),
+            "T_prev_cur_kf": (self._T_prev_cur_kf.copy() if self._T_prev_cur_kf is not None
+                              else np.zeros((0, 4, 4))),
+            "lost_count": int(self._lost_count),
+            "frames_since_kf": int(self._frames_since_kf),
+            "next_id": int(self._next_id),
+        }
+        for name, slot in (("current", self._current), ("previous", self._previous)):
+            state[f"{name}_id"] = slot.id if slot is not None else -1
+            if slot is not None:
+                f = slot.frame
+                state[f"{name}_index"] = int(f.index)
+                state[f"{name}_timestamp"] = float(f.timestamp)
+                state[f"{name}_rgb"] = f.rgb.copy()
+                state[f"{name}_depth"] = f.depth.copy()
+                state[f"{name}_rgb_path"] = f.rgb_path
+                state[f"{name}_depth_path"] = f.depth_path
+                state[f"{name}_mask"] = slot.mask.copy() if slot.mask is not None else np.zeros((0, 0), bool)
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a state_dict(); the keyframe images are prepared again (deterministically)."""
+        try:
+            version = int(state["version"])
+            if version != STATE_VERSION:
+                raise TrackingError(f"tracker checkpoint version {version}, expected {STATE_VERSION}")
+            self._reset_state()
+            ids = [int(i) for i in np.asarray(state["kf_ids"]).reshape(-1)]
+            poses = np.asarray(state["kf_poses"], dtype=np.float64).reshape(-1, 4, 4)
+            fidx = np.asarray(state["kf_frame_index"]).reshape(-1)
+            fts = np.asarray(state["kf_timestamp"], dtype=np.float64).reshape(-1)
+            for k, i in enumerate(ids):
+                self._kf_poses[i] = poses[k].copy()
+                self._kf_frames[i] = (int(fidx[k]), float(fts[k]))
+            self._T_kf_last = np.asarray(state["T_kf_last"], dtype=np.float64).copy()
+            self._velocity = np.asarray(state["velocity"], dtype=np.float64).copy()
+            self._T_world_last = np.asarray(state["T_world_last"], dtype=np.float64).copy()
+            self._T_world_first = np.asarray(state["T_world_first"], dtype=np.float64).copy()
+            prev_edge = np.asarray(state["T_prev_cur_kf"], dtype=np.float64)
+            self._T_prev_cur_kf = prev_edge.reshape(4, 4).copy() if prev_edge.size == 16 else None
+            self._lost_count = int(state["lost_count"])
+            self._frames_since_kf = int(state["frames_since_kf"])
+            self._next_id = int(state["next_id"])
+            slots = {}
+            for name in ("current", "previous"):
+                kf_id = int(state[f"{name}_id"])
+                if kf_id < 0:
+                    slots[name] = None
+                    continue
+                frame = RGBDFrame(int(state[f"{name}_index"]), float(state[f"{name}_timestamp"]),
+                                  np.asarray(state[f"{name}_rgb"], dtype=np.uint8),
+                                  np.asarray(state[f"{name}_depth"], dtype=np.float32),
+                                  str(state[f"{name}_rgb_path"]), str(state[f"{name}_depth_path"]))
+                m = np.asarray(state[f"{name}_mask"], dtype=bool)
+                mask = m if m.size else None
+                slots[name] = _KeyframeSlot(kf_id, frame, mask, self.odometry.prepare(frame, mask))
+            self._current, self._previous = slots["current"], slots["previous"]
+        except KeyError as exc:
+            raise TrackingError(f"tracker checkpoint is missing {exc.args[0]!r}") from None
+        self._pending = None
+
+
+def _same_mask(a: np.ndarray | None, b) -> bool:
+    if a is None or b is None:
+        return a is None and b is None
+    b = np.asarray(b)
+    return a.shape == b.shape and bool(np.array_equal(a, b.astype(bool, copy=False)))
