@@ -164,30 +164,34 @@ def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
 def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     """Quaternion (x, y, z, w) with w >= 0 of a rotation matrix (Shepperd's method).
 
-    Accepts (3, 3) or (N, 3, 3); returns (4,) or (N, 4).
+    Accepts (3, 3) or (N, 3, 3); returns (4,) or (N, 4). Each matrix uses the branch with the
+    largest of (trace, R00, R11, R22), which keeps the square root away from zero
+    (S. W. Shepperd, "Quaternion from rotation matrix", J. Guidance and Control 1(3), 1978).
     """
     R = np.asarray(R, dtype=np.float64)
     single = R.ndim == 2
     R = R.reshape(-1, 3, 3)
-    out = np.empty((R.shape[0], 4))
-    for n, M in enumerate(R):
-        tr = M[0, 0] + M[1, 1] + M[2, 2]
-        if tr > 0:
-            s = np.sqrt(tr + 1.0) * 2
-            w, x, y, z = 0.25 * s, (M[2, 1] - M[1, 2]) / s, (M[0, 2] - M[2, 0]) / s, (M[1, 0] - M[0, 1]) / s
-        elif M[0, 0] > M[1, 1] and M[0, 0] > M[2, 2]:
-            s = np.sqrt(1.0 + M[0, 0] - M[1, 1] - M[2, 2]) * 2
-            w, x, y, z = (M[2, 1] - M[1, 2]) / s, 0.25 * s, (M[0, 1] + M[1, 0]) / s, (M[0, 2] + M[2, 0]) / s
-        elif M[1, 1] > M[2, 2]:
-            s = np.sqrt(1.0 + M[1, 1] - M[0, 0] - M[2, 2]) * 2
-            w, x, y, z = (M[0, 2] - M[2, 0]) / s, (M[0, 1] + M[1, 0]) / s, 0.25 * s, (M[1, 2] + M[2, 1]) / s
-        else:
-            s = np.sqrt(1.0 + M[2, 2] - M[0, 0] - M[1, 1]) * 2
-            w, x, y, z = (M[1, 0] - M[0, 1]) / s, (M[0, 2] + M[2, 0]) / s, (M[1, 2] + M[2, 1]) / s, 0.25 * s
-        q = np.array([x, y, z, w])
-        q /= np.linalg.norm(q)
-        out[n] = -q if q[3] < 0 else q
-    return out[0] if single else out
+    m00, m11, m22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
+    tr = m00 + m11 + m22
+    # The first branch wins while the trace is positive, as in the classic formulation.
+    branch = np.where(tr > 0, 0, 1 + np.argmax(np.stack([m00, m11, m22], axis=1), axis=1))
+    q = np.empty((R.shape[0], 4))
+    d21, d02, d10 = R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]
+    s01, s02, s12 = R[:, 0, 1] + R[:, 1, 0], R[:, 0, 2] + R[:, 2, 0], R[:, 1, 2] + R[:, 2, 1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cases = [
+            (np.sqrt(np.maximum(tr + 1.0, 0.0)) * 2, lambda s: (d21 / s, d02 / s, d10 / s, 0.25 * s)),
+            (np.sqrt(np.maximum(1.0 + m00 - m11 - m22, 0.0)) * 2, lambda s: (0.25 * s, s01 / s, s02 / s, d21 / s)),
+            (np.sqrt(np.maximum(1.0 + m11 - m00 - m22, 0.0)) * 2, lambda s: (s01 / s, 0.25 * s, s12 / s, d02 / s)),
+            (np.sqrt(np.maximum(1.0 + m22 - m00 - m11, 0.0)) * 2, lambda s: (s02 / s, s12 / s, 0.25 * s, d10 / s)),
+        ]
+        for k, (s, parts) in enumerate(cases):
+            sel = branch == k
+            if np.any(sel):
+                q[sel] = np.stack(parts(s), axis=1)[sel]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 3] < 0] *= -1.0
+    return q[0] if single else q
 
 
 def slerp(q0: np.ndarray, q1: np.ndarray, alpha: float) -> np.ndarray:
