@@ -226,6 +226,8 @@ class RunConfig:
     initial_pose: str = _f("identity", "pose of the first frame", choices=("identity", "groundtruth"))
     threads: int = _f(2, "worker threads (OpenCV, OpenMP, onnxruntime share them)", min=1)
     checkpoint_every: int = _f(200, "frames between resume checkpoints", min=1)
+    async_keyframes: bool = _f(True, "do keyframe work (loops, pose graph, map) in a background thread, one "
+                                     "keyframe behind tracking (results do not depend on timing)")
 
 
 @dataclass

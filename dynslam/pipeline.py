@@ -114,6 +114,8 @@ class Pipeline:
         self.keyframe_poses: dict[int, np.ndarray] = {}
         self.next_index = 0
         self.elapsed_s = 0.0
+        self._kf_job = None
+        self._kf_executor = None
         self._gt = None
         configure_threads(cfg.run.threads)
         self._build_stages()
@@ -198,6 +200,8 @@ class Pipeline:
         bar = self._progress_bar(n)
         start = time.perf_counter() - self.elapsed_s
         executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dynslam-read")
+        self._kf_executor = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="dynslam-keyframes")
+                             if self.cfg.run.async_keyframes else None)
         try:
             pending = executor.submit(self._read, self.next_index) if self.next_index < n else None
             while pending is not None:
@@ -224,7 +228,13 @@ class Pipeline:
                     self._write_checkpoint()
         except BaseException:
             executor.shutdown(wait=True, cancel_futures=True)
-            if self.next_index > 0:
+            consistent = True
+            try:
+                self._sync_keyframe_work()
+            except Exception:  # the keyframe job failed half-way: its stages cannot be checkpointed
+                self._kf_job, consistent = None, False
+            self._shutdown_keyframe_thread()
+            if self.next_index > 0 and consistent:
                 self._write_checkpoint()
                 self._write_trajectory_files()
             write_marker(self.out, "interrupted", next_frame=self.next_index)
@@ -233,10 +243,17 @@ class Pipeline:
             if bar is not None:
                 bar.close()
         executor.shutdown(wait=True)
+        self._sync_keyframe_work()
+        self._shutdown_keyframe_thread()
         self.elapsed_s = time.perf_counter() - start
         summary = self._finish(n)
         write_marker(self.out, "complete", next_frame=self.next_index, summary=summary)
         return summary
+
+    def _shutdown_keyframe_thread(self) -> None:
+        if self._kf_executor is not None:
+            self._kf_executor.shutdown(wait=True)
+            self._kf_executor = None
 
     def _status_text(self) -> str:
         fps = self.next_index / max(self.elapsed_s, 1e-9)
@@ -301,11 +318,39 @@ class Pipeline:
         return T_world_kf @ estimate.T_ref_cur
 
     def _on_keyframe(self, step) -> None:
-        from dataclasses import replace
+        """Hand a new keyframe to the back end, loop closure and the map.
 
+        That work runs in the keyframe thread while the next frames are tracked. Its result (the
+        optimised keyframe poses) is taken back at a fixed point, when the NEXT keyframe arrives
+        (or at a checkpoint / the end), never "when it happens to finish", so a run gives the same
+        result every time and a resumed run the same as an uninterrupted one.
+        """
+        self._sync_keyframe_work()
         kf = step.new_keyframe
         self.keyframe_times[kf.id] = kf.timestamp
         self.keyframe_poses[kf.id] = kf.T_world_cam
+        if self._kf_executor is None:
+            self._apply_poses(self._keyframe_job(step))
+        else:
+            self._kf_job = self._kf_executor.submit(self._keyframe_job, step)
+
+    def _sync_keyframe_work(self) -> None:
+        """Wait for the pending keyframe job and apply its optimised poses."""
+        if self._kf_job is not None:
+            job, self._kf_job = self._kf_job, None
+            self._apply_poses(job.result())
+
+    def _apply_poses(self, poses: dict) -> None:
+        self.keyframe_poses.update(poses)
+        if self.graph is not None:
+            self.tracker.set_keyframe_poses(poses)
+
+    def _keyframe_job(self, step) -> dict:
+        """Pose graph, loops and map for one keyframe; returns {id: optimised T_world_kf}."""
+        from dataclasses import replace
+
+        kf = step.new_keyframe
+        poses = {kf.id: kf.T_world_cam}
         if self.graph is not None:
             with _Clock(self.timer, "backend"):
                 edge = step.edge
@@ -323,14 +368,14 @@ class Pipeline:
                 self.loop_log["rejected"].extend(result.rejected_dicts())
             with _Clock(self.timer, "backend"):
                 poses = self.graph.update()
-            self.keyframe_poses.update(poses)
-            self.tracker.set_keyframe_poses(poses)
             if self.loops is not None:
                 self.loops.update_poses(poses)
         if self.map is not None:
             with _Clock(self.timer, "mapping"):
-                self.map.add_keyframe(replace(kf, T_world_cam=self.keyframe_poses[kf.id]))
-                self.map.update_poses(self.keyframe_poses)
+                self.map.add_keyframe(replace(kf, T_world_cam=poses[kf.id]))
+                if self.graph is not None:
+                    self.map.update_poses(poses)
+        return poses
 
     def _refine(self, kf_i, kf_j, T_i_j):
         """Dense alignment of keyframe j to keyframe i for loop verification (T_ref_cur = T_i_j)."""
@@ -441,6 +486,7 @@ class Pipeline:
                 "map": self.map}
 
     def _write_checkpoint(self) -> None:
+        self._sync_keyframe_work()
         with _Clock(self.timer, "checkpoint"):
             with atomic_open(self._checkpoint_path(), "wb", encoding=None) as fh:
                 pickle.dump(self._state(), fh, protocol=pickle.HIGHEST_PROTOCOL)
