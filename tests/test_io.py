@@ -358,3 +358,11 @@ def test_write_png_round_trip(tmp_path):
     np.testing.assert_array_equal(cv2.imread(str(tmp_path / "d.png"), cv2.IMREAD_UNCHANGED), img)
     with pytest.raises(OutputError, match="could not encode PNG"):
         files.write_png(str(tmp_path / "bad.png"), np.zeros((4, 4, 2), np.float64))
+
+
+def test_camera_yaml_with_quoted_numbers_and_default_depth_factor(tmp_path):
+    path = tmp_path / "camera.yaml"
+    path.write_text('fx: "600.5"\nfy: 601\ncx: 320\ncy: 240.5\nwidth: 640.0\nheight: "480"\n')
+    cam = tum.read_camera_yaml(str(path))
+    assert cam == CameraIntrinsics(600.5, 601.0, 320.0, 240.5, 640, 480, 5000.0)
+    assert isinstance(cam.width, int) and isinstance(cam.height, int)

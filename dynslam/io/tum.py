@@ -80,6 +80,11 @@ def read_camera_yaml(path: str) -> CameraIntrinsics:
 
     def number(key, default=None, integer=False):
         value = data.get(key, default)
+        if isinstance(value, str):  # a quoted number, as some hand-written files have
+            try:
+                value = float(value)
+            except ValueError:
+                pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(path, f"{key} is {value!r}, expected a number")
         if not math.isfinite(value) or value <= 0 and key not in ("cx", "cy"):
