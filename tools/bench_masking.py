@@ -166,7 +166,7 @@ def run_loop(seq_dir: str, mode: str, model: str, motion_gap: int, max_frames: i
     gt, _ = seq.groundtruth_at()
     T_world = [gt[0].copy()]
     frames, masks = [seq[0]], []
-    stats = dict(tp=0, fp=0, fn=0, sem=[], mot=[], comb=[], odo=[], recall=[], precision=[])
+    stats = dict(tp=0, fp=0, fn=0, sem=[], mot=[], comb=[], odo=[], recall=[], precision=[], cpu=[])
     truth = seq.has_true_masks
 
     def account(k, final):
@@ -189,9 +189,11 @@ def run_loop(seq_dir: str, mode: str, model: str, motion_gap: int, max_frames: i
     velocity = np.eye(4)
     for k in range(1, n):
         cur = seq[k]
+        cpu = time.process_time()
         t = time.perf_counter()
         sem = masker.semantic(cur)
         stats["sem"].append(time.perf_counter() - t)
+        cpu_mask = time.process_time() - cpu
         mask = sem.mask if masker.use_semantic else None
         t = time.perf_counter()
         T_prev_cur = odo(frames[-1], masks[-1], cur, mask, velocity)
@@ -200,16 +202,18 @@ def run_loop(seq_dir: str, mode: str, model: str, motion_gap: int, max_frames: i
         if masker.use_motion:
             r = max(0, len(frames) - motion_gap)
             T_ref_cur = inverse(T_world[r]) @ T_world[-1] @ T_prev_cur
-            t = time.perf_counter()
+            t, cpu = time.perf_counter(), time.process_time()
             motion = masker.motion(frames[r], masks[r], cur, T_ref_cur, known_mask=mask)
             stats["mot"].append(time.perf_counter() - t)
+            cpu_mask += time.process_time() - cpu
             if motion.any():
                 full = motion if mask is None else (mask | motion)
                 T_prev_cur = odo(frames[-1], masks[-1], cur, full, T_prev_cur)
         T_w = T_world[-1] @ T_prev_cur
-        t = time.perf_counter()
+        t, cpu = time.perf_counter(), time.process_time()
         final = masker.combine(k, sem.mask, motion, T_w, depth=cur.depth)
         stats["comb"].append(time.perf_counter() - t)
+        stats["cpu"].append(cpu_mask + time.process_time() - cpu)
         account(k, final)
         velocity = T_prev_cur
         T_world.append(T_w)
@@ -254,6 +258,81 @@ def peer_timings(seq_dir: str, model: str, every: int = 20):
     return float(np.mean(t_det)), (float(np.mean(t_gc)) if t_gc else float("nan"))
 
 
+def run_pipeline(seq_dir: str, mode: str, model: str, out: str, max_frames: int | None, overrides=()):
+    """``dynslam run`` with one masking mode; returns (ATE, stats like run_loop's, timings)."""
+    import json
+    import subprocess
+
+    from dynslam.io.tum import TumSequence, read_mask
+
+    cmd = [sys.executable, "-m", "dynslam", "run", seq_dir, "--out", out, "--overwrite", "--quiet", "--save-masks",
+           "--set", f"masking.mode={mode}"]
+    if mode in ("semantic", "semantic+motion"):
+        cmd += ["--set", f"detection.model={model}"]
+    for o in overrides:
+        cmd += ["--set", o]
+    if max_frames:
+        cmd += ["--max-frames", str(max_frames)]
+    subprocess.run(cmd, check=True)
+    with open(os.path.join(out, "metrics.json"), encoding="utf-8") as fh:
+        ate_rmse = json.load(fh)["ate"]["rmse"]
+    with open(os.path.join(out, "timings.json"), encoding="utf-8") as fh:
+        stages = json.load(fh)["stages"]
+    seq = TumSequence(seq_dir)
+    st = dict(tp=0, fp=0, fn=0)
+    if seq.has_true_masks:
+        n = len(seq) if max_frames is None else min(len(seq), max_frames)
+        for k in range(n):
+            path = os.path.join(out, "masks", seq.frame_name(k) + ".png")
+            if not os.path.isfile(path):
+                continue
+            est, true = read_mask(path), seq.true_mask(k)
+            st["tp"] += int(np.count_nonzero(est & true))
+            st["fp"] += int(np.count_nonzero(est & ~true))
+            st["fn"] += int(np.count_nonzero(~est & true))
+
+    def ms(name):
+        e = stages.get(name)
+        return e["mean_ms"] * e["count"] if e else 0.0
+
+    frames = stages["frame_total"]["count"]
+    st["sem_ms"] = ms("detect+semantic_mask") / frames
+    st["mot_ms"] = ms("motion_check") / frames
+    st["comb_ms"] = ms("mask_combine") / frames
+    st["odo_ms"] = (ms("odometry") + ms("odometry_refine")) / frames
+    return ate_rmse, st
+
+
+def semantic_variants(sequences, model, variants, overrides) -> int:
+    """Semantic masks alone on every 3rd frame: recall, precision and CPU time per variant."""
+    from dynslam.config import load_config
+    from dynslam.io.tum import TumSequence
+    from dynslam.masking import Masker
+
+    seqs = [TumSequence(d) for d in sequences]
+    frames = [(sq[k], sq.true_mask(k)) for sq in seqs for k in range(0, len(sq), 3)]
+    print(f"Semantic masks only, {len(frames)} frames of {len(seqs)} sequences\n")
+    print("| variant | recall | precision | CPU ms/frame | wall ms/frame |")
+    print("|---|---|---|---|---|")
+    for variant in variants:
+        sets = [f"detection.model={model}", "masking.mode=semantic"] + list(overrides)
+        sets += [v for v in variant.split(",") if v]
+        masker = Masker(load_config(None, sets), seqs[0].intrinsics)
+        tp = fp = fn = 0
+        cpu = wall = 0.0
+        for frame, true in frames:
+            c, w = time.process_time(), time.perf_counter()
+            m = masker.semantic(frame).mask
+            cpu += time.process_time() - c
+            wall += time.perf_counter() - w
+            tp += int(np.count_nonzero(m & true))
+            fp += int(np.count_nonzero(m & ~true))
+            fn += int(np.count_nonzero(~m & true))
+        print(f"| {variant or 'defaults'} | {tp / max(tp + fn, 1):.3f} | {tp / max(tp + fp, 1):.3f} "
+              f"| {1e3 * cpu / len(frames):.1f} | {1e3 * wall / len(frames):.1f} |")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--src", default=os.path.join(SHARED, "rgbd_dataset_freiburg1_rpy"),
@@ -262,15 +341,21 @@ def main(argv=None) -> int:
                    help="use this dynamic sequence (with masks/) instead of making one (repeatable)")
     p.add_argument("--seeds", type=int, nargs="*", default=[1, 2, 3], help="seeds of the sequences made here")
     p.add_argument("--people", type=int, default=2, help="people per made sequence")
-    p.add_argument("--work", default="/tmp/bench_masking", help="folder for made sequences (not the repo)")
+    p.add_argument("--work", default="/tmp/bench_masking", help="folder for made sequences and runs (not the repo)")
     p.add_argument("--model", default=os.path.join(SHARED, "models", "yolo_fastestv2_onnx", "yolo-fastestv2_352.onnx"),
                    help="YOLO ONNX model for the semantic modes")
     p.add_argument("--modes", nargs="*", default=list(MODES), choices=MODES)
-    p.add_argument("--motion-gap", type=int, default=5, help="frames between the motion check's reference and "
-                                                             "the current frame (stand-in for the keyframe)")
+    p.add_argument("--engine", choices=("loop", "pipeline"), default="loop",
+                   help="loop: the masked Open3D odometry loop here; pipeline: 'dynslam run' (its tracker, "
+                        "keyframes, back end) with --save-masks")
+    p.add_argument("--motion-gap", type=int, default=5, help="loop engine: frames between the motion check's "
+                                                             "reference and the current frame (stand-in keyframe)")
     p.add_argument("--max-frames", type=int, default=None)
     p.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
                    help="config override for every run, e.g. masking.grabcut_every=0")
+    p.add_argument("--semantic-variants", nargs="*", metavar="KEY=VALUE[,KEY=VALUE]",
+                   help="instead: semantic masks only (every 3rd frame, no odometry) for each variant, e.g. "
+                        "masking.grabcut_every=0 masking.grabcut_every=1")
     args = p.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import cv2
@@ -286,44 +371,59 @@ def main(argv=None) -> int:
             make_people_sequence(args.src, out, seed, args.people)
         sequences.append(out)
 
-    print(f"reference: the person-free sequence {args.src}, mode none", file=sys.stderr)
-    ref_traj, gt_src, _ = run_loop(args.src, "none", args.model, args.motion_gap, args.max_frames, args.overrides)
-    ate_free = ate(gt_src, ref_traj).rmse
+    if args.semantic_variants is not None:
+        return semantic_variants(sequences, args.model, args.semantic_variants or [""], args.overrides)
+
+    def one(seq_dir, mode, tag):
+        if args.engine == "pipeline":
+            out = os.path.join(args.work, "runs", f"{tag}_{mode.replace('+', '_')}")
+            return run_pipeline(seq_dir, mode, args.model, out, args.max_frames, args.overrides)
+        traj, gt, st = run_loop(seq_dir, mode, args.model, args.motion_gap, args.max_frames, args.overrides)
+        st["sem_ms"] = 1e3 * np.mean(st["sem"])
+        st["mot_ms"] = 1e3 * np.mean(st["mot"]) if st["mot"] else 0.0
+        st["comb_ms"] = 1e3 * np.mean(st["comb"])
+        st["odo_ms"] = 1e3 * np.mean(st["odo"])
+        st["cpu_ms"] = 1e3 * np.mean(st["cpu"])
+        return ate(gt, traj).rmse, st
+
+    print(f"reference: the person-free sequence {args.src}, mode none ({args.engine})", file=sys.stderr)
+    ate_free, _ = one(args.src, "none", "person_free")
 
     rows, timing = [], []
     for seq_dir in sequences:
         for mode in args.modes:
             print(f"{os.path.basename(seq_dir)} {mode} ...", file=sys.stderr)
-            traj, gt, st = run_loop(seq_dir, mode, args.model, args.motion_gap, args.max_frames, args.overrides)
-            a = ate(gt, traj).rmse
+            a, st = one(seq_dir, mode, os.path.basename(seq_dir))
             tp, fp, fn = st["tp"], st["fp"], st["fn"]
             recall = tp / max(tp + fn, 1)
             precision = tp / max(tp + fp, 1) if mode != "none" else float("nan")
-            ms = 1e3 * (np.mean(st["sem"]) + (np.mean(st["mot"]) if st["mot"] else 0.0) + np.mean(st["comb"]))
-            rows.append((os.path.basename(seq_dir), mode, a, a / ate_free, recall, precision, ms,
-                         1e3 * np.mean(st["sem"]), 1e3 * (np.mean(st["mot"]) if st["mot"] else 0.0),
-                         1e3 * np.mean(st["comb"]), 1e3 * np.mean(st["odo"])))
+            wall = st["sem_ms"] + st["mot_ms"] + st["comb_ms"]
+            rows.append(dict(seq=os.path.basename(seq_dir), mode=mode, ate=a, ratio=a / ate_free, recall=recall,
+                             precision=precision, wall=wall, cpu=st.get("cpu_ms", float("nan")),
+                             sem=st["sem_ms"], mot=st["mot_ms"], comb=st["comb_ms"], odo=st["odo_ms"]))
         timing.append(peer_timings(seq_dir, args.model))
 
-    print(f"\nPerson-free reference ({os.path.basename(os.path.normpath(args.src))}, mode none): "
-          f"ATE {ate_free:.4f} m\n")
-    print("| sequence | mode | ATE (m) | ATE / person-free | recall | precision | masking ms/frame "
-          "| semantic ms | motion ms | combine ms | odometry ms |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print(f"\nEngine: {args.engine}. Person-free reference ({os.path.basename(os.path.normpath(args.src))}, "
+          f"mode none): ATE {ate_free:.4f} m\n")
+    print("| sequence | mode | ATE (m) | ATE / person-free | recall | precision | masking ms/frame (wall) "
+          "| masking CPU ms/frame | semantic ms | motion ms | combine ms | odometry ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r[0]} | {r[1]} | {r[2]:.4f} | {r[3]:.2f} | {r[4]:.3f} | {r[5]:.3f} | {r[6]:.1f} | {r[7]:.1f} "
-              f"| {r[8]:.1f} | {r[9]:.1f} | {r[10]:.1f} |")
+        print(f"| {r['seq']} | {r['mode']} | {r['ate']:.4f} | {r['ratio']:.2f} | {r['recall']:.3f} | "
+              f"{r['precision']:.3f} | {r['wall']:.1f} | {r['cpu']:.1f} | {r['sem']:.1f} | {r['mot']:.1f} | "
+              f"{r['comb']:.1f} | {r['odo']:.1f} |")
     print("\nMean over sequences:\n")
-    print("| mode | ATE / person-free | recall | precision | masking ms/frame |")
-    print("|---|---|---|---|---|")
+    print("| mode | ATE / person-free | recall | precision | masking ms/frame (wall) | masking CPU ms/frame |")
+    print("|---|---|---|---|---|---|")
     for mode in args.modes:
-        sel = [r for r in rows if r[1] == mode]
-        print(f"| {mode} | {np.mean([r[3] for r in sel]):.2f} | {np.mean([r[4] for r in sel]):.3f} "
-              f"| {np.mean([r[5] for r in sel]):.3f} | {np.mean([r[6] for r in sel]):.1f} |")
+        sel = [r for r in rows if r["mode"] == mode]
+        print(f"| {mode} | {np.mean([r['ratio'] for r in sel]):.2f} | {np.mean([r['recall'] for r in sel]):.3f} "
+              f"| {np.mean([r['precision'] for r in sel]):.3f} | {np.mean([r['wall'] for r in sel]):.1f} "
+              f"| {np.mean([r['cpu'] for r in sel]):.1f} |")
     det_ms = 1e3 * np.mean([t[0] for t in timing])
     gc_ms = 1e3 * np.nanmean([t[1] for t in timing])
-    sm = [r[6] for r in rows if r[1] == "semantic+motion"]
-    print(f"\nPeers in the same run: detector alone {det_ms:.1f} ms/frame; full-resolution GrabCut "
+    sm = [r["wall"] for r in rows if r["mode"] == "semantic+motion"]
+    print(f"\nPeers in the same run (wall time): detector alone {det_ms:.1f} ms/frame; full-resolution GrabCut "
           f"(5 iterations, true box) {gc_ms:.0f} ms per person"
           + (f"; semantic+motion masking {np.mean(sm):.1f} ms/frame = {np.mean(sm) / det_ms:.2f}x the detector, "
              f"{np.mean(sm) / gc_ms:.3f}x one full-res GrabCut" if sm else ""))
