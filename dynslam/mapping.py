@@ -52,7 +52,7 @@ from dynslam.types import CameraIntrinsics, Keyframe
 # Voxels per block edge. 8 is Open3D's and voxel hashing's choice: small enough that thin
 # surfaces do not allocate much empty space, large enough to keep the hash map small.
 _BLOCK_RESOLUTION = 8
-# Blocks allocated up front; the hash map grows (rehashes) by itself past this.
+# Blocks allocated up front (Open3D zero-fills them: 6 kB each); the grid doubles past this.
 _INITIAL_BLOCKS = 4096
 # Bytes per voxel: float32 tsdf + uint16 weight + 3 x uint16 colour.
 _VOXEL_BYTES = 4 + 2 + 6
@@ -215,6 +215,7 @@ class StaticMap:
         self.extract_seconds = 0.0
         self.integrations = 0
         self.refusions = 0
+        self.grow_copies = 0
 
     # ---- building the map ------------------------------------------------------------------
 
@@ -333,6 +334,7 @@ class StaticMap:
             "store_disk_bytes": self._store.disk_bytes,
             "integrations": self.integrations,
             "refusions": self.refusions,
+            "grid_grows": self.grow_copies,
             "fuse_seconds": round(self.fuse_seconds, 4),
             "extract_seconds": round(self.extract_seconds, 4),
             "masked_fraction_mean": (float(np.mean(list(self._masked_fraction.values())))
@@ -376,7 +378,7 @@ class StaticMap:
         depth_u16 = np.round(depth * self.depth_units).astype(np.uint16)
         return depth_u16, np.ascontiguousarray(rgb, dtype=np.uint8), masked
 
-    def _new_grid(self):
+    def _new_grid(self, capacity: int = _INITIAL_BLOCKS):
         o3d, o3c = _o3d()
         return o3d.t.geometry.VoxelBlockGrid(
             attr_names=("tsdf", "weight", "color"),
@@ -384,7 +386,7 @@ class StaticMap:
             attr_channels=((1), (1), (3)),
             voxel_size=float(self.cfg.voxel_size),
             block_resolution=_BLOCK_RESOLUTION,
-            block_count=_INITIAL_BLOCKS,
+            block_count=int(capacity),
             device=o3c.Device("CPU:0"),
         )
 
@@ -405,9 +407,32 @@ class StaticMap:
         trunc = float(self.cfg.truncation_voxels)
         blocks = self._grid.compute_unique_block_coordinates(depth, K, extrinsic, self.depth_units,
                                                              self.max_depth, trunc)
+        hashmap = self._grid.hashmap()
+        if hashmap.size() + len(blocks) > hashmap.capacity():
+            self._grid = self._grown(self._grid, max(2 * hashmap.capacity(), hashmap.size() + 2 * len(blocks)))
         self._grid.integrate(blocks, depth, color, K, K, extrinsic, self.depth_units, self.max_depth, trunc)
         self._fused_poses[kf_id] = T_world_cam.copy()
         self.integrations += 1
+
+    def _grown(self, grid, capacity: int):
+        """A copy of ``grid`` with room for ``capacity`` blocks.
+
+        Open3D 0.19 grows a full hash map by itself, but its CPU rehash takes ~130 us per block
+        (0.9 s for 6500 blocks here, several seconds per sequence at 1 cm voxels); copying the
+        active blocks into a bigger grid through numpy views takes ~20 us per block. Doubling
+        keeps the total copying linear in the final map size.
+        """
+        o3d, o3c = _o3d()
+        old = grid.hashmap()
+        active = old.active_buf_indices().numpy().astype(np.int64)
+        bigger = self._new_grid(capacity)
+        new = bigger.hashmap()
+        buf, _ = new.activate(o3c.Tensor(np.ascontiguousarray(old.key_tensor().numpy()[active])))
+        buf = buf.numpy().astype(np.int64)
+        for i in range(3):  # tsdf, weight, color; .numpy() are views of the grid's buffers
+            new.value_tensor(i).numpy()[buf] = old.value_tensor(i).numpy()[active]
+        self.grow_copies += 1
+        return bigger
 
     def _refuse(self) -> None:
         """Rebuild the grid from every stored keyframe at its latest pose."""
