@@ -115,3 +115,171 @@ def test_same_seed_same_bytes(tmp_path):
     for key in fa:
         assert fa[key] == fb[key], key
     assert fa["groundtruth.txt"] != fc["groundtruth.txt"]
+
+
+# ---- damage ------------------------------------------------------------------------------------
+
+def _read(path):
+    with open(path, "rb") as fh:
+        return fh.read()
+
+
+def test_damage_blanks_exactly_the_range_and_keeps_truth(tmp_path):
+    import cv2
+
+    from dynslam.synth.damage import damage_sequence
+
+    src = generate_room(tmp_path / "room", frames=8, loop=False, movers=1, seed=2, scale=0.25)
+    out = damage_sequence(src, tmp_path / "dmg", start=2, length=3)
+    a, b = TumSequence(src), TumSequence(out)
+    assert len(a) == len(b) == 8
+    np.testing.assert_array_equal(a.timestamps, b.timestamps)
+    assert _read(os.path.join(src, "groundtruth.txt")) == _read(os.path.join(out, "groundtruth.txt"))
+    assert _read(os.path.join(src, "scene_mesh.ply")) == _read(os.path.join(out, "scene_mesh.ply"))
+    for i, (ra, rb) in enumerate(zip(a.records, b.records)):
+        assert ra.rgb_file == rb.rgb_file and ra.depth_file == rb.depth_file
+        assert _read(a.mask_path(i)) == _read(b.mask_path(i))
+        rgb = cv2.imread(os.path.join(out, rb.rgb_file), cv2.IMREAD_UNCHANGED)
+        depth = cv2.imread(os.path.join(out, rb.depth_file), cv2.IMREAD_UNCHANGED)
+        if 2 <= i < 5:
+            assert rgb.shape == (120, 160, 3) and not rgb.any()
+            assert depth.dtype == np.uint16 and not depth.any()
+        else:
+            assert _read(os.path.join(src, ra.rgb_file)) == _read(os.path.join(out, rb.rgb_file))
+            assert _read(os.path.join(src, ra.depth_file)) == _read(os.path.join(out, rb.depth_file))
+
+
+def test_damage_rejects_a_start_outside_the_sequence(tmp_path):
+    from dynslam.errors import DynSlamError
+    from dynslam.synth.damage import damage_sequence
+
+    src = generate_room(tmp_path / "room", frames=3, seed=1, scale=0.25)
+    with pytest.raises(DynSlamError, match="outside the sequence"):
+        damage_sequence(src, tmp_path / "dmg", start=3)
+
+
+# ---- people ------------------------------------------------------------------------------------
+
+def _mini_tum(shared, out, frames):
+    """The first ``frames`` frames of the shared fr1_rpy sequence as a TUM folder (copied files)."""
+    import shutil
+
+    from dynslam.io.tum import write_associations, write_file_list
+
+    src = shared("rgbd_dataset_freiburg1_rpy")
+    seq = TumSequence(src)
+    os.makedirs(out / "rgb")
+    os.makedirs(out / "depth")
+    rows = []
+    for r in seq.records[:frames]:
+        shutil.copyfile(src / r.rgb_file, out / r.rgb_file)
+        shutil.copyfile(src / r.depth_file, out / r.depth_file)
+        rows.append((r.timestamp, r.rgb_file, r.depth_timestamp, r.depth_file))
+    write_file_list(out / "rgb.txt", [(r[0], r[1]) for r in rows], "rgb")
+    write_file_list(out / "depth.txt", [(r[2], r[3]) for r in rows], "depth")
+    write_associations(out / "associations.txt", rows)
+    shutil.copyfile(src / "groundtruth.txt", out / "groundtruth.txt")
+    return out
+
+
+@pytest.fixture(scope="module")
+def people_run(tmp_path_factory):
+    from conftest import shared_path
+
+    from dynslam.synth.people import insert_people
+
+    root = tmp_path_factory.mktemp("people")
+    src = _mini_tum(lambda *p: shared_path(*p), root / "fr1_rpy_mini", 45)
+    out = insert_people(src, root / "out", people=2, seed=3,
+                        cutouts=[str(shared_path("people", "person_01.png"))])
+    return src, out
+
+
+def test_people_masks_are_exactly_where_the_people_are(people_run):
+    import json
+
+    import cv2
+
+    src, out = people_run
+    a, b = TumSequence(src), TumSequence(out)
+    with open(os.path.join(out, "people.json"), encoding="utf-8") as fh:
+        info = json.load(fh)
+    K = b.intrinsics.K
+    poses, valid = b.groundtruth_at()
+    assert valid.all() and len(b) == len(a) == 45
+    any_person = 0
+    for i in range(len(b)):
+        fa, fb, mask = a[i], b[i], b.true_mask(i)
+        # Outside the mask nothing changed, to the byte.
+        assert np.array_equal(fa.rgb[~mask], fb.rgb[~mask])
+        assert np.array_equal(fa.depth[~mask], fb.depth[~mask])
+        entry = info["frames"][i]
+        assert entry["name"] == b.frame_name(i)
+        inside = np.zeros(mask.shape, bool)
+        plane_depths = [np.full(mask.shape, np.inf)]
+        T_cw = np.linalg.inv(poses[i])
+        covered = 0
+        for person in entry["people"]:
+            corners = np.array(person["corners_world"])
+            c_cam = corners @ T_cw[:3, :3].T + T_cw[:3, 3]
+            covered += person["coverage"]
+            if np.all(c_cam[:, 2] > 0.05):
+                uv = (c_cam @ K.T)[:, :2] / c_cam[:, 2:3]
+                poly = np.zeros(mask.shape, np.uint8)
+                cv2.fillPoly(poly, [np.round(uv * 16).astype(np.int32)], 1, shift=4)
+                quad = cv2.dilate(poly, np.ones((3, 3), np.uint8)) > 0
+            else:  # the person passes beside the camera: its quad does not project as a polygon
+                poly = np.ones(mask.shape, np.uint8)
+                quad = poly > 0
+            inside |= quad
+            # The person's plane from its corners: depth of every pixel ray on it, inside its quad.
+            n = np.cross(c_cam[1] - c_cam[0], c_cam[3] - c_cam[0])
+            u, v = np.meshgrid(np.arange(mask.shape[1]), np.arange(mask.shape[0]))
+            rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(u.shape)], -1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s = (n @ c_cam[0]) / (rays @ n)
+            plane_depths.append(np.where((poly > 0) & (s > 0), s, np.inf))
+        # Mask pixels lie on a projected person quad; the mask area is the reported coverage.
+        assert not np.any(mask & ~inside)
+        assert mask.mean() == pytest.approx(covered, abs=1e-5)
+        # Where the person has a depth reading it is the plane's (Kinect noise: < 5 sigma).
+        m = mask & (fb.depth > 0)
+        if m.any():
+            any_person += 1
+            # A person's quad includes its transparent surround, where someone behind shows:
+            # the depth must lie on the plane of one of the people whose quad holds the pixel.
+            cand = np.stack([d[m] for d in plane_depths])
+            k = np.argmin(np.abs(cand - fb.depth[m]), axis=0)
+            z = np.take_along_axis(cand, k[None], 0)[0]
+            assert np.all(np.isfinite(z))
+            err = np.abs(fb.depth[m] - z)
+            assert np.all(err < 5 * (0.0012 + 0.0019 * (z - 0.4) ** 2) + z * z / 348 + 1e-3)
+            # And the person is in front of what the sensor saw there (where it saw anything).
+            real = fa.depth[m]
+            assert np.all((real == 0) | (fb.depth[m] <= real + 0.05))
+    assert any_person >= len(b) // 2
+
+
+def test_people_rules_hold_and_json_matches(people_run):
+    import json
+
+    src, out = people_run
+    with open(os.path.join(out, "people.json"), encoding="utf-8") as fh:
+        info = json.load(fh)
+    n = info["frames_total"]
+    assert len(info["people"]) == 2 and len(info["frames"]) == n
+    for k, p in enumerate(info["people"]):
+        cov = np.array([next(q["coverage"] for q in f["people"] if q["id"] == k) for f in info["frames"]])
+        assert p["visible_frames"] == int(np.sum(cov >= 0.05))
+        assert p["visible_frames"] >= n / 2
+        assert cov.max() <= 0.35
+        assert p["rules_met"]
+        assert 0.5 <= p["speed_mps"] <= 1.5
+        assert 1.5 <= p["height_m"] <= 1.95
+        # Upright on the floor (z = 0): bottom corners at z ~ 0 (gait bob < 3 cm), top at the height.
+        for f in info["frames"]:
+            c = np.array(next(q["corners_world"] for q in f["people"] if q["id"] == k))
+            assert np.all(np.abs(c[2:, 2]) < 0.03)
+            assert np.allclose(c[:2, 2] - c[2:, 2][::-1], p["height_m"], atol=1e-5)
+    # The original ground truth is copied byte for byte.
+    assert _read(os.path.join(src, "groundtruth.txt")) == _read(os.path.join(out, "groundtruth.txt"))

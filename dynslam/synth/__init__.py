@@ -9,5 +9,7 @@ All write TUM-layout folders that dynslam.io.TumSequence reads, with masks/ (255
 camera.yaml and the ground truth. Heavy libraries (open3d) are imported when rendering.
 """
 
+from dynslam.synth.damage import damage_sequence  # noqa: F401
+from dynslam.synth.people import insert_people  # noqa: F401
 from dynslam.synth.room import generate_room, make_room_scene, render_room_frame  # noqa: F401
 from dynslam.synth.sensor import SensorModel  # noqa: F401

@@ -72,25 +72,48 @@ class SequenceWriter:
         self.rows.append((timestamp, rgb_rel, depth_timestamp, depth_rel))
         return name
 
+    def copy(self, src_dir: str, timestamp: float, rgb_file: str, depth_timestamp: float, depth_file: str,
+             mask_file: str | None = None) -> None:
+        """Copy one frame's files unchanged from ``src_dir`` (same relative names)."""
+        for rel in (rgb_file, depth_file):
+            copy_atomic(os.path.join(src_dir, rel), os.path.join(self.out_dir, rel))
+        if self.with_masks and mask_file is not None:
+            name = os.path.splitext(os.path.basename(rgb_file))[0]
+            copy_atomic(mask_file, os.path.join(self.out_dir, "masks", name + ".png"))
+        self.rows.append((timestamp, rgb_file, depth_timestamp, depth_file))
+
     def close(self, groundtruth: Trajectory | None, header: str, groundtruth_path: str | None = None) -> None:
         """Write rgb.txt, depth.txt, associations.txt, groundtruth.txt and camera.yaml.
 
         groundtruth_path: copy this file verbatim instead of writing ``groundtruth``.
         """
-        import shutil
-
         out = self.out_dir
         write_file_list(os.path.join(out, "rgb.txt"), [(r[0], r[1]) for r in self.rows], f"color images ({header})")
         write_file_list(os.path.join(out, "depth.txt"), [(r[2], r[3]) for r in self.rows], f"depth maps ({header})")
         write_associations(os.path.join(out, "associations.txt"), self.rows)
         if groundtruth_path is not None:
-            tmp = os.path.join(out, ".groundtruth.txt.tmp")
-            shutil.copyfile(groundtruth_path, tmp)
-            os.replace(tmp, os.path.join(out, "groundtruth.txt"))
+            copy_atomic(groundtruth_path, os.path.join(out, "groundtruth.txt"))
         elif groundtruth is not None:
             write_trajectory(os.path.join(out, "groundtruth.txt"), groundtruth,
                              f"ground truth T_world_cam (camera optical frame: x right, y down, z forward)\n{header}")
         write_camera_yaml(os.path.join(out, "camera.yaml"), self.intrinsics)
+
+
+def copy_atomic(src: str, dst: str) -> None:
+    """Copy a file so that ``dst`` is either absent or complete (temporary file, then rename)."""
+    import shutil
+
+    from dynslam.errors import InputError
+
+    os.makedirs(os.path.dirname(dst) or ".", exist_ok=True)
+    tmp = os.path.join(os.path.dirname(dst), "." + os.path.basename(dst) + ".tmp")
+    try:
+        shutil.copyfile(src, tmp)
+    except FileNotFoundError:
+        raise InputError(src, "file not found (listed in the sequence but missing)") from None
+    except OSError as exc:
+        raise OutputError(f"{dst}: cannot copy {src} ({exc.strerror})") from None
+    os.replace(tmp, dst)
 
 
 def depth_to_u16(depth: np.ndarray, depth_factor: float) -> np.ndarray:
