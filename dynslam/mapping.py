@@ -124,7 +124,9 @@ class _KeyframeStore:
         ok, c = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, _JPEG_QUALITY])
         if not ok:
             raise MappingError(f"keyframe {kf_id}: colour image could not be encoded")
-        c = c.tobytes()
+        self.put_encoded(kf_id, d, c.tobytes())
+
+    def put_encoded(self, kf_id: int, d: bytes, c: bytes) -> None:
         self.discard(kf_id)
         if self.memory_bytes + len(d) + len(c) <= self.budget:
             self.memory[kf_id] = (d, c)
@@ -143,15 +145,18 @@ class _KeyframeStore:
         self.on_disk.add(kf_id)
         self.disk_bytes += len(d) + len(c)
 
-    def get(self, kf_id: int, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    def get_encoded(self, kf_id: int) -> tuple[bytes, bytes]:
         if kf_id in self.memory:
-            d, c = self.memory[kf_id]
-        else:
-            base = os.path.join(self.folder, str(kf_id))
-            with open(base + ".depth", "rb") as fh:
-                d = fh.read()
-            with open(base + ".jpg", "rb") as fh:
-                c = fh.read()
+            return self.memory[kf_id]
+        base = os.path.join(self.folder, str(kf_id))
+        with open(base + ".depth", "rb") as fh:
+            d = fh.read()
+        with open(base + ".jpg", "rb") as fh:
+            c = fh.read()
+        return d, c
+
+    def get(self, kf_id: int, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        d, c = self.get_encoded(kf_id)
         depth = np.frombuffer(zlib.decompress(d), dtype=np.uint16).reshape(shape)
         rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(c, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         return depth, rgb
@@ -207,6 +212,7 @@ class StaticMap:
         _o3d()  # import Open3D now (~4 s) so that it is not counted as fusion time
         self._poses: dict[int, np.ndarray] = {}        # latest T_world_cam of every keyframe
         self._fused_poses: dict[int, np.ndarray] = {}  # pose each keyframe is in the grid with
+        self._fused_order: list[int] = []              # integration order since the grid was built
         self._masked_fraction: dict[int, float] = {}
         self._grid = None
         self._stale = False
@@ -284,6 +290,7 @@ class StaticMap:
         self._store.discard(kf_id)
         for d in (self._poses, self._fused_poses, self._masked_fraction):
             d.pop(kf_id, None)
+        self._fused_order = [k for k in self._fused_order if k != kf_id]
         self._stale = True
         self._cache = None
 
@@ -301,6 +308,47 @@ class StaticMap:
     def close(self) -> None:
         """Remove the stored keyframe images (the map can no longer be re-fused)."""
         self._store.close()
+
+    # ---- checkpoints ---------------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        """Everything needed to rebuild this map exactly (for the pipeline's resume checkpoints).
+
+        Holds the compressed keyframe images (bytes), poses and the integration order, not the
+        voxel grid: ``load_state_dict`` replays the integrations, which reproduces the grid
+        bit for bit (TSDF updates are deterministic on one thread).
+        """
+        return {
+            "version": 1,
+            "images": {k: self._store.get_encoded(k) for k in self._poses},
+            "poses": {k: T.copy() for k, T in self._poses.items()},
+            "fused_poses": {k: T.copy() for k, T in self._fused_poses.items()},
+            "fused_order": list(self._fused_order),
+            "masked_fraction": dict(self._masked_fraction),
+            "stale": self._stale,
+            "counters": {"fuse_seconds": self.fuse_seconds, "extract_seconds": self.extract_seconds,
+                         "integrations": self.integrations, "refusions": self.refusions,
+                         "grow_copies": self.grow_copies},
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if not isinstance(state, dict) or state.get("version") != 1:
+            raise MappingError("map checkpoint: unknown format (expected version 1 from StaticMap.state_dict)")
+        self._store.close()
+        for k, (d, c) in state["images"].items():
+            self._store.put_encoded(k, d, c)
+        self._poses = {k: np.asarray(T, np.float64).copy() for k, T in state["poses"].items()}
+        self._masked_fraction = dict(state["masked_fraction"])
+        self._grid = None
+        self._fused_poses, self._fused_order = {}, []
+        shape = (self.fuse_intrinsics.height, self.fuse_intrinsics.width)
+        for k in state["fused_order"]:
+            depth_u16, rgb = self._store.get(k, shape)
+            self._integrate(k, depth_u16, rgb, np.asarray(state["fused_poses"][k], np.float64))
+        self._stale = bool(state["stale"])
+        self._cache = None
+        for name, value in state["counters"].items():
+            setattr(self, name, value)
 
     # ---- reading the map ---------------------------------------------------------------------
 
@@ -412,6 +460,7 @@ class StaticMap:
             self._grid = self._grown(self._grid, max(2 * hashmap.capacity(), hashmap.size() + 2 * len(blocks)))
         self._grid.integrate(blocks, depth, color, K, K, extrinsic, self.depth_units, self.max_depth, trunc)
         self._fused_poses[kf_id] = T_world_cam.copy()
+        self._fused_order.append(kf_id)
         self.integrations += 1
 
     def _grown(self, grid, capacity: int):
@@ -438,6 +487,7 @@ class StaticMap:
         """Rebuild the grid from every stored keyframe at its latest pose."""
         self._grid = None
         self._fused_poses.clear()
+        self._fused_order = []
         shape = (self.fuse_intrinsics.height, self.fuse_intrinsics.width)
         for kf_id in sorted(self._poses):
             depth_u16, rgb = self._store.get(kf_id, shape)

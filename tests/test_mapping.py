@@ -281,3 +281,29 @@ def test_pose_moved_thresholds():
     assert pose_moved(T, T @ make_transform(np.eye(3), [0.0, 0.02, 0.0]), 0.01, 0.5)
     assert pose_moved(T, T @ make_transform(so3_exp([0.0, math.radians(0.6), 0.0]), [0, 0, 0]), 0.01, 0.5)
     assert not pose_moved(T, T @ make_transform(so3_exp([0.0, math.radians(0.4), 0.0]), [0, 0, 0]), 0.01, 0.5)
+
+
+def test_checkpoint_round_trip_rebuilds_the_same_map(room_views):
+    import pickle
+
+    _, views = room_views
+    shift = make_transform(np.eye(3), [0.0, 0.05, 0.0])
+    smap = build(views[:6])
+    smap.update_poses({k: shift @ T for k, (T, _, _) in enumerate(views[:6])})   # pending re-fusion
+    state = pickle.loads(pickle.dumps(smap.state_dict()))
+    resumed = StaticMap(cfg(), CAM, (0.1, 6.0))
+    resumed.load_state_dict(state)
+    for m in (smap, resumed):   # both continue the same way
+        for k, (T, depth, rgb) in enumerate(views[6:], start=6):
+            m.add_keyframe(keyframe(k, depth, rgb, shift @ T))
+    np.testing.assert_array_equal(smap.points().positions, resumed.points().positions)
+    np.testing.assert_array_equal(smap.mesh().colors, resumed.mesh().colors)
+    assert resumed.stats()["refusions"] == smap.stats()["refusions"] == 1
+    # Without a pending re-fusion the grid itself is replayed.
+    fresh = build(views[:4])
+    copy = StaticMap(cfg(), CAM, (0.1, 6.0))
+    copy.load_state_dict(pickle.loads(pickle.dumps(fresh.state_dict())))
+    np.testing.assert_array_equal(fresh.points().positions, copy.points().positions)
+    assert copy.stats()["refusions"] == 0 and copy.stats()["integrations"] == 4
+    with pytest.raises(MappingError, match="checkpoint"):
+        resumed.load_state_dict({"version": 99})

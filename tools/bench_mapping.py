@@ -196,8 +196,10 @@ def main(argv=None) -> int:
 
         for name, masks in variants:
             smap = StaticMap(cfg, cam, (0.1, 6.0))
+            cpu0 = time.process_time()
             for k, (f, T, m) in enumerate(zip(frames, poses, masks)):
                 smap.add_keyframe(Keyframe(k, f.index, f.timestamp, f, T, m))
+            fuse_cpu = time.process_time() - cpu0
             fuse_s = smap.fuse_seconds
             pts = smap.points().positions
             st = smap.stats()
@@ -216,6 +218,7 @@ def main(argv=None) -> int:
                 "p90_mm": 1000 * float(np.percentile(d, 90)) if len(d) else float("nan"),
                 "complete": complete, "ghosts": ghosts,
                 "ms_per_kf": 1000 * fuse_s / len(frames), "ms_per_frame": 1000 * fuse_s / len(seq),
+                "cpu_ms_per_kf": 1000 * fuse_cpu / len(frames), "cpu_ms_per_frame": 1000 * fuse_cpu / len(seq),
                 "grid_mb": st["grid_memory_bytes"] / 2**20, "store_mb": st["store_memory_bytes"] / 2**20,
             }
             if name == "true masks":
@@ -229,8 +232,10 @@ def main(argv=None) -> int:
                 if not args.no_peer:
                     shape = (smap.fuse_intrinsics.height, smap.fuse_intrinsics.width)
                     cleaned = [smap._store.get(k, shape) + (smap.depth_units,) for k in range(len(frames))]
+                    cpu0 = time.process_time()
                     peer_s, peer_pts = _peer_scalable(cfg, smap.fuse_intrinsics, cleaned, poses)
                     row["peer_ms_per_kf"] = 1000 * peer_s
+                    row["peer_cpu_ms_per_kf"] = 1000 * (time.process_time() - cpu0) / len(cleaned)
             if args.save:
                 out = os.path.join(args.save, row["sequence"], name.replace(" ", "_"))
                 smap.save(out)
@@ -242,15 +247,17 @@ def main(argv=None) -> int:
           + ", ".join(f"{k}={v}" for k, v in dataclasses.asdict(cfg).items() if k != "enabled"))
     print()
     print("| sequence | poses | masks | kf | points | median mm | mean mm | p90 mm | complete (2 cm) "
-          "| ghosts (5 cm) | ms/kf | ms/frame | peer ms/kf (ratio) | re-fuse all s | grid MB | store MB |")
-    print("|" + "---|" * 16)
+          "| ghosts (5 cm) | wall ms/kf | CPU ms/kf | CPU ms/frame | peer CPU ms/kf (peer/ours) | re-fuse all s "
+          "| grid MB | store MB |")
+    print("|" + "---|" * 17)
     for r in rows:
-        peer = (f"{r['peer_ms_per_kf']:.1f} ({r['peer_ms_per_kf'] / r['ms_per_kf']:.2f}x)"
-                if "peer_ms_per_kf" in r else "")
+        peer = (f"{r['peer_cpu_ms_per_kf']:.1f} ({r['peer_cpu_ms_per_kf'] / r['cpu_ms_per_kf']:.2f}x)"
+                if "peer_cpu_ms_per_kf" in r else "")
         refuse = f"{r['refuse_s']:.2f}" if "refuse_s" in r else ""
         print(f"| {r['sequence']} | {r['poses']} | {r['masks']} | {r['keyframes']} | {r['points']} | "
               f"{r['median_mm']:.2f} | {r['mean_mm']:.2f} | {r['p90_mm']:.2f} | {100 * r['complete']:.1f} % | "
-              f"{100 * r['ghosts']:.2f} % | {r['ms_per_kf']:.1f} | {r['ms_per_frame']:.2f} | {peer} | {refuse} | "
+              f"{100 * r['ghosts']:.2f} % | {r['ms_per_kf']:.1f} | {r['cpu_ms_per_kf']:.1f} | {r['cpu_ms_per_frame']:.2f} | "
+              f"{peer} | {refuse} | "
               f"{r['grid_mb']:.0f} | {r['store_mb']:.1f} |")
     return 0
 
