@@ -148,7 +148,8 @@ class Open3DOdometry:
         return T if np.all(np.isfinite(T)) else T_init
 
 
-def run_loop(seq_dir: str, mode: str, model: str, motion_gap: int, max_frames: int | None, overrides=()):
+def run_loop(seq_dir: str, mode: str, model: str, motion_gap: int, max_frames: int | None, overrides=(),
+             source=None):
     from dynslam.config import load_config
     from dynslam.geometry import inverse
     from dynslam.io.tum import TumSequence
@@ -174,9 +175,7 @@ def run_loop(seq_dir: str, mode: str, model: str, motion_gap: int, max_frames: i
             return
         true = seq.true_mask(k)
         tp = int(np.count_nonzero(final & true))
-        stats["tp"] += tp
-        stats["fp"] += int(np.count_nonzero(final & ~true))
-        stats["fn"] += int(np.count_nonzero(~final & true))
+        score_mask(stats, final, true, None if source is None else source[k])
         if true.sum() > 500:
             stats["recall"].append(tp / true.sum())
             stats["precision"].append(tp / max(final.sum(), 1))
@@ -258,7 +257,40 @@ def peer_timings(seq_dir: str, model: str, every: int = 20):
     return float(np.mean(t_det)), (float(np.mean(t_gc)) if t_gc else float("nan"))
 
 
-def run_pipeline(seq_dir: str, mode: str, model: str, out: str, max_frames: int | None, overrides=()):
+_SOURCE_MASKS: dict = {}
+
+
+def source_masks(src: str, model: str, n: int, overrides=()) -> list:
+    """Semantic masks of the person-free source frames (cached).
+
+    freiburg1_rpy is not free of people: a real person sits behind the monitor, and the detector
+    calls the monitor a person now and then. The pasted sequences' true masks know neither, so
+    besides the plain precision the tables give the precision outside these source masks, which
+    counts only the errors the pasted people cause.
+    """
+    key = (src, n)
+    if key not in _SOURCE_MASKS:
+        from dynslam.config import load_config
+        from dynslam.io.tum import TumSequence
+        from dynslam.masking import Masker
+
+        seq = TumSequence(src)
+        cfg = load_config(None, [f"detection.model={model}", "masking.mode=semantic"] + list(overrides))
+        masker = Masker(cfg, seq.intrinsics)
+        _SOURCE_MASKS[key] = [masker.semantic(seq[k]).mask for k in range(min(n, len(seq)))]
+    return _SOURCE_MASKS[key]
+
+
+def score_mask(st: dict, est: np.ndarray, true: np.ndarray, source: np.ndarray | None) -> None:
+    st["tp"] += int(np.count_nonzero(est & true))
+    st["fp"] += int(np.count_nonzero(est & ~true))
+    st["fn"] += int(np.count_nonzero(~est & true))
+    if source is not None:
+        st["fp_new"] = st.get("fp_new", 0) + int(np.count_nonzero(est & ~true & ~source))
+
+
+def run_pipeline(seq_dir: str, mode: str, model: str, out: str, max_frames: int | None, overrides=(),
+                 reuse: bool = False, source=None):
     """``dynslam run`` with one masking mode; returns (ATE, stats like run_loop's, timings)."""
     import json
     import subprocess
@@ -273,7 +305,8 @@ def run_pipeline(seq_dir: str, mode: str, model: str, out: str, max_frames: int 
         cmd += ["--set", o]
     if max_frames:
         cmd += ["--max-frames", str(max_frames)]
-    subprocess.run(cmd, check=True)
+    if not (reuse and os.path.isfile(os.path.join(out, "metrics.json"))):
+        subprocess.run(cmd, check=True)
     with open(os.path.join(out, "metrics.json"), encoding="utf-8") as fh:
         ate_rmse = json.load(fh)["ate"]["rmse"]
     with open(os.path.join(out, "timings.json"), encoding="utf-8") as fh:
@@ -286,10 +319,7 @@ def run_pipeline(seq_dir: str, mode: str, model: str, out: str, max_frames: int 
             path = os.path.join(out, "masks", seq.frame_name(k) + ".png")
             if not os.path.isfile(path):
                 continue
-            est, true = read_mask(path), seq.true_mask(k)
-            st["tp"] += int(np.count_nonzero(est & true))
-            st["fp"] += int(np.count_nonzero(est & ~true))
-            st["fn"] += int(np.count_nonzero(~est & true))
+            score_mask(st, read_mask(path), seq.true_mask(k), None if source is None else source[k])
 
     def ms(name):
         e = stages.get(name)
@@ -353,6 +383,8 @@ def main(argv=None) -> int:
     p.add_argument("--max-frames", type=int, default=None)
     p.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
                    help="config override for every run, e.g. masking.grabcut_every=0")
+    p.add_argument("--reuse-runs", action="store_true",
+                   help="pipeline engine: score run folders already in WORK/runs instead of running again")
     p.add_argument("--semantic-variants", nargs="*", metavar="KEY=VALUE[,KEY=VALUE]",
                    help="instead: semantic masks only (every 3rd frame, no odometry) for each variant, e.g. "
                         "masking.grabcut_every=0 masking.grabcut_every=1")
@@ -375,10 +407,15 @@ def main(argv=None) -> int:
         return semantic_variants(sequences, args.model, args.semantic_variants or [""], args.overrides)
 
     def one(seq_dir, mode, tag):
+        source = None
+        if mode != "none" and seq_dir != args.src and not args.sequence:
+            source = source_masks(args.src, args.model, args.max_frames or 10**9, args.overrides)
         if args.engine == "pipeline":
             out = os.path.join(args.work, "runs", f"{tag}_{mode.replace('+', '_')}")
-            return run_pipeline(seq_dir, mode, args.model, out, args.max_frames, args.overrides)
-        traj, gt, st = run_loop(seq_dir, mode, args.model, args.motion_gap, args.max_frames, args.overrides)
+            return run_pipeline(seq_dir, mode, args.model, out, args.max_frames, args.overrides,
+                                reuse=args.reuse_runs, source=source)
+        traj, gt, st = run_loop(seq_dir, mode, args.model, args.motion_gap, args.max_frames, args.overrides,
+                                source=source)
         st["sem_ms"] = 1e3 * np.mean(st["sem"])
         st["mot_ms"] = 1e3 * np.mean(st["mot"]) if st["mot"] else 0.0
         st["comb_ms"] = 1e3 * np.mean(st["comb"])
@@ -397,28 +434,30 @@ def main(argv=None) -> int:
             tp, fp, fn = st["tp"], st["fp"], st["fn"]
             recall = tp / max(tp + fn, 1)
             precision = tp / max(tp + fp, 1) if mode != "none" else float("nan")
+            precision_new = tp / max(tp + st["fp_new"], 1) if "fp_new" in st else float("nan")
             wall = st["sem_ms"] + st["mot_ms"] + st["comb_ms"]
             rows.append(dict(seq=os.path.basename(seq_dir), mode=mode, ate=a, ratio=a / ate_free, recall=recall,
-                             precision=precision, wall=wall, cpu=st.get("cpu_ms", float("nan")),
+                             precision=precision, precision_new=precision_new, wall=wall, cpu=st.get("cpu_ms", float("nan")),
                              sem=st["sem_ms"], mot=st["mot_ms"], comb=st["comb_ms"], odo=st["odo_ms"]))
         timing.append(peer_timings(seq_dir, args.model))
 
     print(f"\nEngine: {args.engine}. Person-free reference ({os.path.basename(os.path.normpath(args.src))}, "
           f"mode none): ATE {ate_free:.4f} m\n")
-    print("| sequence | mode | ATE (m) | ATE / person-free | recall | precision | masking ms/frame (wall) "
-          "| masking CPU ms/frame | semantic ms | motion ms | combine ms | odometry ms |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| sequence | mode | ATE (m) | ATE / person-free | recall | precision | precision outside source masks "
+          "| masking ms/frame (wall) | masking CPU ms/frame | semantic ms | motion ms | combine ms | odometry ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['seq']} | {r['mode']} | {r['ate']:.4f} | {r['ratio']:.2f} | {r['recall']:.3f} | "
-              f"{r['precision']:.3f} | {r['wall']:.1f} | {r['cpu']:.1f} | {r['sem']:.1f} | {r['mot']:.1f} | "
+              f"{r['precision']:.3f} | {r['precision_new']:.3f} | {r['wall']:.1f} | {r['cpu']:.1f} | {r['sem']:.1f} | {r['mot']:.1f} | "
               f"{r['comb']:.1f} | {r['odo']:.1f} |")
     print("\nMean over sequences:\n")
-    print("| mode | ATE / person-free | recall | precision | masking ms/frame (wall) | masking CPU ms/frame |")
-    print("|---|---|---|---|---|---|")
+    print("| mode | ATE / person-free | recall | precision | precision outside source masks "
+          "| masking ms/frame (wall) | masking CPU ms/frame |")
+    print("|---|---|---|---|---|---|---|")
     for mode in args.modes:
         sel = [r for r in rows if r["mode"] == mode]
         print(f"| {mode} | {np.mean([r['ratio'] for r in sel]):.2f} | {np.mean([r['recall'] for r in sel]):.3f} "
-              f"| {np.mean([r['precision'] for r in sel]):.3f} | {np.mean([r['wall'] for r in sel]):.1f} "
+              f"| {np.mean([r['precision'] for r in sel]):.3f} | {np.mean([r['precision_new'] for r in sel]):.3f} | {np.mean([r['wall'] for r in sel]):.1f} "
               f"| {np.mean([r['cpu'] for r in sel]):.1f} |")
     det_ms = 1e3 * np.mean([t[0] for t in timing])
     gc_ms = 1e3 * np.nanmean([t[1] for t in timing])
