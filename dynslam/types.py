@@ -1,5 +1,9 @@
 """Data passed between the stages of dynslam (numpy only).
 
+Classes holding arrays compare by identity (``eq=False``): the generated ``==`` would compare
+arrays elementwise and raise, which also breaks ``x in list``. Trajectory compares its arrays
+exactly.
+
 Conventions used everywhere:
 - ``T_a_b`` is a 4x4 float64 homogeneous transform mapping points from frame b into frame a.
 - Camera frame: x right, y down, z forward (optical frame), metres.
@@ -58,7 +62,7 @@ class CameraIntrinsics:
         }
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class RGBDFrame:
     """One associated colour + depth frame of a sequence.
 
@@ -105,7 +109,7 @@ class Detection:
     box: tuple[float, float, float, float]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class OdometryEstimate:
     """Result of aligning a current frame to a reference frame.
 
@@ -129,7 +133,7 @@ class OdometryEstimate:
     reason: str = ""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Keyframe:
     """A keyframe as the back end, loop closure and mapping consume it.
 
@@ -146,7 +150,7 @@ class Keyframe:
     mask: np.ndarray | None = None
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class LoopConstraint:
     """A verified loop between keyframes ``i`` (older) and ``j`` (newer).
 
@@ -185,6 +189,15 @@ class Trajectory:
 
     def __len__(self) -> int:
         return int(self.timestamps.shape[0])
+
+    def __eq__(self, other) -> bool:
+        """Same timestamps and poses, exactly (the generated __eq__ would compare arrays with
+        ``==`` and raise); the name does not count."""
+        if not isinstance(other, Trajectory):
+            return NotImplemented
+        return bool(np.array_equal(self.timestamps, other.timestamps) and np.array_equal(self.poses, other.poses))
+
+    __hash__ = None  # mutable arrays inside: not hashable
 
     @property
     def positions(self) -> np.ndarray:

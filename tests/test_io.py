@@ -366,3 +366,16 @@ def test_camera_yaml_with_quoted_numbers_and_default_depth_factor(tmp_path):
     cam = tum.read_camera_yaml(str(path))
     assert cam == CameraIntrinsics(600.5, 601.0, 320.0, 240.5, 640, 480, 5000.0)
     assert isinstance(cam.width, int) and isinstance(cam.height, int)
+
+
+def test_frames_compare_by_identity_and_trajectories_by_value():
+    from dynslam.types import RGBDFrame
+
+    frame = RGBDFrame(0, 0.0, np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), np.float32))
+    twin = RGBDFrame(0, 0.0, frame.rgb, frame.depth)
+    assert frame in [frame] and twin not in [frame]  # the generated == would raise on arrays
+    a = Trajectory(np.arange(3.0), np.tile(np.eye(4), (3, 1, 1)), "a")
+    b = Trajectory(np.arange(3.0), np.tile(np.eye(4), (3, 1, 1)), "b")
+    assert a == b and not (a != b)
+    b.poses[1, 0, 3] = 1e-12
+    assert a != b

@@ -43,6 +43,17 @@ def best_of(fn, repeat: int) -> float:
     return min(times)
 
 
+def best_of_interleaved(fn_a, fn_b, repeat: int) -> tuple[float, float]:
+    """Best times of two functions run alternately, so that both see the same machine load."""
+    a, b = [], []
+    for _ in range(repeat):
+        for fn, out in ((fn_a, a), (fn_b, b)):
+            t0 = time.perf_counter()
+            fn()
+            out.append(time.perf_counter() - t0)
+    return min(a), min(b)
+
+
 def tum_associate_reference(first, second, max_difference):
     """TUM associate.py's rule over all pairs (the peer for the association timing)."""
     first_keys, second_keys = set(first), set(second)
@@ -110,7 +121,7 @@ def main(argv=None) -> int:
             cv2.cvtColor(cv2.imread(os.path.join(seq.folder, r.rgb_file), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
             cv2.imread(os.path.join(seq.folder, r.depth_file), cv2.IMREAD_UNCHANGED).astype(np.float32) / 5000.0
 
-    t_checked, t_plain = best_of(checked, args.repeat) / k, best_of(plain, args.repeat) / k
+    t_checked, t_plain = (t / k for t in best_of_interleaved(checked, plain, 2 * args.repeat))
     rows.append(("frame read, all checks (TumSequence.frame)", f"{t_checked * 1e3:.2f} ms/frame",
                  "cv2.imread x2 + BGR->RGB + metres", f"{t_plain * 1e3:.2f} ms/frame", f"{t_checked / t_plain:.2f}"))
 
