@@ -190,8 +190,9 @@ def people_run(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("people")
     src = _mini_tum(lambda *p: shared_path(*p), root / "fr1_rpy_mini", 45)
-    out = insert_people(src, root / "out", people=2, seed=3,
-                        cutouts=[str(shared_path("people", "person_01.png"))])
+    # A smaller search than the default keeps the test fast; the rules must still hold.
+    out = insert_people(src, root / "out", people=2, seed=3, cutouts=[str(shared_path("people", "person_01.png"))],
+                        plan_options={"candidates": 60, "refine": 30})
     return src, out
 
 

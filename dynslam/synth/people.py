@@ -278,9 +278,18 @@ class _Scorer:
         off = k // 2
         self.occ = {i: occluders[i][off::k, off::k][: self.cam.height, : self.cam.width] for i in frames}
 
+    def _layer(self, person: Person, cutout: np.ndarray, i: int) -> np.ndarray:
+        return render_person(person, cutout, self.poses[i], self.times[i], self.cam, self.rays).depth
+
     def coverages(self, person: Person, cutout: np.ndarray) -> np.ndarray:
-        return np.array([_visible(render_person(person, cutout, self.poses[i], self.times[i], self.cam,
-                                                self.rays).depth, self.occ[i]).mean() for i in self.frames])
+        return np.array([_visible(self._layer(person, cutout, i), self.occ[i]).mean() for i in self.frames])
+
+    def add_occluder(self, person: Person, cutout: np.ndarray) -> None:
+        """A planned person hides those planned after it: fold its depth into the occluders."""
+        for i in self.frames:
+            z = self._layer(person, cutout, i)
+            occ = self.occ[i]
+            self.occ[i] = np.where(np.isfinite(z) & ((occ <= 0) | (z < occ)), z, occ).astype(np.float32)
 
 
 def _perturb(rng, p: Person) -> Person:
@@ -299,25 +308,33 @@ def _perturb(rng, p: Person) -> Person:
                    start=float((p.start + rng.normal(0, 0.1)) % 1.0))
 
 
+FINE_FRAMES = 240    # frames (evenly spread) of the final check of a planned path, at 1/4 resolution
+COARSE_FRAMES = 48   # frames of the search itself, at 1/8 resolution
+
+
 def plan_people(seq: TumSequence, count: int, seed: int, cutouts: list[np.ndarray], poses: np.ndarray,
-                valid: np.ndarray, floor_z: float = 0.0, candidates: int = 120, refine: int = 25,
+                valid: np.ndarray, floor_z: float = 0.0, candidates: int = 120, refine: int = 60,
                 finalists: int = 4) -> tuple[list, list]:
     """Draw a path for each person that meets the rules. Returns (people, report per person).
 
-    Random search, then local search, on a coarse scorer (1/8 resolution, every 6th frame):
+    Random search, then local search, on a coarse scorer (1/8 resolution, <= 48 frames):
     ``candidates`` random paths; each of the best ``finalists`` is improved by ``refine``
     accepted-if-better perturbations (where and when the person walks matters, as the camera
     looks at different places over time). The finalists are then checked at 1/4 resolution on
-    every 3rd frame; the first (best first) meeting the rules with margin is kept, else the best
+    <= 240 frames; the first (best first) meeting the rules with margin is kept, else the best
     (its report says planned_rules_met: false).
     """
+    from dynslam.io.tum import read_depth
+
     rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x9E0])
     frames = np.flatnonzero(valid)
     if len(frames) == 0:
         raise InputError(seq.folder, "no frame has ground truth within 0.1 s (people are placed with it)")
-    fine_frames = frames[::3]
-    occluders = {int(i): occluder_depth(seq.frame(int(i)).depth) for i in fine_frames}
-    coarse = _Scorer(seq, poses, fine_frames[::2], 0.125, occluders)
+    fine_frames = frames[:: max(1, math.ceil(len(frames) / FINE_FRAMES))]
+    occluders = {int(i): occluder_depth(read_depth(os.path.join(seq.folder, seq.records[i].depth_file),
+                                                   seq.intrinsics.depth_factor, seq.shape)) for i in fine_frames}
+    coarse = _Scorer(seq, poses, fine_frames[:: max(1, math.ceil(len(fine_frames) / COARSE_FRAMES))], 0.125,
+                     occluders)
     fine = _Scorer(seq, poses, fine_frames, 0.25, occluders)
     centres = poses[frames, :3, 3]
     forwards = np.array([_horizontal(f) for f in poses[frames, :3, 2]])
@@ -352,19 +369,23 @@ def plan_people(seq: TumSequence, count: int, seed: int, cutouts: list[np.ndarra
                 break
         people.append(best[1])
         report.append({"id": pid, "planned_rules_met": bool(best[0] == 0.0)})
+        if pid + 1 < count:
+            for scorer in (coarse, fine):
+                scorer.add_occluder(best[1], cutouts[best[1].cutout])
     return people, report
 
 
 def insert_people(src, out_dir, people: int = 1, seed: int = 0, cutouts: list[str] | None = None,
                   floor_z: float = 0.0, sensor: SensorModel | None = None, overwrite: bool = False,
-                  progress=None) -> str:
+                  progress=None, plan_options: dict | None = None) -> str:
     """Copy the TUM sequence ``src`` into ``out_dir`` with ``people`` walking people inserted.
 
     cutouts: RGBA PNGs of people (alpha 255 = person); each person uses one, chosen at random.
     floor_z: floor height in the ground-truth world (TUM mocap: 0). Writes rgb/ and depth/
     (edited), masks/ (255 = person pixel), the original groundtruth.txt, rgb.txt, depth.txt,
     associations.txt, camera.yaml and people.json (per frame, each person's four world-frame
-    corners, its coverage and its visible box). Returns the folder.
+    corners, its coverage and its visible box). plan_options: keyword arguments of plan_people
+    (search effort). Returns the folder.
     """
     if people < 1:
         raise DynSlamError(f"synth people: people must be at least 1, got {people}")
@@ -378,7 +399,7 @@ def insert_people(src, out_dir, people: int = 1, seed: int = 0, cutouts: list[st
     poses, valid = at
     images = [load_cutout(p) for p in cutouts]
     sensor = sensor or SensorModel()
-    plan, report = plan_people(seq, people, seed, images, poses, valid, floor_z)
+    plan, report = plan_people(seq, people, seed, images, poses, valid, floor_z, **(plan_options or {}))
     out_dir = prepare_output(out_dir, overwrite)
     cam = seq.intrinsics
     writer = SequenceWriter(out_dir, cam, with_masks=True)
