@@ -22,12 +22,17 @@ Semantic masks (per dynamic box, ``_box_mask``). The detector costs ~5 ms per fr
 stage budget is 12 ms, so GrabCut (Rother et al., "GrabCut", SIGGRAPH 2004; ~4 ms even on a
 quarter-resolution crop) cannot run on every box of every frame. Each box is segmented by depth
 instead: the object's depth is the mode of the depth histogram in the box centre, the object is
-the depth-band connected region touching that centre (holes from missing depth closed), which is
-what separates a person from the room behind. On every ``grabcut_every``-th frame (by frame index,
-so ``semantic`` stays pure), and whenever the box has too little valid depth, GrabCut refines the
-boundary on a ``grabcut_scale`` crop, initialised with the depth prior: outside the box = background,
-far behind the object = background, depth-consistent = probable foreground, rest of the box =
-probable background. The result is upsampled and dilated by ``margin_px``.
+the region within ``depth_band`` of it that is connected to the centre without crossing a depth
+edge (``depth_region``; holes from missing depth closed), which is what separates a person from
+the room behind (~1.5 ms CPU per box). On every ``grabcut_every``-th frame (by frame index, so
+``semantic`` stays pure), and whenever the box has too little valid depth, GrabCut refines it on a
+``grabcut_scale`` crop, initialised with the depth prior: outside the box = background, far behind
+the object = background, depth-consistent = probable foreground, rest of the box = probable
+background; the full-resolution depth mask near GrabCut's result restores the detail the crop
+lost. The result is dilated by ``margin_px``. Measured trade-off (BENCHMARKS.md): GrabCut on every
+frame raises precision (it drops surfaces the person touches at the same depth, and the odd false
+box) but loses recall (dark clothes on a dark floor, a white shirt on a white wall) and costs
+~3 ms more per frame, so by default it runs on every 10th frame only.
 
 Motion check (``motion``). A static point seen in the current frame and inside the reference view
 is seen by the reference camera too, or hidden behind something nearer. So a current pixel whose

@@ -22,8 +22,11 @@ from dynslam.detection import (
 from dynslam.errors import ConfigError, DynSlamError, InputError
 
 
-def constant_model(path, output: np.ndarray, input_hw=(320, 320), names=None):
-    """An ONNX model with input (1, 3, H, W) whose output is ``output`` (any shape)."""
+def constant_model(path, output: np.ndarray, input_hw=(320, 320), names=None, dynamic=False):
+    """An ONNX model with input (1, 3, H, W) whose output is ``output`` (any shape).
+
+    ``dynamic``: symbolic input and output dims, as Ultralytics' ``dynamic=True`` export writes.
+    """
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -37,8 +40,10 @@ def constant_model(path, output: np.ndarray, input_hw=(320, 320), names=None):
     ]
     graph = helper.make_graph(
         nodes, "const_yolo",
-        [helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, h, w])],
-        [helper.make_tensor_value_info("output0", TensorProto.FLOAT, list(output.shape))],
+        [helper.make_tensor_value_info("images", TensorProto.FLOAT,
+                                       ["batch", 3, "height", "width"] if dynamic else [1, 3, h, w])],
+        [helper.make_tensor_value_info("output0", TensorProto.FLOAT,
+                                       ["batch", "c", "n"] if dynamic else list(output.shape))],
         initializer=[const],
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
@@ -241,3 +246,12 @@ def test_real_fastestv2_finds_the_person(shared):
     assert box_iou(truth, np.array([people[0].box]))[0] > 0.6
     names = {d.class_name for d in det.detect(image)}
     assert {"person", "dog"} <= names
+
+
+def test_dynamic_shape_export_uses_input_size(tmp_path):
+    model = constant_model(tmp_path / "v5dyn.onnx", v5_rows()[None], names=NAMES3, dynamic=True)
+    det = Detector(make_cfg(model, input_size=320))
+    assert det.input_size == (320, 320) and det.format == "yolov5"  # format from a trial run's output
+    found = det.detect(np.zeros((480, 640, 3), np.uint8))
+    np.testing.assert_allclose(found[0].box, letterbox_to_image(100, 120, 40, 80), atol=1e-3)
+    assert Detector(make_cfg(model)).input_size == (640, 640)  # Ultralytics' default when not given
