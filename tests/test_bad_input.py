@@ -445,3 +445,24 @@ def test_cli_run_reports_sequence_errors_in_one_line(tmp_path, damage, expected)
     assert proc.returncode == 1, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("dynslam: error: ") and expected in lines[0], proc.stderr
+
+
+@pytest.mark.parametrize("damage", ["truncated", "crc", "no_iend"])
+def test_damaged_png_is_reported_without_decoder_noise(seq_dir, capfd, damage):
+    # libpng prints "libpng error: ..." straight to stderr; the chunk check must catch the
+    # damage first, so the one-line message is all the user sees.
+    path = image_path(seq_dir, "rgb", 1)
+    data = path.read_bytes()
+    if damage == "truncated":
+        data = data[: len(data) - 40]
+    elif damage == "crc":
+        data = data[:60] + bytes([data[60] ^ 0xFF]) + data[61:]
+    else:
+        data = data[:-12]  # the 12-byte IEND chunk
+    path.write_bytes(data)
+    capfd.readouterr()
+    exc = frame_error(seq_dir)
+    assert exc.kind == "corrupt"
+    expected = {"truncated": "past the end of the file", "crc": "CRC mismatch", "no_iend": "without the IEND"}
+    check_message(exc, path, "corrupt or truncated colour image", expected[damage])
+    assert capfd.readouterr().err == ""

@@ -333,9 +333,14 @@ def _decode_image(path: str, what: str, listed: str = "") -> np.ndarray:
     if buf.size == 0:
         raise BadFrameError(path, f"{what} file is empty{where}", kind="corrupt")
     # libjpeg decodes a truncated JPEG into a grey-filled image with only a warning, so check
-    # its end-of-image marker; libpng fails on a truncated PNG by itself.
+    # its end-of-image marker. libpng rejects a damaged PNG itself but prints "libpng error"
+    # to stderr first (past OpenCV's logging), so PNG chunks are checked here beforehand.
     if buf.size >= 2 and buf[0] == 0xFF and buf[1] == 0xD8 and not _jpeg_complete(buf):
         raise BadFrameError(path, f"truncated JPEG {what} (no end-of-image marker){where}", kind="corrupt")
+    if buf.size >= 8 and bytes(buf[:8]) == _PNG_SIGNATURE:
+        problem = _png_problem(buf)
+        if problem:
+            raise BadFrameError(path, f"corrupt or truncated {what} ({problem}){where}", kind="corrupt")
     try:
         img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
     except cv2.error:
@@ -344,6 +349,36 @@ def _decode_image(path: str, what: str, listed: str = "") -> np.ndarray:
         raise BadFrameError(path, f"corrupt or truncated {what} (cannot decode it as PNG/JPEG){where}",
                             kind="corrupt")
     return img
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _png_problem(buf: np.ndarray) -> str:
+    """'' if every chunk of the PNG is complete with a correct CRC up to IEND, else what is wrong.
+
+    PNG chunks are length (4 bytes, big-endian), type (4), data, CRC-32 of type + data (4)
+    (PNG specification, ISO/IEC 15948, section 5.3). ~1 ms for a 640x480 frame.
+    """
+    import struct
+    import zlib
+
+    data = memoryview(buf)
+    n, pos = len(data), 8
+    while True:
+        if pos + 8 > n:
+            return f"file ends after {pos} bytes without the IEND chunk"
+        (length,) = struct.unpack_from(">I", data, pos)
+        kind = bytes(data[pos + 4:pos + 8]).decode("latin-1")
+        end = pos + 12 + length
+        if end > n:
+            return f"{kind!r} chunk at byte {pos} runs {end - n} bytes past the end of the file"
+        (crc,) = struct.unpack_from(">I", data, end - 4)
+        if zlib.crc32(data[pos + 4:end - 4]) != crc:
+            return f"CRC mismatch in the {kind!r} chunk at byte {pos}"
+        if kind == "IEND":
+            return ""
+        pos = end
 
 
 def _jpeg_complete(buf: np.ndarray) -> bool:
@@ -536,7 +571,7 @@ class TumSequence:
         except BadFrameError as exc:
             exc.index = r.index
             raise
-        return RGBDFrame(r.index, r.timestamp, rgb, depth, rgb_path, depth_path)
+        return RGBDFrame(r.index, r.timestamp, rgb, depth, rgb_path, depth_path, r.depth_timestamp)
 
     def __getitem__(self, index: int) -> RGBDFrame:
         if index < 0:
