@@ -104,6 +104,17 @@ def pose_moved(T_a: np.ndarray, T_b: np.ndarray, max_translation: float, max_rot
                 or math.degrees(rotation_angle(D[:3, :3])) > max_rotation_deg)
 
 
+def auto_integration_scale(intrinsics: CameraIntrinsics, voxel_size: float, max_depth: float) -> float:
+    """The smallest image scale (1, 1/2 or 1/4) at which a pixel at ``max_depth`` is still no wider
+    than a voxel: finer images add no detail to the TSDF, only cost (cleaning, storing, block
+    allocation). 640x480 at f = 525 px: 2 cm voxels to 4 m -> 1/2; 1 cm voxels -> 1."""
+    f = min(intrinsics.fx, intrinsics.fy)
+    for scale in (0.25, 0.5):
+        if max_depth / (f * scale) <= voxel_size:
+            return scale
+    return 1.0
+
+
 class _KeyframeStore:
     """Cleaned keyframe images, compressed: depth uint16 zlib (lossless), colour JPEG.
 
@@ -201,7 +212,8 @@ class StaticMap:
         if not self.max_depth > self.min_depth:
             raise MappingError(f"depth range [{self.min_depth}, {self.max_depth}] m is empty "
                                "(check input.min_depth, input.max_depth and mapping.max_depth)")
-        self.fuse_intrinsics = intrinsics if cfg.integration_scale == 1.0 else intrinsics.scaled(cfg.integration_scale)
+        self.scale = float(cfg.integration_scale) or auto_integration_scale(intrinsics, cfg.voxel_size, self.max_depth)
+        self.fuse_intrinsics = intrinsics if self.scale == 1.0 else intrinsics.scaled(self.scale)
         # Depth is stored as uint16 with this many units per metre: 1/5000 m (TUM's unit)
         # unless the range needs coarser units to fit in 16 bits.
         self.depth_units = float(min(5000.0, math.floor(65535.0 / self.max_depth)))
@@ -418,7 +430,7 @@ class StaticMap:
             depth[m.astype(bool)] = 0.0
             masked = float(m.mean())
         depth[~np.isfinite(depth) | (depth < self.min_depth) | (depth > self.max_depth)] = 0.0
-        if self.cfg.integration_scale != 1.0:
+        if self.scale != 1.0:
             size = (self.fuse_intrinsics.width, self.fuse_intrinsics.height)
             # Nearest neighbour: averaging depth across an object boundary invents surfaces.
             depth = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
@@ -593,16 +605,10 @@ def _look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
     return T
 
 
-def _render_view(scene, mesh: MapMesh, T_world_cam: np.ndarray, fx: float, size: tuple[int, int],
-                 cameras: np.ndarray) -> np.ndarray:
-    """Ray-cast one view: vertex colours interpolated, Lambert shading with a head light."""
+def _shade(scene, mesh: MapMesh, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Ray-cast HxW rays: vertex colours interpolated, Lambert shading with a head light."""
     o3d, o3c = _o3d()
-    W, H = size
-    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-    dirs_cam = np.stack([(u - W / 2) / fx, (v - H / 2) / fx, np.ones_like(u)], axis=-1)
-    dirs = dirs_cam @ T_world_cam[:3, :3].T
-    dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
-    origins = np.broadcast_to(T_world_cam[:3, 3], dirs.shape)
+    H, W = dirs.shape[:2]
     rays = o3c.Tensor(np.concatenate([origins, dirs], axis=-1).astype(np.float32))
     hit = scene.cast_rays(rays)
     prim = hit["primitive_ids"].numpy().astype(np.int64)
@@ -616,60 +622,110 @@ def _render_view(scene, mesh: MapMesh, T_world_cam: np.ndarray, fx: float, size:
         col = ((1 - a - b) * mesh.colors[tri[:, 0]] + a * mesh.colors[tri[:, 1]] + b * mesh.colors[tri[:, 2]])
         lambert = np.abs(np.sum(normals[ok] * dirs[ok], axis=-1, keepdims=True))
         image[ok] = np.clip(col * (0.35 + 0.65 * lambert), 0, 255).astype(np.uint8)
-    # Keyframe camera centres as small red dots, so the trajectory is visible in the picture.
+    return image
+
+
+def _draw_cameras(image: np.ndarray, uv: np.ndarray) -> None:
+    """Keyframe camera centres as small red dots, so the trajectory shows in the picture."""
+    H, W = image.shape[:2]
+    for x, y in np.round(uv).astype(int):
+        if 0 <= x < W and 0 <= y < H:
+            cv2.circle(image, (int(x), int(y)), 2, (220, 30, 30), -1)
+
+
+def _perspective_view(scene, mesh, T_world_cam, fx, size, cameras) -> np.ndarray:
+    W, H = size
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    dirs = np.stack([(u - W / 2) / fx, (v - H / 2) / fx, np.ones_like(u)], axis=-1) @ T_world_cam[:3, :3].T
+    dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+    image = _shade(scene, mesh, np.broadcast_to(T_world_cam[:3, 3], dirs.shape), dirs)
     if len(cameras):
         p = (cameras[:, :3, 3] - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
         front = p[:, 2] > 1e-3
-        px = np.round(p[front, :2] / p[front, 2:3] * fx + np.array([W / 2, H / 2])).astype(int)
-        for x, y in px:
-            if 0 <= x < W and 0 <= y < H:
-                cv2.circle(image, (int(x), int(y)), 2, (220, 30, 30), -1)
+        _draw_cameras(image, p[front, :2] / p[front, 2:3] * fx + np.array([W / 2, H / 2]))
     return image
+
+
+def _plan_view(scene, mesh, up, fwd, top, size, cameras) -> np.ndarray:
+    """Orthographic view straight down from height ``top`` (a floor plan)."""
+    W, H = size
+    right = np.cross(fwd, up)
+    lo, hi = np.percentile(mesh.vertices @ np.stack([right, fwd], 1), [1, 99], axis=0)
+    if len(cameras):
+        c = cameras[:, :3, 3] @ np.stack([right, fwd], 1)
+        lo, hi = np.minimum(lo, c.min(0)), np.maximum(hi, c.max(0))
+    scale = 1.1 * max((hi[0] - lo[0]) / W, (hi[1] - lo[1]) / H, 1e-3)   # metres per pixel
+    mid = 0.5 * (lo + hi)
+    u, v = np.meshgrid(np.arange(W) + 0.5 - W / 2, np.arange(H) + 0.5 - H / 2)
+    origins = (right * (mid[0] + u[..., None] * scale) + fwd * (mid[1] - v[..., None] * scale) + up * top)
+    image = _shade(scene, mesh, origins, np.broadcast_to(-up, origins.shape))
+    if len(cameras):
+        c = cameras[:, :3, 3] @ np.stack([right, fwd], 1)
+        _draw_cameras(image, np.stack([(c[:, 0] - mid[0]) / scale + W / 2, H / 2 - (c[:, 1] - mid[1]) / scale], 1))
+    return image
+
+
+def _up_direction(cams: np.ndarray) -> np.ndarray:
+    """World "up": the mean of the cameras' up directions (-y of the optical frame), snapped to a
+    world axis when within 30 degrees of one, as most worlds are either gravity-aligned (TUM's
+    mocap, synth: z up) or the first camera's frame (-y up)."""
+    if not len(cams):
+        return np.array([0.0, 0.0, 1.0])
+    up = -cams[:, :3, 1].mean(axis=0)
+    if np.linalg.norm(up) < 1e-3:
+        return np.array([0.0, 0.0, 1.0])
+    up /= np.linalg.norm(up)
+    k = int(np.argmax(np.abs(up)))
+    if abs(up[k]) > math.cos(math.radians(30.0)):
+        up = np.zeros(3)
+        up[k] = math.copysign(1.0, -cams[:, :3, 1].mean(axis=0)[k])
+    return up
 
 
 def render_map(mesh: MapMesh, cameras: np.ndarray, title: str = "") -> np.ndarray:
     """A picture of the map for people without a 3D viewer: HxWx3 uint8 RGB, two panels.
 
-    Left: from behind and above the mean keyframe camera; right: straight down.
-    "Up" is the mean of the keyframe cameras' up directions (-y of the optical frame), as a
-    hand-held or robot camera is held upright on average. Rendering is software ray casting
+    Left: perspective from behind and above the mean keyframe camera; right: a floor plan
+    (orthographic, straight down). Geometry more than 0.5 m above the highest camera (a
+    ceiling) is cut away so both views look into the room. Rendering is software ray casting
     (Open3D RaycastingScene), so it needs no display or GPU.
     """
     o3d, o3c = _o3d()
     W, H = _RENDER_SIZE
     panels = []
-    if mesh.triangles.shape[0] == 0:
+    cams = np.asarray(cameras, dtype=np.float64).reshape(-1, 4, 4)
+    up = _up_direction(cams)
+    heights = mesh.vertices @ up if len(mesh.vertices) else np.zeros(0)
+    top = (float((cams[:, :3, 3] @ up).max()) + 0.5) if len(cams) else (float(heights.max()) + 1.0
+                                                                       if len(heights) else 1.0)
+    keep = (heights[mesh.triangles].min(axis=1) < top) if mesh.triangles.shape[0] else np.zeros(0, bool)
+    if not keep.any():
         blank = np.full((H, W, 3), 245, np.uint8)
         cv2.putText(blank, "empty map", (W // 2 - 80, H // 2), cv2.FONT_HERSHEY_SIMPLEX, 1.0, (60, 60, 60), 2)
         panels = [blank, blank.copy()]
     else:
+        tris = mesh.triangles[keep]
         scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3c.Tensor(mesh.vertices.astype(np.float32)), o3c.Tensor(mesh.triangles.astype(np.uint32)))
-        cams = np.asarray(cameras, dtype=np.float64).reshape(-1, 4, 4)
-        up = -cams[:, :3, 1].mean(axis=0) if len(cams) else np.array([0.0, 0.0, 1.0])
-        up = up / np.linalg.norm(up) if np.linalg.norm(up) > 1e-3 else np.array([0.0, 0.0, 1.0])
+        scene.add_triangles(o3c.Tensor(mesh.vertices.astype(np.float32)), o3c.Tensor(tris.astype(np.uint32)))
+        shown = MapMesh(mesh.vertices, tris, mesh.colors, mesh.normals)
         fwd = cams[:, :3, 2].mean(axis=0) if len(cams) else np.array([1.0, 0.0, 0.0])
         fwd = fwd - up * np.dot(fwd, up)
         if np.linalg.norm(fwd) < 1e-3:
             fwd = np.cross(up, [1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.cross(up, [0.0, 1.0, 0.0])
         fwd /= np.linalg.norm(fwd)
         # Robust extent: stray voxels far away should not shrink the picture of the scene.
-        lo, hi = np.percentile(mesh.vertices, [1, 99], axis=0)
+        lo, hi = np.percentile(mesh.vertices[np.unique(tris)], [1, 99], axis=0)
         centre = 0.5 * (lo + hi)
         radius = max(0.5 * float(np.linalg.norm(hi - lo)), 0.1)
         fx = 0.5 * W / math.tan(math.radians(30.0))   # 60 degree horizontal field of view
-        dist = 1.1 * radius / math.tan(math.radians(22.0))
-        # Left: from behind and above the mean camera, towards the map's centre (what the
-        # camera saw, with some overview); right: straight down onto the whole map.
+        dist = radius / math.tan(math.radians(25.0))
         mean_cam = cams[:, :3, 3].mean(axis=0) if len(cams) else centre - fwd * dist
         back = mean_cam - fwd * 0.6 * radius + up * 0.6 * radius - centre
         back = back / np.linalg.norm(back) if np.linalg.norm(back) > 1e-6 else up
-        views = [_look_at(centre + back * dist, centre, up)]
-        views.append(_look_at(centre + up * dist, centre, fwd))
-        for T in views:
-            panels.append(_render_view(scene, mesh, T, fx, (W, H), cams))
+        panels.append(_perspective_view(scene, shown, _look_at(centre + back * dist, centre, up), fx, (W, H), cams))
+        panels.append(_plan_view(scene, shown, up, fwd, top, (W, H), cams))
     image = np.concatenate(panels, axis=1)
-    for k, label in enumerate(("oblique view", "top view")):
+    for k, label in enumerate(("view from behind the cameras", "floor plan (from above, ceiling cut away)")):
         cv2.putText(image, label, (k * W + 10, H - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (40, 40, 40), 1, cv2.LINE_AA)
     if title:
         cv2.putText(image, title, (10, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (40, 40, 40), 1, cv2.LINE_AA)

@@ -307,3 +307,14 @@ def test_checkpoint_round_trip_rebuilds_the_same_map(room_views):
     assert copy.stats()["refusions"] == 0 and copy.stats()["integrations"] == 4
     with pytest.raises(MappingError, match="checkpoint"):
         resumed.load_state_dict({"version": 99})
+
+
+def test_auto_integration_scale():
+    from dynslam.mapping import auto_integration_scale
+
+    kinect = CameraIntrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
+    assert auto_integration_scale(kinect, 0.02, 4.0) == 0.5     # 4 m / 262 px = 1.5 cm <= 2 cm
+    assert auto_integration_scale(kinect, 0.01, 4.0) == 1.0
+    assert auto_integration_scale(kinect, 0.05, 4.0) == 0.25
+    smap = StaticMap(MappingConfig(), kinect, (0.1, 6.0))        # defaults: 2 cm voxels, 4 m
+    assert smap.scale == 0.5 and smap.fuse_intrinsics.width == 320

@@ -69,20 +69,19 @@ def _load_world_mesh_points(seq_folder: str, frame_times: np.ndarray, stride: in
 
 
 def _people_quads(people: dict, times: np.ndarray):
-    """people.json -> billboard quads (two triangles each) of every person at every frame.
+    """people.json (`dynslam synth people`) -> the billboard quad of every person in every frame.
 
-    Accepted layout: {"people": [{"frames": [{"timestamp": t, "corners": [[x,y,z] x4]}, ...]}]}
-    (corners in the world frame, in order around the quad).
+    Layout: {"frames": [{"timestamp": t, "people": [{"corners_world": [[x, y, z] x 4]}, ...]}, ...]},
+    corners in the world frame, in order around the quad.
     """
     import open3d as o3d
 
     quads = []
-    for person in people.get("people", []):
-        for fr in person.get("frames", []):
-            c = np.asarray(fr.get("corners", fr.get("world_corners")), dtype=np.float64).reshape(4, 3)
-            q = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(c),
-                                          o3d.utility.Vector3iVector(np.array([[0, 1, 2], [0, 2, 3]])))
-            quads.append(q)
+    for fr in people.get("frames", []):
+        for person in fr.get("people", []):
+            c = np.asarray(person["corners_world"], dtype=np.float64).reshape(4, 3)
+            quads.append(o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(c),
+                                                   o3d.utility.Vector3iVector(np.array([[0, 1, 2], [0, 2, 3]]))))
     return quads
 
 
@@ -189,9 +188,16 @@ def main(argv=None) -> int:
         if args.masks:
             variants.append(("given masks", [read_mask(os.path.join(args.masks, seq.frame_name(f.index) + ".png"),
                                                        seq.shape) for f in frames]))
-        scene_mesh = o3d.io.read_triangle_mesh(os.path.join(folder, "scene_mesh.ply"))
+        # A real sequence with pasted people has no true surface: accuracy/completeness are n/a.
+        mesh_path = os.path.join(folder, "scene_mesh.ply")
+        scene_mesh = o3d.io.read_triangle_mesh(mesh_path) if os.path.isfile(mesh_path) else None
         places = _load_world_mesh_points(folder, seq.timestamps, 1)
-        seen = _seen_surface(scene_mesh, cam, frames, gt, true_masks, min(cfg.max_depth, 6.0))
+        # "Seen": within the fused range (what the map is asked to cover), and everywhere the
+        # sensor returned depth (what the camera saw; the difference is mapping.max_depth's cost).
+        seen = (_seen_surface(scene_mesh, cam, frames, gt, true_masks, cfg.max_depth)
+                if scene_mesh is not None else None)
+        seen_all = (_seen_surface(scene_mesh, cam, frames, gt, true_masks, 100.0)
+                    if scene_mesh is not None else None)
         from scipy.spatial import cKDTree
 
         for name, masks in variants:
@@ -203,20 +209,22 @@ def main(argv=None) -> int:
             fuse_s = smap.fuse_seconds
             pts = smap.points().positions
             st = smap.stats()
-            d = _distance_to([scene_mesh], pts)
+            d = _distance_to([scene_mesh], pts) if scene_mesh is not None else np.zeros(0)
             ghosts = float(np.mean(_distance_to(places, pts) < 0.05)) if places and len(pts) else float("nan")
-            if len(pts):
-                dist_seen, _ = cKDTree(pts).query(seen, k=1, distance_upper_bound=0.02)
+            complete = complete_all = float("nan")
+            if seen is not None:
+                tree = cKDTree(pts) if len(pts) else None
+                dist_seen, _ = tree.query(seen, k=1, distance_upper_bound=0.02) if tree else (np.full(1, np.inf), 0)
                 complete = float(np.mean(np.isfinite(dist_seen)))
-            else:
-                complete = 0.0
+                dist_all, _ = tree.query(seen_all, k=1, distance_upper_bound=0.02) if tree else (np.full(1, np.inf), 0)
+                complete_all = float(np.mean(np.isfinite(dist_all)))
             row = {
                 "sequence": os.path.basename(os.path.normpath(folder)), "poses": pose_name, "masks": name,
                 "keyframes": len(frames), "points": len(pts),
                 "median_mm": 1000 * float(np.median(d)) if len(d) else float("nan"),
                 "mean_mm": 1000 * float(np.mean(d)) if len(d) else float("nan"),
                 "p90_mm": 1000 * float(np.percentile(d, 90)) if len(d) else float("nan"),
-                "complete": complete, "ghosts": ghosts,
+                "complete": complete, "complete_all": complete_all, "ghosts": ghosts,
                 "ms_per_kf": 1000 * fuse_s / len(frames), "ms_per_frame": 1000 * fuse_s / len(seq),
                 "cpu_ms_per_kf": 1000 * fuse_cpu / len(frames), "cpu_ms_per_frame": 1000 * fuse_cpu / len(seq),
                 "grid_mb": st["grid_memory_bytes"] / 2**20, "store_mb": st["store_memory_bytes"] / 2**20,
@@ -246,7 +254,8 @@ def main(argv=None) -> int:
     print(f"voxel {args.voxel} m, keyframe every {args.keyframe_every} frames, mapping config: "
           + ", ".join(f"{k}={v}" for k, v in dataclasses.asdict(cfg).items() if k != "enabled"))
     print()
-    print("| sequence | poses | masks | kf | points | median mm | mean mm | p90 mm | complete (2 cm) "
+    print("| sequence | poses | masks | kf | points | median mm | mean mm | p90 mm | complete (2 cm): in range "
+          "/ all seen "
           "| ghosts (5 cm) | wall ms/kf | CPU ms/kf | CPU ms/frame | peer CPU ms/kf (peer/ours) | re-fuse all s "
           "| grid MB | store MB |")
     print("|" + "---|" * 17)
@@ -255,7 +264,8 @@ def main(argv=None) -> int:
                 if "peer_cpu_ms_per_kf" in r else "")
         refuse = f"{r['refuse_s']:.2f}" if "refuse_s" in r else ""
         print(f"| {r['sequence']} | {r['poses']} | {r['masks']} | {r['keyframes']} | {r['points']} | "
-              f"{r['median_mm']:.2f} | {r['mean_mm']:.2f} | {r['p90_mm']:.2f} | {100 * r['complete']:.1f} % | "
+              f"{r['median_mm']:.2f} | {r['mean_mm']:.2f} | {r['p90_mm']:.2f} | "
+              f"{100 * r['complete']:.1f} / {100 * r['complete_all']:.1f} % | "
               f"{100 * r['ghosts']:.2f} % | {r['ms_per_kf']:.1f} | {r['cpu_ms_per_kf']:.1f} | {r['cpu_ms_per_frame']:.2f} | "
               f"{peer} | {refuse} | "
               f"{r['grid_mb']:.0f} | {r['store_mb']:.1f} |")
