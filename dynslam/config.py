@@ -214,7 +214,9 @@ class MappingConfig:
     mask_margin: int = _f(6, "dynamic masks are dilated by this many pixels before their depth is removed", min=0)
     min_weight: float = _f(2.0, "map points/triangles need this many fused observations (drops one-off noise)",
                            min=0.0)
-    integration_scale: float = _f(1.0, "keyframes are fused (and stored) at this image scale", min=0.1, max=1.0)
+    integration_scale: float = _f(0.0, "keyframes are fused (and stored) at this image scale; 0 = auto: the "
+                                       "smallest of 1, 1/2, 1/4 whose pixels at max_depth are still no wider "
+                                       "than a voxel", min=0.0, max=1.0)
     refuse_translation: float = _f(0.01, "a keyframe whose optimised pose moved this far (m) is re-fused", min=0.0)
     refuse_rotation_deg: float = _f(0.5, "... or turned this much (deg)", min=0.0)
     refuse: str = _f("deferred", "when moved keyframes are re-fused: when the map is next read (once), or at "
