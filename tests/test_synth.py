@@ -284,3 +284,83 @@ def test_people_rules_hold_and_json_matches(people_run):
             assert np.allclose(c[:2, 2] - c[2:, 2][::-1], p["height_m"], atol=1e-5)
     # The original ground truth is copied byte for byte.
     assert _read(os.path.join(src, "groundtruth.txt")) == _read(os.path.join(out, "groundtruth.txt"))
+
+
+# ---- camera paths and the sensor model -------------------------------------------------------
+
+@pytest.mark.parametrize("loop", [True, False])
+def test_camera_path_is_handheld_like_and_loops_only_when_asked(loop):
+    from dynslam.geometry import so3_log
+
+    frames = 3000  # 100 s: several laps
+    scene = make_room_scene(frames, loop=loop, movers=3, seed=7, intrinsics=SMALL)
+    P = scene.camera_poses()
+    dt = 1 / 30
+    speed = np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1) / dt
+    rate = np.array([np.linalg.norm(so3_log(P[i, :3, :3].T @ P[i + 1, :3, :3])) for i in range(frames - 1)]) / dt
+    assert speed.max() < 0.6 and np.degrees(rate.max()) < 40
+    assert 0.2 < speed.mean() < 0.5
+    c = P[:, :3, 3]
+    assert np.all((c[:, 2] > 1.0) & (c[:, 2] < 1.8))
+    # Never inside (or within 0.5 m of) furniture, movers 0.5 m clear of the camera centre.
+    for lo, hi in scene.layout.boxes_xy():
+        assert np.linalg.norm(np.maximum(np.maximum(lo - c, c - hi), 0), axis=1).min() > 0.5
+    for i in range(0, frames, 10):
+        for T in scene.mover_poses(scene.timestamps[i] - scene.timestamps[0]):
+            assert np.linalg.norm(T[:3, 3] - c[i]) > 0.5
+    # Revisits: the fraction of positions within 0.3 m of a position more than 10 s older.
+    sub = c[::15]
+    revisit = np.mean([np.min(np.linalg.norm(sub[: k - 20] - sub[k], axis=1)) < 0.3 for k in range(21, len(sub))])
+    if loop:
+        lap = scene.path.params["lap"]
+        assert scene.path.params["laps"] >= 3
+        k = int(round(lap * 30))
+        assert np.linalg.norm(c[k] - c[0]) < 0.15  # back where it started after one lap
+        assert revisit > 0.5
+    else:
+        assert revisit == 0.0
+        assert np.all(np.diff(c[:, 0]) > 0)  # only ever moves forward along the hall
+
+
+def test_depth_noise_follows_the_kinect_model():
+    from dynslam.synth.sensor import apply_depth_model
+
+    model = SensorModel(edge_dropout=0.0, random_dropout=0.0)
+    z0 = 2.0
+    z = np.full((200, 300), z0, np.float32)
+    out = apply_depth_model(z, np.ones_like(z), model, seed=1, index=0)
+    assert np.all(out > 0)
+    sigma = model.axial_sigma(np.array(z0), np.array(0.0))  # Nguyen et al.: 1.2 + 1.9 * 1.6^2 mm
+    assert sigma == pytest.approx(0.0012 + 0.0019 * 1.6 ** 2)
+    # Disparity quantisation: every value is focal_baseline / (k / 8).
+    d = model.focal_baseline / out.astype(np.float64)
+    np.testing.assert_allclose(d * 8, np.round(d * 8), atol=1e-3)
+    # The noise (quantised, step ~1.1 cm at 2 m) keeps the model's spread and no bias.
+    err = out.astype(np.float64) - z0
+    step = z0 ** 2 / (model.focal_baseline * 8)
+    assert abs(err.mean()) < 0.001
+    assert np.sqrt(err.var() - step ** 2 / 12) == pytest.approx(sigma, rel=0.1)
+    # Out of range and grazing: no reading.
+    far = apply_depth_model(np.full((10, 10), 5.0, np.float32), np.ones((10, 10), np.float32), model, 1, 0)
+    grazing = apply_depth_model(z[:10, :10], np.full((10, 10), np.cos(np.radians(85)), np.float32), model, 1, 0)
+    assert not far.any() and not grazing.any()
+    # Seeded: same (seed, frame) gives the same values, another frame other values.
+    assert np.array_equal(out, apply_depth_model(z, np.ones_like(z), model, seed=1, index=0))
+    assert not np.array_equal(out, apply_depth_model(z, np.ones_like(z), model, seed=1, index=1))
+
+
+def test_people_same_seed_same_bytes(tmp_path, shared):
+    from dynslam.synth.people import insert_people
+
+    src = _mini_tum(shared, tmp_path / "mini", 6)
+    cut = [str(shared("people", "person_01.png"))]
+    opts = {"candidates": 10, "refine": 5}
+    a = insert_people(src, tmp_path / "a", people=1, seed=5, cutouts=cut, plan_options=opts)
+    b = insert_people(src, tmp_path / "b", people=1, seed=5, cutouts=cut, plan_options=opts)
+    for sub in ("rgb", "depth", "masks"):
+        names = sorted(os.listdir(os.path.join(a, sub)))
+        assert names == sorted(os.listdir(os.path.join(b, sub))) and len(names) == 6
+        for name in names:
+            assert _read(os.path.join(a, sub, name)) == _read(os.path.join(b, sub, name))
+    assert _read(os.path.join(a, "people.json")).replace(str(a).encode(), b"") == \
+        _read(os.path.join(b, "people.json")).replace(str(b).encode(), b"")
