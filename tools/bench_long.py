@@ -161,7 +161,8 @@ def run_measured(seq_path: str, out_dir: str, cfg, max_frames: int | None = None
     """Run the pipeline on ``seq_path`` into ``out_dir`` and measure it (see the module doc).
 
     Returns dict: summary (the pipeline's), frame_ms (end-to-end ms per frame), frame_cpu_ms (main
-    thread CPU ms per frame), frame_total_ms (the pipeline's per-frame processing time), samples (N x 4: s, frames, rss bytes, load),
+    thread CPU ms per frame), cpu_ms_per_frame (whole process, all threads, run only: the stages are
+    built before it starts), frame_total_ms (the pipeline's per-frame processing time), samples (N x 4: s, frames, rss bytes, load),
     peak_rss_bytes (max of sampled RSS and ru_maxrss), wall_s, stages (timings.json stages).
     """
     from dynslam.pipeline import Pipeline, StageTimer, open_sequence
@@ -173,12 +174,13 @@ def run_measured(seq_path: str, out_dir: str, cfg, max_frames: int | None = None
     pipeline.timer = _stamping_timer(StageTimer, stamps, cpu_stamps)
     sampler = ResourceSampler(lambda: pipeline.next_index, sample_s)
     sampler.start()
-    t_start, cpu_start = time.perf_counter(), time.thread_time()
+    t_start, cpu_start, proc_start = time.perf_counter(), time.thread_time(), _process_cpu_s()
     try:
         summary = pipeline.run(max_frames=max_frames)
     finally:
         sampler.stop()
     wall = time.perf_counter() - t_start
+    proc_cpu = _process_cpu_s() - proc_start
     t = np.array([t_start] + stamps)
     samples = np.array(sampler.samples, float).reshape(-1, 4)
     ru_max = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # kB on Linux
@@ -186,9 +188,15 @@ def run_measured(seq_path: str, out_dir: str, cfg, max_frames: int | None = None
         stages = json.load(fh)["stages"]
     return {"summary": summary, "frame_ms": np.diff(t) * 1000.0,
             "frame_cpu_ms": np.diff(np.array([cpu_start] + cpu_stamps)) * 1000.0,
+            "cpu_ms_per_frame": proc_cpu * 1000.0 / max(summary["frames"], 1),
             "frame_total_ms": np.asarray(pipeline.timer.samples.get("frame_total", []), float),
             "samples": samples, "peak_rss_bytes": int(max(samples[:, 2].max(initial=0), ru_max)),
             "peak_rss_sampled_bytes": int(samples[:, 2].max(initial=0)), "wall_s": wall, "stages": stages}
+
+
+def _process_cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
 
 def flatness(frame_ms: np.ndarray, window: int) -> tuple[float, float, float]:

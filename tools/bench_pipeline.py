@@ -1,0 +1,180 @@
+#!/usr/bin/env python
+"""End-to-end speed and accuracy (issue 8): the whole pipeline with detection on every frame.
+
+For each seed: `synth people` (2 walking people) into a copy of freiburg1_rpy (generated once under
+--work), then, in the same process and one after the other on the same frames:
+  1. dynslam (dynslam.pipeline.Pipeline) with the YOLO-FastestV2 detector on every frame and
+     semantic+motion masking (configs/semantic.yaml, the model path made absolute);
+  2. the peer: Open3D's tensor RGB-D odometry + VoxelBlockGrid TSDF fusion of every frame
+     (tools/baseline_open3d.py, frame to frame, unmasked; and with the true masks as a reference).
+It prints markdown tables: frames/s (wall), CPU ms per frame (the whole process, and dynslam's main
+thread vs its reader/detector thread), ATE, the ratios to Open3D, the load average during each
+run (the machine is shared: wall-clock figures are pessimistic), and dynslam's per-stage
+breakdown from timings.json with each stage's share of the per-frame time.
+
+"CPU-bound frames/s" = 1000 / max(main-thread CPU ms, other-threads CPU ms) per frame: what the
+two-thread pipeline would reach on two otherwise idle cores if the threads overlap perfectly (an
+estimate, not a measurement).
+
+Examples (the BENCHMARKS.md figures):
+    OMP_NUM_THREADS=1 python tools/bench_pipeline.py --seeds 1 2 --work /tmp/bench_pipeline
+    OMP_NUM_THREADS=1 python tools/bench_pipeline.py --seeds 1 --max-frames 40     # quick check
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+REPO = os.path.dirname(HERE)
+
+
+def shared_data_root() -> str:
+    """DYNSLAM_SHARED_DATA, else ../shared/data beside the checkout (as the tests' `shared` fixture)."""
+    return os.environ.get("DYNSLAM_SHARED_DATA", os.path.join(os.path.dirname(REPO), "shared", "data"))
+
+
+def semantic_overrides(root: str) -> list[str]:
+    """configs/semantic.yaml's model path is relative to the working directory; make it absolute."""
+    model = os.path.join(root, "models", "yolo_fastestv2_onnx", "yolo-fastestv2_352.onnx")
+    return [f"detection.model={model}"]
+
+
+def stage_shares(stages: dict, frames: int) -> list[tuple[str, float, float, int, float]]:
+    """(stage, mean ms, ms per frame, count, share of frame_total) sorted by ms per frame.
+
+    ms per frame = mean * count / frames (a stage run per keyframe costs its mean times the
+    keyframe rate). 'read' and 'detect+semantic_mask' run in the reader thread, beside the loop;
+    frame_total is the main thread's per-frame work; the share is relative to it.
+    """
+    total = stages.get("frame_total", {}).get("mean_ms", float("nan"))
+    rows = []
+    for name, st in stages.items():
+        per_frame = st["mean_ms"] * st["count"] / max(frames, 1)
+        rows.append((name, st["mean_ms"], per_frame, st["count"], per_frame / total if total else float("nan")))
+    return sorted(rows, key=lambda r: -r[2])
+
+
+def run_dynslam(seq: str, out_dir: str, cfg, max_frames: int | None) -> dict:
+    """The pipeline, measured (bench_long.run_measured: wall and CPU per frame, RSS, load)."""
+    from bench_long import run_measured
+
+    from dynslam.io.run_folder import prepare_run_folder
+
+    prepare_run_folder(out_dir, overwrite=True)
+    return run_measured(seq, out_dir, cfg, max_frames=max_frames, sample_s=0.5)
+
+
+def run_peer(seq: str, max_frames: int | None, masks: str) -> dict:
+    from baseline_open3d import run_open3d_baseline
+
+    from dynslam.evaluation import ate
+    from dynslam.io.tum import TumSequence
+
+    load0 = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    r = run_open3d_baseline(seq, max_frames, mode="f2f", masks=masks)
+    r["wall_s"] = time.perf_counter() - t0
+    r["load"] = (load0, os.getloadavg()[0])
+    r["ate"] = ate(TumSequence(seq).groundtruth, r["trajectory"], align="se3").rmse
+    return r
+
+
+def make_people(src: str, out: str, seed: int, people: int, cutouts: list[str]) -> str:
+    from dynslam.synth.people import insert_people
+
+    if not os.path.isfile(os.path.join(out, "people.json")):
+        print(f"synth people seed {seed} -> {out}", file=sys.stderr, flush=True)
+        insert_people(src, out, people=people, seed=seed, cutouts=cutouts, overwrite=True)
+    return out
+
+
+def _parse(argv):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n\n", 1)[1])
+    p.add_argument("--source", default=None, help="TUM sequence the people walk through (default: shared fr1_rpy)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[1, 2], help="synth people seeds (default 1 2)")
+    p.add_argument("--people", type=int, default=2, help="people per sequence (default 2)")
+    p.add_argument("--work", default="/tmp/bench_pipeline", help="folder for sequences and runs")
+    p.add_argument("--max-frames", type=int, default=None, help="only the first N frames of each sequence")
+    p.add_argument("--config", default=os.path.join(REPO, "configs", "semantic.yaml"),
+                   help="dynslam config (default configs/semantic.yaml; its model path is made absolute)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra config override")
+    p.add_argument("--no-peer", action="store_true", help="skip the Open3D runs")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = _parse(argv)
+    from dynslam.config import load_config
+    from dynslam.errors import DynSlamError
+
+    root = shared_data_root()
+    src = args.source or os.path.join(root, "rgbd_dataset_freiburg1_rpy")
+    cutouts = sorted(os.path.join(root, "people", f) for f in os.listdir(os.path.join(root, "people"))
+                     if f.endswith(".png"))
+    rows, stage_tables = [], []
+    try:
+        cfg = load_config(args.config if os.path.isfile(args.config) else None,
+                          semantic_overrides(root) + ["masking.mode=semantic+motion"] + args.set)
+        for seed in args.seeds:
+            seq = make_people(src, os.path.join(args.work, f"people{args.people}_s{seed}"), seed, args.people,
+                              cutouts)
+            d = run_dynslam(seq, os.path.join(args.work, f"run_s{seed}"), cfg, args.max_frames)
+            peers = {} if args.no_peer else {m: run_peer(seq, args.max_frames, m) for m in ("none", "truth")}
+            rows.append((seed, d, peers))
+            stage_tables.append((seed, d))
+    except DynSlamError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(f"dynslam config: {args.config} + {' '.join(semantic_overrides(root) + args.set)}\n")
+    print(markdown_tables(rows, stage_tables))
+    return 0
+
+
+def markdown_tables(rows, stage_tables) -> str:
+    out = ["| seed | system | frames | frames/s (wall) | CPU ms/frame | main / other threads CPU ms | "
+           "CPU-bound frames/s (est.) | ATE rmse (m) | load avg (1 min) |",
+           "|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
+    ratios = []
+    for seed, d, peers in rows:
+        s = d["summary"]
+        n = s["frames"]
+        main_cpu = float(np.mean(d["frame_cpu_ms"][1:])) if d["frame_cpu_ms"].size > 1 else float("nan")
+        other = d["cpu_ms_per_frame"] - main_cpu
+        fps = n / d["wall_s"]
+        load = d["samples"][:, 3]
+        out.append(f"| {seed} | dynslam (semantic+motion, detector every frame) | {n} | {fps:.2f} | "
+                   f"{d['cpu_ms_per_frame']:.0f} | {main_cpu:.0f} / {other:.0f} | {1000.0 / max(main_cpu, other):.1f} | "
+                   f"{s.get('ate_rmse', float('nan')):.4f} | {load.mean():.1f} |")
+        for masks, p in peers.items():
+            pf = p["frames"] / p["wall_s"]
+            label = "Open3D f2f odometry + TSDF, " + ("unmasked" if masks == "none" else "true masks (reference)")
+            pcpu = float(p["ms"]["cpu"].mean())
+            out.append(f"| {seed} | {label} | {p['frames']} | {pf:.2f} | {pcpu:.0f} | - | {1000.0 / pcpu:.1f} | "
+                       f"{p['ate']:.4f} | {np.mean(p['load']):.1f} |")
+            if masks == "none":
+                ratios.append((seed, fps / pf, d["cpu_ms_per_frame"] / pcpu, s.get("ate_rmse", np.nan) / p["ate"]))
+    if ratios:
+        out += ["", "| seed | frames/s dynslam / Open3D (wall) | CPU per frame dynslam / Open3D | "
+                    "ATE dynslam / Open3D unmasked |", "|---:|---:|---:|---:|"]
+        out += [f"| {a} | {b:.2f} | {c:.2f} | {e:.2f} |" for a, b, c, e in ratios]
+    for seed, d in stage_tables:
+        n = d["summary"]["frames"]
+        out += ["", f"dynslam stages, seed {seed} ({n} frames, {d['summary']['keyframes']} keyframes, "
+                    f"{d['summary']['loops']} loops; read and detect+semantic_mask run in the reader thread):", "",
+                "| stage | mean ms | ms per frame | count | share of main-thread frame_total |",
+                "|---|---:|---:|---:|---:|"]
+        for name, mean, per_frame, count, share in stage_shares(d["stages"], n):
+            out.append(f"| {name} | {mean:.1f} | {per_frame:.1f} | {count} | {share:.0%} |")
+    return "\n".join(out)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
