@@ -71,6 +71,8 @@ class RGBDFrame:
     rgb: HxWx3 uint8, RGB order.
     depth: HxW float32, metres, 0 = no reading.
     rgb_path / depth_path: where the images were read from ('' for generated frames).
+    depth_timestamp: seconds, when the depth image was taken (NaN = same as ``timestamp``);
+        Kinect-style sensors capture depth and colour up to ~15 ms apart.
     """
 
     index: int
@@ -79,6 +81,7 @@ class RGBDFrame:
     depth: np.ndarray
     rgb_path: str = ""
     depth_path: str = ""
+    depth_timestamp: float = float("nan")
 
     @property
     def gray(self) -> np.ndarray:
