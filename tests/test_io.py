@@ -379,3 +379,23 @@ def test_frames_compare_by_identity_and_trajectories_by_value():
     assert a == b and not (a != b)
     b.poses[1, 0, 3] = 1e-12
     assert a != b
+
+
+def test_true_masks(tmp_path):
+    import cv2
+
+    folder, _, _ = make_sequence(tmp_path / "seq", n=2, size=(48, 64))
+    seq = TumSequence(str(folder))
+    assert not seq.has_true_masks
+    os.makedirs(folder / "masks")
+    mask = np.zeros((48, 64), np.uint8)
+    mask[10:20, 5:30] = 255
+    cv2.imwrite(seq.mask_path(0), mask)
+    assert seq.has_true_masks
+    np.testing.assert_array_equal(seq.true_mask(0), mask > 0)
+    with pytest.raises(BadFrameError) as err:
+        seq.true_mask(1)
+    assert err.value.kind == "missing" and err.value.index == 1
+    cv2.imwrite(seq.mask_path(1), np.zeros((24, 32), np.uint8))
+    with pytest.raises(BadFrameError, match="mask is 32x24, expected 64x48"):
+        seq.true_mask(1)
