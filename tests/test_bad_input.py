@@ -314,6 +314,7 @@ def test_all_zero_depth_is_a_bad_frame_unless_allowed(seq_dir):
     exc = frame_error(seq_dir)
     assert exc.kind == "empty_depth"
     check_message(exc, path, "no valid reading")
+    assert exc.frame is not None and exc.frame.index == 1 and not exc.frame.depth.any()
     frame = TumSequence(str(seq_dir)).frame(1, allow_empty_depth=True)
     assert not frame.depth.any()
 
