@@ -11,7 +11,10 @@ Metrics (per variant):
 - accuracy: distance of map points to scene_mesh.ply (median, mean, 90th percentile);
 - completeness: share of the true surface seen by the keyframes (sensor gave depth there, not
   dynamic, within mapping.max_depth) that has a map point within 2 cm;
-- ghosts: share of map points within 5 cm of any place a mover/person stood (any frame);
+- ghosts: share of map points within 5 cm of any place a mover/person stood (any frame), and
+  the share of those that are also more than 3 cm off the static surface (scene_mesh.ply, or
+  for people pasted into a real sequence, the map of the source sequence, fused the same way:
+  people walk on the floor, so the floor at their feet is within 5 cm of where they stood);
 - cost: fusion time per keyframe and amortised per input frame, and for a peer, Open3D's
   ScalableTSDFVolume fed the same cleaned keyframes, measured in the same run.
 
@@ -83,6 +86,20 @@ def _people_quads(people: dict, times: np.ndarray):
             quads.append(o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(c),
                                                    o3d.utility.Vector3iVector(np.array([[0, 1, 2], [0, 2, 3]]))))
     return quads
+
+
+# A map point near where a person stood counts as a ghost proper only this far (m) from the
+# static surface: 3 cm is ~3 sigma of Kinect depth noise at 3 m plus a voxel.
+GHOST_OFF_STATIC = 0.03
+
+
+def _people_source(folder: str) -> str | None:
+    path = os.path.join(folder, "people.json")
+    if not os.path.isfile(path):
+        return None
+    with open(path, encoding="utf-8") as fh:
+        source = json.load(fh).get("source", "")
+    return source if source and os.path.isdir(source) else None
 
 
 def _distance_to(meshes, points: np.ndarray) -> np.ndarray:
@@ -160,6 +177,7 @@ def main(argv=None) -> int:
     from dynslam.io.tum import TumSequence, read_mask, read_trajectory
     from dynslam.mapping import StaticMap
     from dynslam.types import Keyframe
+    from scipy.spatial import cKDTree
 
     cfg = dataclasses.replace(load_config(None, args.set).mapping, voxel_size=args.voxel)
     rows = []
@@ -198,19 +216,42 @@ def main(argv=None) -> int:
                 if scene_mesh is not None else None)
         seen_all = (_seen_surface(scene_mesh, cam, frames, gt, true_masks, 100.0)
                     if scene_mesh is not None else None)
-        from scipy.spatial import cKDTree
-
+        source = _people_source(folder)
+        if source is not None:
+            # Control for the ghost metric: the same keyframes of the sequence the people were
+            # pasted into. Static surfaces near where people stood (the floor at their feet)
+            # count as "ghosts" here too; that share is the metric's floor, not ghosting.
+            src = TumSequence(source)
+            variants.insert(0, ("source, no people", [None] * len(frames)))
+        static_points = None  # the source map, the static reference of a people sequence
+        # Warm-up (first-touch page faults of the first grid, lazy imports) outside the timings.
+        warm = StaticMap(cfg, cam, (0.1, 6.0))
+        warm.add_keyframe(Keyframe(0, frames[0].index, frames[0].timestamp, frames[0], poses[0], None))
+        warm.close()
         for name, masks in variants:
             smap = StaticMap(cfg, cam, (0.1, 6.0))
             cpu0 = time.process_time()
-            for k, (f, T, m) in enumerate(zip(frames, poses, masks)):
+            fused = frames if name != "source, no people" else [src[f.index] for f in frames]
+            for k, (f, T, m) in enumerate(zip(fused, poses, masks)):
                 smap.add_keyframe(Keyframe(k, f.index, f.timestamp, f, T, m))
             fuse_cpu = time.process_time() - cpu0
             fuse_s = smap.fuse_seconds
             pts = smap.points().positions
             st = smap.stats()
             d = _distance_to([scene_mesh], pts) if scene_mesh is not None else np.zeros(0)
-            ghosts = float(np.mean(_distance_to(places, pts) < 0.05)) if places and len(pts) else float("nan")
+            near_person = _distance_to(places, pts) < 0.05 if places and len(pts) else None
+            ghosts = float(np.mean(near_person)) if near_person is not None else float("nan")
+            # Ghosts proper: near where a person/mover stood AND off the static surface (more than
+            # GHOST_OFF_STATIC from scene_mesh.ply, or from the source map of a people sequence).
+            if name == "source, no people":
+                static_points = pts
+            if near_person is not None and scene_mesh is not None:
+                off_static = d > GHOST_OFF_STATIC
+            elif near_person is not None and static_points is not None and len(static_points):
+                off_static = cKDTree(static_points).query(pts, k=1)[0] > GHOST_OFF_STATIC
+            else:
+                off_static = None
+            ghosts_off = float(np.mean(near_person & off_static)) if off_static is not None else float("nan")
             complete = complete_all = float("nan")
             if seen is not None:
                 tree = cKDTree(pts) if len(pts) else None
@@ -224,7 +265,7 @@ def main(argv=None) -> int:
                 "median_mm": 1000 * float(np.median(d)) if len(d) else float("nan"),
                 "mean_mm": 1000 * float(np.mean(d)) if len(d) else float("nan"),
                 "p90_mm": 1000 * float(np.percentile(d, 90)) if len(d) else float("nan"),
-                "complete": complete, "complete_all": complete_all, "ghosts": ghosts,
+                "complete": complete, "complete_all": complete_all, "ghosts": ghosts, "ghosts_off": ghosts_off,
                 "ms_per_kf": 1000 * fuse_s / len(frames), "ms_per_frame": 1000 * fuse_s / len(seq),
                 "cpu_ms_per_kf": 1000 * fuse_cpu / len(frames), "cpu_ms_per_frame": 1000 * fuse_cpu / len(seq),
                 "grid_mb": st["grid_memory_bytes"] / 2**20, "store_mb": st["store_memory_bytes"] / 2**20,
@@ -256,7 +297,7 @@ def main(argv=None) -> int:
     print()
     print("| sequence | poses | masks | kf | points | median mm | mean mm | p90 mm | complete (2 cm): in range "
           "/ all seen "
-          "| ghosts (5 cm) | wall ms/kf | CPU ms/kf | CPU ms/frame | peer CPU ms/kf (peer/ours) | re-fuse all s "
+          "| ghosts (5 cm) / of them off the static surface | wall ms/kf | CPU ms/kf | CPU ms/frame | peer CPU ms/kf (peer/ours) | re-fuse all s "
           "| grid MB | store MB |")
     print("|" + "---|" * 17)
     for r in rows:
@@ -266,7 +307,7 @@ def main(argv=None) -> int:
         print(f"| {r['sequence']} | {r['poses']} | {r['masks']} | {r['keyframes']} | {r['points']} | "
               f"{r['median_mm']:.2f} | {r['mean_mm']:.2f} | {r['p90_mm']:.2f} | "
               f"{100 * r['complete']:.1f} / {100 * r['complete_all']:.1f} % | "
-              f"{100 * r['ghosts']:.2f} % | {r['ms_per_kf']:.1f} | {r['cpu_ms_per_kf']:.1f} | {r['cpu_ms_per_frame']:.2f} | "
+              f"{100 * r['ghosts']:.2f} / {100 * r['ghosts_off']:.2f} % | {r['ms_per_kf']:.1f} | {r['cpu_ms_per_kf']:.1f} | {r['cpu_ms_per_frame']:.2f} | "
               f"{peer} | {refuse} | "
               f"{r['grid_mb']:.0f} | {r['store_mb']:.1f} |")
     return 0
