@@ -44,6 +44,7 @@ class BadFrameError(InputError):
         super().__init__(path, message, line)
         self.kind = kind
         self.index = index
+        self.frame = None  # kind 'empty_depth': the decoded RGBDFrame, for callers that still use it
 
     def __reduce__(self):
         return (type(self), (self.path, self.reason, self.line, self.kind, self.index))

@@ -555,7 +555,8 @@ class TumSequence:
 
         Raises BadFrameError (with .index set) for a missing, corrupt, wrongly sized or wrongly
         typed image, and (kind 'empty_depth') for a depth image without a single reading,
-        unless ``allow_empty_depth``.
+        unless ``allow_empty_depth``; that error carries the decoded frame as ``.frame``, so a
+        caller that treats such frames as tracking loss need not read them again.
         """
         r = self.records[index]
         rgb_path = os.path.join(self.folder, r.rgb_file)
@@ -566,12 +567,16 @@ class TumSequence:
                 raise BadFrameError(rgb_path, f"colour image is {_shape_text(rgb.shape)}, but the camera "
                                               f"({self.intrinsics_source}) is {_shape_text(self.shape)}", kind="size")
             depth = read_depth(depth_path, self.intrinsics.depth_factor, rgb.shape[:2], r.depth_listed)
-            if not allow_empty_depth and not depth.any():  # depth is never negative
-                raise BadFrameError(depth_path, "depth image has no valid reading (all zeros)", kind="empty_depth")
         except BadFrameError as exc:
             exc.index = r.index
             raise
-        return RGBDFrame(r.index, r.timestamp, rgb, depth, rgb_path, depth_path, r.depth_timestamp)
+        frame = RGBDFrame(r.index, r.timestamp, rgb, depth, rgb_path, depth_path, r.depth_timestamp)
+        if not allow_empty_depth and not depth.any():  # depth is never negative
+            exc = BadFrameError(depth_path, "depth image has no valid reading (all zeros)", kind="empty_depth",
+                                index=r.index)
+            exc.frame = frame  # the caller may still use it (e.g. as a tracking-loss frame)
+            raise exc
+        return frame
 
     def __getitem__(self, index: int) -> RGBDFrame:
         if index < 0:
