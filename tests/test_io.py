@@ -399,3 +399,12 @@ def test_true_masks(tmp_path):
     cv2.imwrite(seq.mask_path(1), np.zeros((24, 32), np.uint8))
     with pytest.raises(BadFrameError, match="mask is 32x24, expected 64x48"):
         seq.true_mask(1)
+
+
+def test_line_numbers_count_newlines_only(tmp_path):
+    # A form feed or U+2028 inside a line must not shift the line numbers in messages.
+    path = tmp_path / "rgb.txt"
+    path.write_text("# header \x0c with a form feed\n1.0 rgb/a\u2028b.png\nbad\n", encoding="utf-8")
+    with pytest.raises(InputError) as err:
+        read_file_list(str(path))
+    assert err.value.line == 3

@@ -116,7 +116,9 @@ def _data_lines(path: str):
     """
     try:
         with open(path, encoding="utf-8-sig", errors="strict") as fh:
-            lines = fh.read().splitlines()
+            # Text mode turns \r\n and \r into \n; split only there, so that line numbers
+            # match an editor's (str.splitlines also splits at \x0c, \x85, \u2028...).
+            lines = fh.read().split("\n")
     except FileNotFoundError:
         raise InputError(path, "file not found") from None
     except IsADirectoryError:
