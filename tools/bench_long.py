@@ -81,7 +81,8 @@ def make_pingpong_sequence(src: str, dst: str, frames: int) -> str:
                 atomic_open(os.path.join(dst, "camera.yaml")) as out:
             out.write(fh.read())
     idx = np.array([pingpong_index(k, n) for k in range(frames)])
-    new_ts = ts[0] + dt * np.arange(frames)
+    # Rounded as the list files print them, so every frame finds its ground-truth row exactly.
+    new_ts = np.round(ts[0] + dt * np.arange(frames), 6)
     recs = seq.records
     with atomic_open(os.path.join(dst, "associations.txt")) as fa, \
             atomic_open(os.path.join(dst, "rgb.txt")) as fr, atomic_open(os.path.join(dst, "depth.txt")) as fd:
