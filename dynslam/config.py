@@ -78,9 +78,12 @@ class MaskingConfig:
                                        "the frame's residuals (0 = fixed threshold only)", min=0.0)
     motion_intensity_threshold: float = _f(0.15, "intensity residual (0..1) that, with half the depth "
                                                  "residual, also marks motion (0 = depth only)", min=0.0, max=1.0)
+    motion_static_intensity: float = _f(0.04, "a compared pixel whose depth agrees and whose intensity differs "
+                                              "less than this (0..1) is static: moving regions do not grow over it",
+                                        min=0.0, max=1.0)
     motion_min_area: float = _f(0.0005, "moving regions smaller than this fraction of the image are noise",
                                 min=0.0, max=1.0)
-    motion_grow_max: float = _f(6.0, "a moving seed grown over its depth region may grow at most this many "
+    motion_grow_max: float = _f(20.0, "a moving seed grown over its depth region may grow at most this many "
                                       "times its area", min=1.0)
     motion_confirm: bool = _f(True, "a moving region that touches neither the semantic mask nor an earlier "
                                     "region joins the final mask only when seen again in the next frame")
@@ -105,6 +108,13 @@ class OdometryConfig:
     iterations: int = _f(20, "dvo: most Gauss-Newton iterations per pyramid level", min=1)
     epsilon: float = _f(1e-5, "dvo: a level has converged when the twist increment norm is below this", min=0.0)
     use_depth: bool = _f(True, "dvo: add the depth residual to the photometric one (IROS 2013)")
+    depth_noise: str = _f("constant", "dvo: depth residual noise model: constant, or growing with depth^2 "
+                                      "(structured-light sensors)", choices=("constant", "quadratic"))
+    sync_depth: bool = _f(False, "dvo: compensate the capture-time offset between depth and colour images "
+                                 "(frame.depth_timestamp) with the tracker's constant-velocity motion (exact on "
+                                 "synthetic frames; did not help on TUM fr1_rpy)")
+    brightness: str = _f("constant", "dvo: photometric model: constant brightness, or an affine gain/bias fitted per "
+                                   "iteration (auto-exposure)", choices=("constant", "affine"))
     dof: float = _f(5.0, "dvo: degrees of freedom of the Student-t residual model", min=0.1)
     scale_iterations: int = _f(3, "dvo: fixed-point steps re-estimating the Student-t scale per iteration", min=1)
     prior_sigma_rot_deg: float = _f(10.0, "dvo: std of the constant-velocity motion prior, rotation (deg; 0 = off)",
@@ -129,6 +139,8 @@ class KeyframeConfig:
     min_valid_fraction: float = _f(0.45, "new keyframe when fewer reference pixels than this still match",
                                    min=0.0, max=1.0)
     max_frames: int = _f(60, "new keyframe at least every this many frames", min=1)
+    max_residual: float = _f(0.09, "new keyframe when the odometry residual (robust photometric scale, intensity "
+                                   "0..1) exceeds this (0 = off)", min=0.0)
     reset_after_lost: int = _f(30, "after this many lost frames in a row, start a new keyframe at the last pose "
                                    "(0 = keep trying the old keyframe forever)", min=0)
     reset_sigma_rot_deg: float = _f(30.0, "std (deg) of the weak edge to a keyframe started after loss", min=1e-3)
@@ -197,7 +209,8 @@ class BackendConfig:
     segment_prior_sigma: float = _f(10.0, "sigma (rad and m) of the weak prior on a keyframe added without an "
                                     "odometry constraint (a new segment after tracking loss)", min=1e-9)
     relinearize_threshold: float = _f(0.001, "iSAM2 relinearises a variable whose update exceeds this", min=0.0)
-    relinearize_skip: int = _f(1, "iSAM2 checks for relinearisation every this many updates", min=1)
+    relinearize_skip: int = _f(10, "iSAM2 checks for relinearisation every this many updates (loop batches and "
+                              "finish() always relinearise)", min=1)
     loop_iterations: int = _f(10, "extra iSAM2 iterations after a batch with loops, until the estimate moves "
                               "less than converge_tolerance", min=0)
     converge_tolerance: float = _f(1e-9, "stop the extra iterations when no pose moves more than this (rad/m)",

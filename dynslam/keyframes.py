@@ -2,8 +2,9 @@
 
 A frame becomes the new keyframe when, relative to the current keyframe, the camera moved more
 than keyframes.max_translation or turned more than keyframes.max_rotation_deg, when fewer than
-keyframes.min_valid_fraction of the keyframe's selected pixels still match (overlap), or when
-keyframes.max_frames frames were tracked against it. Each new keyframe comes with a
+keyframes.min_valid_fraction of the keyframe's selected pixels still match (overlap), when the
+fit is poor (odometry residual above keyframes.max_residual), or when keyframes.max_frames frames
+were tracked against it. Each new keyframe comes with a
 KeyframeEdge to the previous one: the odometry constraint of the back end's pose graph.
 """
 
@@ -61,6 +62,10 @@ class KeyframePolicy:
         if estimate.valid_fraction < cfg.min_valid_fraction:
             return (f"overlap {estimate.valid_fraction:.2f} < keyframes.min_valid_fraction "
                     f"{cfg.min_valid_fraction}")
+        if cfg.max_residual > 0 and estimate.residual > cfg.max_residual:
+            # A poor fit (blur, exposure change, a stale keyframe): tracking further frames
+            # against this keyframe would repeat it, so the next frames get a fresh reference.
+            return f"residual {estimate.residual:.3f} > keyframes.max_residual {cfg.max_residual}"
         if frames_since_keyframe >= cfg.max_frames:
             return f"{frames_since_keyframe} frames >= keyframes.max_frames {cfg.max_frames}"
         return ""

@@ -92,8 +92,13 @@ class Prepared:
     pixels with valid depth outside the mask.
     """
 
-    def __init__(self, method: str, index: int, timestamp: float, levels: list, valid_fraction: float, data=None):
+    def __init__(self, method: str, index: int, timestamp: float, levels: list, valid_fraction: float, data=None,
+                 T_color_depth: np.ndarray | None = None):
         self.method = method
+        # Pose of the depth camera at its capture time in the colour camera frame (None = same
+        # instant); T_depth_color is its inverse.
+        self.T_color_depth = T_color_depth
+        self.T_depth_color = inverse(T_color_depth) if T_color_depth is not None else None
         self.index = index
         self.timestamp = timestamp
         self.levels = levels
@@ -107,7 +112,11 @@ class Odometry:
     cfg: OdometryConfig
     intrinsics: CameraIntrinsics
 
-    def prepare(self, frame: RGBDFrame, mask: np.ndarray | None = None) -> Prepared:
+    def prepare(self, frame: RGBDFrame, mask: np.ndarray | None = None,
+                T_color_depth: np.ndarray | None = None) -> Prepared:
+        """Pyramids etc. of ``frame``; ``mask`` HxW bool True = dynamic; ``T_color_depth`` the depth
+        camera's pose (at the depth image's capture time) in the colour camera frame, for
+        sensors whose depth and colour are not simultaneous (None = simultaneous)."""
         raise NotImplementedError
 
     def track(self, ref: Prepared, cur: Prepared, T_init: np.ndarray | None = None) -> OdometryEstimate:
@@ -128,6 +137,32 @@ def _check_inputs(frame: RGBDFrame, mask, cam: CameraIntrinsics) -> np.ndarray:
     if mask.shape != shape:
         raise InputError(where, f"dynamic mask is {mask.shape}, expected {shape}")
     return mask.astype(bool, copy=False)
+
+
+def _bilinear_intensity(level, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Intensity of a level's image where the (N, 3) points project, and which are usable (in
+    the image, footprint clear of invalid or masked pixels, as the kernel's test)."""
+    cam = level.cam
+    h, w = level.gray.shape
+    z = pts[:, 2]
+    good = z > 1e-6
+    zs = np.where(good, z, 1.0)
+    u = cam.fx * pts[:, 0] / zs + cam.cx
+    v = cam.fy * pts[:, 1] / zs + cam.cy
+    good &= (u >= 0) & (v >= 0) & (u < w - 1.0) & (v < h - 1.0)
+    u = np.where(good, u, 0.0)
+    v = np.where(good, v, 0.0)
+    x0 = u.astype(np.int64)
+    y0 = v.astype(np.int64)
+    ax, ay = u - x0, v - y0
+    i00 = y0 * w + x0
+    S = level.stack
+    out = np.zeros((u.size, 2))
+    for idx, wt in ((i00, (1 - ax) * (1 - ay)), (i00 + 1, ax * (1 - ay)), (i00 + w, (1 - ax) * ay),
+                    (i00 + w + 1, ax * ay)):
+        out += S[idx, :2] * wt[:, None]
+    good &= np.isfinite(out[:, 1])
+    return out[:, 0], good
 
 
 def _rigid(T) -> np.ndarray:
@@ -195,7 +230,8 @@ class DvoOdometry(Odometry):
 
     # -- preparation --
 
-    def prepare(self, frame: RGBDFrame, mask: np.ndarray | None = None) -> Prepared:
+    def prepare(self, frame: RGBDFrame, mask: np.ndarray | None = None,
+                T_color_depth: np.ndarray | None = None) -> Prepared:
         cam = self.intrinsics
         mask = _check_inputs(frame, mask, cam)
         gray = cv2.cvtColor(np.ascontiguousarray(frame.rgb), cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(1 / 255)
@@ -228,9 +264,12 @@ class DvoOdometry(Odometry):
             usable = valid & ~near_mask
             levels.append(_Level(cam, gray, np.where(usable, depth, np.float32(0.0)), usable))
         valid_fraction = float(np.count_nonzero(levels[0].usable)) / levels[0].usable.size
-        return Prepared(self.method, frame.index, frame.timestamp, levels, valid_fraction)
+        T_cd = None
+        if T_color_depth is not None and not np.allclose(T_color_depth, np.eye(4), rtol=0, atol=1e-12):
+            T_cd = _rigid(T_color_depth)
+        return Prepared(self.method, frame.index, frame.timestamp, levels, valid_fraction, T_color_depth=T_cd)
 
-    def _selection(self, level: _Level) -> tuple[np.ndarray, np.ndarray]:
+    def _selection(self, level: _Level, T_color_depth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Reference pixels of a level: 3D points (N, 3) float64 and intensities (N,).
 
         Pixels with valid depth whose intensity gradient exceeds odometry.min_gradient; when
@@ -260,7 +299,14 @@ class DvoOdometry(Odometry):
         pts[:, 0] = (u - cam.cx) / cam.fx * z
         pts[:, 1] = (v - cam.cy) / cam.fy * z
         pts[:, 2] = z
-        level.selected = (pts, level.gray.reshape(-1)[idx].astype(np.float64))
+        intens = level.gray.reshape(-1)[idx].astype(np.float64)
+        if T_color_depth is not None:
+            # Points measured by the depth camera, moved into the colour camera; their intensity
+            # is read where they project in the colour image.
+            pts = pts @ T_color_depth[:3, :3].T + T_color_depth[:3, 3]
+            intens, ok = _bilinear_intensity(level, pts)
+            pts, intens = pts[ok], intens[ok]
+        level.selected = (pts, intens)
         return level.selected
 
     # -- tracking --
@@ -281,7 +327,7 @@ class DvoOdometry(Odometry):
         n_sel = 0
         finest = min(cfg.finest_level, cfg.levels - 1)
         for lvl in range(cfg.levels - 1, finest - 1, -1):
-            pts, intens = self._selection(ref.levels[lvl])
+            pts, intens = self._selection(ref.levels[lvl], ref.T_color_depth)
             n_sel = pts.shape[0]
             clevel = cur.levels[lvl]
             if n_sel < 6:
@@ -291,7 +337,7 @@ class DvoOdometry(Odometry):
             Sigma = None  # the residual scale differs between levels: re-estimate from scratch
             T_best, H_best, n_best, S_best = T, None, 0, None
             for _ in range(cfg.iterations):
-                res = self._linearize(T, pts, intens, clevel, Sigma)
+                res = self._linearize(T, pts, intens, clevel, Sigma, cur.T_depth_color)
                 total_iters += 1
                 if res is None:
                     break
@@ -327,7 +373,8 @@ class DvoOdometry(Odometry):
         T_ref_cur = inverse(T)
         return self._verdict(T_ref_cur, T_ref_cur0, H, n_valid, n_sel, Sigma, converged, total_iters, ref, cur)
 
-    def _linearize(self, T: np.ndarray, pts: np.ndarray, intens: np.ndarray, level: _Level, Sigma):
+    def _linearize(self, T: np.ndarray, pts: np.ndarray, intens: np.ndarray, level: _Level, Sigma,
+                   depth_from_color: np.ndarray | None = None):
         """Residuals, weights and normal equations at T_cur_ref for one level.
 
         Returns (H 6x6, g 6, cost under the given Sigma, cost under the re-estimated Sigma,
@@ -339,8 +386,11 @@ class DvoOdometry(Odometry):
         h, w = level.gray.shape
         have = Sigma is not None
         S0 = np.asarray(Sigma, dtype=np.float64) if have else np.eye(2)
+        T_dc = depth_from_color if depth_from_color is not None else np.eye(4)
         out = _kernels()(pts, intens, T[:3, :3].copy(), T[:3, 3].copy(), cam.fx, cam.fy, cam.cx, cam.cy, w, h,
-                         level.stack, S0, have, float(cfg.dof), int(cfg.scale_iterations), bool(cfg.use_depth))
+                         level.stack, S0, have, float(cfg.dof), int(cfg.scale_iterations), bool(cfg.use_depth),
+                         cfg.brightness == "affine", depth_from_color is not None, T_dc[:3, :3].copy(),
+                         T_dc[:3, 3].copy(), cfg.depth_noise == "quadratic")
         H, g, cost_before, cost, n, Sigma_new = out
         if n < 6:
             return None
@@ -408,7 +458,9 @@ class Open3DOdometry(Odometry):
         self._K = o3d.core.Tensor(intrinsics.K, o3d.core.Dtype.Float64)
         self._criteria = [odo.OdometryConvergenceCriteria(n) for n in (10, 5, 3)]
 
-    def prepare(self, frame: RGBDFrame, mask: np.ndarray | None = None) -> Prepared:
+    def prepare(self, frame: RGBDFrame, mask: np.ndarray | None = None,
+                T_color_depth: np.ndarray | None = None) -> Prepared:
+        # (Open3D's odometry has no notion of unsynchronised depth: T_color_depth is ignored.)
         o3d = self._o3d
         mask = _check_inputs(frame, mask, self.intrinsics)
         depth = _clean_depth(frame.depth, self.depth_range)
@@ -452,8 +504,35 @@ class Open3DOdometry(Odometry):
 
 # ---- the per-iteration kernel (compiled with numba) ---------------------------------------------
 
+def _sample(stack, u, v, w, h):
+    """Bilinear sample of the stack rows (I, Z, Ix, Iy, Zx, Zy) at (u, v); ok is False outside the
+    image or when the footprint holds a NaN (invalid depth, or next to the mask)."""
+    if not (u >= 0.0 and v >= 0.0 and u < w - 1.0 and v < h - 1.0):
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    x0 = int(u)
+    y0 = int(v)
+    ax = u - x0
+    ay = v - y0
+    i00 = y0 * w + x0
+    w00 = (1.0 - ax) * (1.0 - ay)
+    w01 = ax * (1.0 - ay)
+    w10 = (1.0 - ax) * ay
+    w11 = ax * ay
+    i01 = i00 + 1
+    i10 = i00 + w
+    i11 = i10 + 1
+    s0 = w00 * stack[i00, 0] + w01 * stack[i01, 0] + w10 * stack[i10, 0] + w11 * stack[i11, 0]
+    s1 = w00 * stack[i00, 1] + w01 * stack[i01, 1] + w10 * stack[i10, 1] + w11 * stack[i11, 1]
+    s2 = w00 * stack[i00, 2] + w01 * stack[i01, 2] + w10 * stack[i10, 2] + w11 * stack[i11, 2]
+    s3 = w00 * stack[i00, 3] + w01 * stack[i01, 3] + w10 * stack[i10, 3] + w11 * stack[i11, 3]
+    s4 = w00 * stack[i00, 4] + w01 * stack[i01, 4] + w10 * stack[i10, 4] + w11 * stack[i11, 4]
+    s5 = w00 * stack[i00, 5] + w01 * stack[i01, 5] + w10 * stack[i10, 5] + w11 * stack[i11, 5]
+    ok = np.isfinite(s1) and np.isfinite(s4) and np.isfinite(s5)
+    return ok, s0, s2, s3, s1, s4, s5
+
+
 def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, have_prev, nu, scale_iters,
-                   use_depth):
+                   use_depth, affine, depth_moved, R_dc, t_dc, depth_noise):
     """One IRLS step of the dvo cost (see the module docstring), in three passes.
 
     1. warp each reference point (pts (N, 3) float64, ref camera) by (R, t) = T_cur_ref, sample
@@ -464,12 +543,18 @@ def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, h
        Sigma = 1/n sum w_i r_i r_i^T, w_i = (nu + 2) / (nu + r_i^T Sigma^-1 r_i) (IROS 2013 Sec. III-B);
     3. accumulate H = sum w J^T Sigma^-1 J and g = sum w J^T Sigma^-1 r.
 
+    With ``affine`` the photometric residual is r_I = I2(x') - (a I1(x) + b), with gain a and
+    bias b fitted to the warped samples by robust (t-weighted) least squares: auto-exposure
+    changes brightness between frames and DVO's brightness constancy (ICRA eq. 1) does not
+    hold. a and b do not depend on the pose, so the Jacobian is unchanged.
+
     Returns (H, g, cost under Sigma_prev, cost under the new Sigma, n valid, new Sigma); the
     cost is the mean of log(1 + r^T Sigma^-1 r / nu), the t-distribution's negative log-likelihood.
     A sample whose footprint holds a NaN (invalid depth, or near the mask) is dropped.
     """
     N = pts.shape[0]
     r = np.empty((N, 2))
+    i1 = np.empty(N)
     J = np.empty((N, 2, 6))
     n = 0
     for k in range(N):
@@ -481,36 +566,31 @@ def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, h
         zi = 1.0 / Z
         u = fx * X * zi + cx
         v = fy * Y * zi + cy
-        if not (u >= 0.0 and v >= 0.0 and u < w - 1.0 and v < h - 1.0):
+        ok, sI, sIx, sIy, sZ, sZx, sZy = _sample(stack, u, v, w, h)
+        if not ok:
             continue
-        x0 = int(u)
-        y0 = int(v)
-        ax = u - x0
-        ay = v - y0
-        i00 = y0 * w + x0
-        w00 = (1.0 - ax) * (1.0 - ay)
-        w01 = ax * (1.0 - ay)
-        w10 = (1.0 - ax) * ay
-        w11 = ax * ay
-        s0 = 0.0
-        s1 = 0.0
-        s2 = 0.0
-        s3 = 0.0
-        s4 = 0.0
-        s5 = 0.0
-        for idx, wt in ((i00, w00), (i00 + 1, w01), (i00 + w, w10), (i00 + w + 1, w11)):
-            s0 += wt * stack[idx, 0]
-            s1 += wt * stack[idx, 1]
-            s2 += wt * stack[idx, 2]
-            s3 += wt * stack[idx, 3]
-            s4 += wt * stack[idx, 4]
-            s5 += wt * stack[idx, 5]
-        if not (np.isfinite(s1) and np.isfinite(s4) and np.isfinite(s5)):
-            continue
-        r[n, 0] = s0 - intens[k]
+        # The depth image may have been taken at another instant than the colour image: its
+        # camera is T_depth_color (R_dc, t_dc) away; identity for synchronised frames.
+        if depth_moved:
+            Xd = R_dc[0, 0] * X + R_dc[0, 1] * Y + R_dc[0, 2] * Z + t_dc[0]
+            Yd = R_dc[1, 0] * X + R_dc[1, 1] * Y + R_dc[1, 2] * Z + t_dc[1]
+            Zd = R_dc[2, 0] * X + R_dc[2, 1] * Y + R_dc[2, 2] * Z + t_dc[2]
+            if Zd <= 1e-6:
+                continue
+            zdi = 1.0 / Zd
+            ok, _, _, _, sZ, sZx, sZy = _sample(stack, fx * Xd * zdi + cx, fy * Yd * zdi + cy, w, h)
+            if not ok:
+                continue
+        else:
+            Xd = X
+            Yd = Y
+            Zd = Z
+            zdi = zi
+        r[n, 0] = sI - intens[k]
+        i1[n] = intens[k]
         # photometric row: a = (gx fx / Z, gy fy / Z, -(gx fx X + gy fy Y) / Z^2)
-        a0 = s2 * fx * zi
-        a1 = s3 * fy * zi
+        a0 = sIx * fx * zi
+        a1 = sIy * fy * zi
         a2 = -(a0 * X + a1 * Y) * zi
         J[n, 0, 0] = Y * a2 - Z * a1
         J[n, 0, 1] = Z * a0 - X * a2
@@ -519,10 +599,27 @@ def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, h
         J[n, 0, 4] = a1
         J[n, 0, 5] = a2
         if use_depth:
-            r[n, 1] = s1 - Z
-            b0 = s4 * fx * zi
-            b1 = s5 * fy * zi
-            b2 = -(b0 * X + b1 * Y) * zi - 1.0
+            r[n, 1] = sZ - Zd
+            # d r_Z / d q_d = grad Z2^T d pi/dq_d - e_z^T, then d q_d / d q = R_dc
+            d0 = sZx * fx * zdi
+            d1 = sZy * fy * zdi
+            d2 = -(d0 * Xd + d1 * Yd) * zdi - 1.0
+            if depth_moved:
+                b0 = R_dc[0, 0] * d0 + R_dc[1, 0] * d1 + R_dc[2, 0] * d2
+                b1 = R_dc[0, 1] * d0 + R_dc[1, 1] * d1 + R_dc[2, 1] * d2
+                b2 = R_dc[0, 2] * d0 + R_dc[1, 2] * d1 + R_dc[2, 2] * d2
+            else:
+                b0 = d0
+                b1 = d1
+                b2 = d2
+            if depth_noise:
+                # Kinect-type depth noise grows with Z^2 (Khoshelham & Elberink, Sensors 2012):
+                # whiten the residual by it (relative to 1 m) before the common t-scale.
+                sc = 1.0 / (Zd * Zd)
+                r[n, 1] *= sc
+                b0 *= sc
+                b1 *= sc
+                b2 *= sc
             J[n, 1, 0] = Y * b2 - Z * b1
             J[n, 1, 1] = Z * b0 - X * b2
             J[n, 1, 2] = X * b1 - Y * b0
@@ -539,6 +636,37 @@ def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, h
     Sigma = Sigma_prev.copy()
     if n < 6:
         return H, g, np.inf, np.inf, n, Sigma
+    if affine:
+        # I2 ~ a I1 + b: least squares, then once more with univariate t weights of its residuals.
+        wts = np.ones(n)
+        for rnd in range(2):
+            sw = 0.0
+            sx = 0.0
+            sy = 0.0
+            sxx = 0.0
+            sxy = 0.0
+            for k in range(n):
+                y = r[k, 0] + i1[k]
+                sw += wts[k]
+                sx += wts[k] * i1[k]
+                sy += wts[k] * y
+                sxx += wts[k] * i1[k] * i1[k]
+                sxy += wts[k] * i1[k] * y
+            den = sw * sxx - sx * sx
+            gain = (sw * sxy - sx * sy) / den if den > 1e-12 * sw * sw else 1.0
+            gain = min(max(gain, 0.5), 2.0)
+            bias = (sy - gain * sx) / sw
+            if rnd == 0:
+                var = 0.0
+                for k in range(n):
+                    e = r[k, 0] + i1[k] - gain * i1[k] - bias
+                    var += e * e
+                var = var / n + 1e-12
+                for k in range(n):
+                    e = r[k, 0] + i1[k] - gain * i1[k] - bias
+                    wts[k] = (nu + 1.0) / (nu + e * e / var)
+        for k in range(n):
+            r[k, 0] = r[k, 0] + i1[k] - gain * i1[k] - bias
     # cost of this T under the previous scale (for step acceptance)
     cost_before = np.inf
     if have_prev:
@@ -627,5 +755,8 @@ def _kernels():
     if _KERNEL is None:
         import numba
 
+        global _sample
+        # the kernel calls _sample: compile it first so the kernel sees the compiled one
+        _sample = numba.njit(cache=True, nogil=True)(_sample)
         _KERNEL = numba.njit(cache=True, fastmath=False, nogil=True)(_dvo_linearize)
     return _KERNEL

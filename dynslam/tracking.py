@@ -26,7 +26,7 @@ import numpy as np
 
 from dynslam.config import DynSlamConfig
 from dynslam.errors import TrackingError
-from dynslam.geometry import inverse
+from dynslam.geometry import inverse, se3_exp, se3_log
 from dynslam.keyframes import KeyframeEdge, KeyframePolicy
 from dynslam.odometry import Prepared, _rigid, make_odometry
 from dynslam.types import CameraIntrinsics, Keyframe, OdometryEstimate, RGBDFrame
@@ -95,6 +95,8 @@ class Tracker:
         self._lost_count = 0
         self._frames_since_kf = 0
         self._next_id = 0
+        self._last_timestamp = float("nan")             # colour timestamp of the last committed frame
+        self._frame_dt = 0.0                            # seconds spanned by self._velocity (0 = unknown)
         self._pending: tuple | None = None             # (frame index, mask, Prepared) from estimate()
 
     # ---- public API -----------------------------------------------------------------------
@@ -141,6 +143,13 @@ class Tracker:
 
     def commit(self, frame: RGBDFrame, mask: np.ndarray | None, estimate: OdometryEstimate) -> TrackStep:
         """Accept ``estimate`` for ``frame`` (from estimate()); advance the state."""
+        step = self._commit(frame, mask, estimate)
+        dt = float(frame.timestamp) - self._last_timestamp
+        self._frame_dt = dt if (not step.lost and np.isfinite(dt) and dt > 0) else 0.0
+        self._last_timestamp = float(frame.timestamp)
+        return step
+
+    def _commit(self, frame: RGBDFrame, mask: np.ndarray | None, estimate: OdometryEstimate) -> TrackStep:
         if self._current is None:
             return self._start_keyframe(frame, mask, estimate, edge=None, T_world=self._T_world_first)
         if not estimate.ok:
@@ -188,13 +197,26 @@ class Tracker:
 
     # ---- internals ------------------------------------------------------------------------
 
+    def _color_depth(self, frame: RGBDFrame) -> np.ndarray | None:
+        """Where the depth camera was, in the colour camera's frame, when it took the depth image.
+
+        Constant velocity: C(t) = C(t_c) exp((t - t_c) / dt * log(V)) with V the last frame-to-frame
+        motion over dt seconds, so T_color_depth = exp((t_depth - t_colour) / dt * log(V)).
+        """
+        if not self.cfg.odometry.sync_depth or self._frame_dt <= 0:
+            return None
+        offset = float(frame.depth_timestamp) - float(frame.timestamp)
+        if not np.isfinite(offset) or offset == 0.0:
+            return None
+        return se3_exp(se3_log(self._velocity) * (offset / self._frame_dt))
+
     def _prepare(self, frame: RGBDFrame, mask: np.ndarray | None) -> Prepared:
         """Prepare a frame, reusing the last preparation when the same frame and mask come again."""
         if self._pending is not None:
             index, ts, pmask, prepared = self._pending
             if index == frame.index and ts == frame.timestamp and _same_mask(pmask, mask):
                 return prepared
-        prepared = self.odometry.prepare(frame, mask)
+        prepared = self.odometry.prepare(frame, mask, self._color_depth(frame))
         self._pending = (frame.index, frame.timestamp, None if mask is None else np.array(mask, dtype=bool),
                          prepared)
         return prepared
@@ -244,6 +266,8 @@ class Tracker:
             "lost_count": int(self._lost_count),
             "frames_since_kf": int(self._frames_since_kf),
             "next_id": int(self._next_id),
+            "last_timestamp": float(self._last_timestamp),
+            "frame_dt": float(self._frame_dt),
         }
         for name, slot in (("current", self._current), ("previous", self._previous)):
             state[f"{name}_id"] = slot.id if slot is not None else -1
@@ -255,7 +279,10 @@ class Tracker:
                 state[f"{name}_depth"] = f.depth.copy()
                 state[f"{name}_rgb_path"] = f.rgb_path
                 state[f"{name}_depth_path"] = f.depth_path
+                state[f"{name}_depth_timestamp"] = float(f.depth_timestamp)
                 state[f"{name}_mask"] = slot.mask.copy() if slot.mask is not None else np.zeros((0, 0), bool)
+                T_cd = slot.prepared.T_color_depth
+                state[f"{name}_T_color_depth"] = T_cd.copy() if T_cd is not None else np.zeros((0, 4, 4))
         return state
 
     def load_state_dict(self, state: dict) -> None:
@@ -281,6 +308,8 @@ class Tracker:
             self._lost_count = int(state["lost_count"])
             self._frames_since_kf = int(state["frames_since_kf"])
             self._next_id = int(state["next_id"])
+            self._last_timestamp = float(state["last_timestamp"])
+            self._frame_dt = float(state["frame_dt"])
             slots = {}
             for name in ("current", "previous"):
                 kf_id = int(state[f"{name}_id"])
@@ -290,10 +319,13 @@ class Tracker:
                 frame = RGBDFrame(int(state[f"{name}_index"]), float(state[f"{name}_timestamp"]),
                                   np.asarray(state[f"{name}_rgb"], dtype=np.uint8),
                                   np.asarray(state[f"{name}_depth"], dtype=np.float32),
-                                  str(state[f"{name}_rgb_path"]), str(state[f"{name}_depth_path"]))
+                                  str(state[f"{name}_rgb_path"]), str(state[f"{name}_depth_path"]),
+                                  float(state[f"{name}_depth_timestamp"]))
                 m = np.asarray(state[f"{name}_mask"], dtype=bool)
                 mask = m if m.size else None
-                slots[name] = _KeyframeSlot(kf_id, frame, mask, self.odometry.prepare(frame, mask))
+                T_cd = np.asarray(state[f"{name}_T_color_depth"], dtype=np.float64)
+                T_cd = T_cd.reshape(4, 4) if T_cd.size == 16 else None
+                slots[name] = _KeyframeSlot(kf_id, frame, mask, self.odometry.prepare(frame, mask, T_cd))
             self._current, self._previous = slots["current"], slots["previous"]
         except KeyError as exc:
             raise TrackingError(f"tracker checkpoint is missing {exc.args[0]!r}") from None

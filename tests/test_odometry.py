@@ -138,6 +138,27 @@ def test_masked_pixels_never_enter_the_cost():
     assert dt_u > 5 * max(dt, 1e-3) or dr_u > 5 * max(dr, 5e-4), (dt_u, dr_u, dt, dr)
 
 
+def test_depth_taken_at_another_instant_is_compensated():
+    """Depth rendered from a slightly different pose than colour (unsynchronised sensor): with
+    T_color_depth given, the motion is recovered exactly; ignoring it biases the estimate."""
+    odo = make_odometry(_cfg(), CAM)
+    T_true = se3_exp(XI)
+    T_cd = {0: se3_exp(np.array([0.0, 0.008, 0.0, 0.0, 0.0, 0.0])),
+            1: se3_exp(np.array([0.0, -0.006, 0.003, 0.002, 0.0, 0.0]))}
+
+    def frame(T_world_cam, k):
+        colour, _ = render_room(T_world_cam, index=k)
+        depth, _ = render_room(T_world_cam @ T_cd[k], index=k)
+        return RGBDFrame(k, k / 30, colour.rgb, depth.depth, depth_timestamp=k / 30 + 0.01)
+
+    ref, cur = frame(np.eye(4), 0), frame(T_true, 1)
+    fixed = odo.track(odo.prepare(ref, None, T_cd[0]), odo.prepare(cur, None, T_cd[1]))
+    dt, dr = _errors(fixed.T_ref_cur, T_true)
+    assert dt < 5e-4 and dr < 2e-4, (dt, dr)
+    ignored = odo.track(odo.prepare(ref), odo.prepare(cur))
+    assert _errors(ignored.T_ref_cur, T_true)[0] > 0.01
+
+
 def test_no_valid_depth_is_a_detected_failure():
     odo = make_odometry(_cfg(), CAM)
     ref, _ = render_room(np.eye(4))
@@ -193,7 +214,8 @@ def test_information_is_the_curvature_of_the_cost_in_the_right_perturbation():
         T = inverse(T_ref_cur)
         H, g, c_before, c, n, S = _kernels()(pts, intens, T[:3, :3].copy(), T[:3, 3].copy(), level.cam.fx,
                                              level.cam.fy, level.cam.cx, level.cam.cy, level.gray.shape[1],
-                                             level.gray.shape[0], level.stack, Sigma, True, 5.0, 3, True)
+                                             level.gray.shape[0], level.stack, Sigma, True, 5.0, 3, True, False,
+                                             False, np.eye(3), np.zeros(3), False)
         return c_before, n, S
 
     _, n, Sigma = cost(est.T_ref_cur, np.eye(2))
@@ -220,6 +242,7 @@ def test_compiled_kernel_matches_python():
     T = inverse(se3_exp(XI * 0.8))
     args = (pts, intens, T[:3, :3].copy(), T[:3, 3].copy(), level.cam.fx, level.cam.fy, level.cam.cx,
             level.cam.cy, level.gray.shape[1], level.gray.shape[0], level.stack, np.eye(2) * 0.01, True, 5.0, 3,
+            True, True, True, se3_exp(np.array([0.0, 0.01, 0.0, 0.01, 0.0, 0.0]))[:3, :3], np.array([0.01, 0, 0.0]),
             True)
     fast = _kernels()(*args)
     slow = _dvo_linearize(*args)

@@ -1,0 +1,187 @@
+"""dynslam.tracking / dynslam.keyframes: poses against ground truth, keyframes, loss, checkpoints."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+
+from dynslam.config import DynSlamConfig
+from dynslam.errors import TrackingError
+from dynslam.geometry import inverse, rotation_angle, se3_exp
+from dynslam.tracking import Tracker
+from dynslam.types import RGBDFrame
+from test_odometry import CAM, render_room
+
+STEP = np.array([0.004, -0.006, 0.002, 0.008, -0.004, 0.010])  # per frame: ~0.43 deg, 1.3 cm
+
+
+def _cfg(**keyframes) -> DynSlamConfig:
+    cfg = DynSlamConfig()
+    cfg.odometry.levels = 3
+    cfg.keyframes.max_translation = 0.05
+    for k, v in keyframes.items():
+        setattr(cfg.keyframes, k, v)
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def sequence():
+    """14 rendered frames of a smooth camera motion, with their true poses T_world_cam."""
+    poses = [se3_exp(STEP * k) for k in range(14)]
+    frames = [render_room(T, index=k)[0] for k, T in enumerate(poses)]
+    frames = [RGBDFrame(k, k / 30.0, f.rgb, f.depth) for k, f in enumerate(frames)]
+    return frames, poses
+
+
+def _track(tracker, frames):
+    return [tracker.commit(f, None, tracker.estimate(f, None)) for f in frames]
+
+
+def _err(T_est, T_true):
+    E = inverse(T_true) @ T_est
+    return float(np.linalg.norm(E[:3, 3])), float(rotation_angle(E[:3, :3]))
+
+
+def test_tracker_follows_the_true_motion_with_keyframes(sequence):
+    frames, poses = sequence
+    steps = _track(Tracker(_cfg(), CAM), frames)
+    for step, T in zip(steps, poses):
+        dt, dr = _err(step.T_world_cam, T)
+        assert dt < 3e-3 and dr < 1.5e-3, (step.frame_index, dt, dr)
+        assert not step.lost
+    kfs = [s for s in steps if s.new_keyframe is not None]
+    assert kfs[0].frame_index == 0 and kfs[0].edge is None and kfs[0].new_keyframe.id == 0
+    # 14 frames x 1.3 cm with a new keyframe beyond 5 cm: 3 or 4 keyframes
+    assert 3 <= len(kfs) <= 5
+    kf_pose = {s.new_keyframe.id: s.new_keyframe.T_world_cam for s in kfs}
+    for s in kfs[1:]:
+        e = s.edge
+        assert (e.prev_id, e.new_id) == (s.new_keyframe.id - 1, s.new_keyframe.id) and e.reliable
+        np.testing.assert_allclose(e.T_prev_new, inverse(kf_pose[e.prev_id]) @ kf_pose[e.new_id], atol=1e-9)
+        assert np.linalg.eigvalsh(e.information)[0] > 0
+        np.testing.assert_array_equal(s.T_kf_cur, np.eye(4))
+    for s in steps:
+        np.testing.assert_allclose(s.T_world_cam, kf_pose[s.keyframe_id] @ s.T_kf_cur, atol=1e-9)
+
+
+def test_first_pose_is_the_given_one(sequence):
+    frames, poses = sequence
+    T0 = se3_exp(np.array([0.1, -0.2, 0.3, 1.0, 2.0, 0.5]))
+    steps = _track(Tracker(_cfg(), CAM, T_world_first=T0), frames[:4])
+    np.testing.assert_allclose(steps[0].T_world_cam, T0)
+    dt, dr = _err(inverse(T0) @ steps[3].T_world_cam, poses[3])
+    assert dt < 2e-3 and dr < 1e-3
+
+
+def test_checkpoint_and_resume_give_identical_poses(sequence):
+    frames, _ = sequence
+    straight = _track(Tracker(_cfg(), CAM), frames)
+    first = Tracker(_cfg(), CAM)
+    _track(first, frames[:7])
+    buf = io.BytesIO()
+    np.savez(buf, **first.state_dict())  # numpy arrays and plain values only
+    buf.seek(0)
+    with np.load(buf) as data:
+        state = {k: data[k] for k in data.files}
+    resumed = Tracker(_cfg(), CAM)
+    resumed.load_state_dict(state)
+    rest = _track(resumed, frames[7:])
+    for a, b in zip(straight[7:], rest):
+        np.testing.assert_array_equal(a.T_world_cam, b.T_world_cam)
+        assert a.keyframe_id == b.keyframe_id and (a.new_keyframe is None) == (b.new_keyframe is None)
+
+
+def test_estimate_changes_nothing_and_can_be_repeated(sequence):
+    frames, _ = sequence
+    tracker = Tracker(_cfg(), CAM)
+    _track(tracker, frames[:3])
+    a = tracker.estimate(frames[3], None)
+    mask = np.zeros(frames[3].depth.shape, bool)
+    mask[:60, :80] = True
+    b = tracker.estimate(frames[3], mask)
+    c = tracker.estimate(frames[3], None)
+    np.testing.assert_array_equal(a.T_ref_cur, c.T_ref_cur)
+    assert np.abs(a.T_ref_cur - b.T_ref_cur).max() < 2e-3  # a static region masked: still the same motion
+    step = tracker.commit(frames[3], mask, b)
+    np.testing.assert_allclose(step.T_kf_cur, b.T_ref_cur, atol=1e-12)
+
+
+def test_lost_frame_keeps_the_last_pose_and_tracking_resumes(sequence):
+    frames, poses = sequence
+    tracker = Tracker(_cfg(), CAM)
+    steps = _track(tracker, frames[:5])
+    blind = RGBDFrame(5, 5 / 30, frames[5].rgb, np.zeros_like(frames[5].depth))
+    est = tracker.estimate(blind, None)
+    assert not est.ok and est.reason
+    lost = tracker.commit(blind, None, est)
+    assert lost.lost and tracker.lost
+    np.testing.assert_array_equal(lost.T_world_cam, steps[-1].T_world_cam)
+    back = _track(tracker, frames[6:9])
+    for s, T in zip(back, poses[6:9]):
+        assert not s.lost
+        dt, dr = _err(s.T_world_cam, T)
+        assert dt < 3e-3 and dr < 1.5e-3
+
+
+def test_after_long_loss_a_new_keyframe_starts_with_an_unreliable_edge(sequence):
+    frames, _ = sequence
+    tracker = Tracker(_cfg(reset_after_lost=2), CAM)
+    steps = _track(tracker, frames[:3])
+    out = []
+    for k in (3, 4):
+        blind = RGBDFrame(k, k / 30, frames[k].rgb, np.zeros_like(frames[k].depth))
+        out.append(tracker.commit(blind, None, tracker.estimate(blind, None)))
+    assert out[0].lost and out[0].new_keyframe is None
+    assert out[1].lost and out[1].new_keyframe is not None and not out[1].edge.reliable
+    np.testing.assert_allclose(out[1].T_world_cam, steps[-1].T_world_cam)
+    assert np.linalg.eigvalsh(out[1].edge.information).max() < 10.0  # weak
+
+
+def test_set_keyframe_poses_moves_the_following_frames(sequence):
+    frames, _ = sequence
+    a, b = Tracker(_cfg(), CAM), Tracker(_cfg(), CAM)
+    _track(a, frames[:3])
+    _track(b, frames[:3])
+    D = se3_exp(np.array([0.0, 0.0, 0.1, 0.5, 0.0, 0.0]))
+    b.set_keyframe_poses({k: D @ T for k, T in b.keyframe_poses().items()})
+    sa, sb = _track(a, frames[3:5]), _track(b, frames[3:5])
+    for x, y in zip(sa, sb):
+        np.testing.assert_allclose(y.T_world_cam, D @ x.T_world_cam, atol=1e-9)
+    with pytest.raises(TrackingError, match="unknown keyframe"):
+        b.set_keyframe_poses({99: np.eye(4)})
+
+
+def test_real_fr1_rpy_beats_open3d_on_the_same_frames(shared):
+    """First 40 real frames (fast rotation, motion blur): the dvo Tracker's ATE (SE(3)-aligned)
+    and 1-frame RPE against ground truth, and against Open3D's point-to-plane odometry chained
+    frame to frame on the same frames (its best method here). Measured when written: dvo
+    0.030 m / 0.0062 m, Open3D 0.043 m / 0.0076 m."""
+    from dynslam.evaluation import ate, rpe
+    from dynslam.io.tum import TumSequence, read_trajectory
+    from dynslam.odometry import make_odometry
+    from dynslam.types import Trajectory
+
+    folder = shared("rgbd_dataset_freiburg1_rpy")
+    seq = TumSequence(str(folder))
+    gt = read_trajectory(str(folder / "groundtruth.txt"))
+    frames = [seq.frame(i) for i in range(40)]
+    steps = _track(Tracker(DynSlamConfig(), seq.intrinsics), frames)
+    assert not any(s.lost for s in steps)
+    est = Trajectory(seq.timestamps[:40], np.array([s.T_world_cam for s in steps]))
+    ours, ours_rpe = ate(gt, est).rmse, rpe(gt, est).trans_rmse
+
+    cfg = DynSlamConfig()
+    cfg.odometry.method = "open3d-p2plane"
+    o3d = make_odometry(cfg.odometry, seq.intrinsics)
+    prev, T, poses = o3d.prepare(frames[0]), np.eye(4), [np.eye(4)]
+    for f in frames[1:]:
+        cur = o3d.prepare(f)
+        T = T @ o3d.track(prev, cur).T_ref_cur
+        poses.append(T)
+        prev = cur
+    peer = Trajectory(seq.timestamps[:40], np.array(poses))
+    theirs, theirs_rpe = ate(gt, peer).rmse, rpe(gt, peer).trans_rmse
+    assert ours < 0.035 and ours < 0.85 * theirs, (ours, theirs)
+    assert ours_rpe < 0.007 and ours_rpe < theirs_rpe, (ours_rpe, theirs_rpe)
