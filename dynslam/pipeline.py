@@ -170,7 +170,9 @@ class Pipeline:
         """Read frame ``index`` and its semantic mask (runs in the worker thread)."""
         t0 = time.perf_counter()
         try:
-            frame = self.seq.frame(index)
+            # A frame without any depth reading is not bad input but a tracking problem (sensor
+            # blinded, covered): it goes through the tracker and is flagged lost, keeping a pose.
+            frame = self.seq.frame(index, allow_empty_depth=True)
         except InputError as exc:
             return index, None, None, exc, (time.perf_counter() - t0) * 1000.0, 0.0
         frame = self._clip_depth(frame)
@@ -385,14 +387,27 @@ class Pipeline:
     # ---- outputs ------------------------------------------------------------------------------
 
     def trajectory(self) -> Trajectory:
-        """One pose per processed (not skipped) frame: optimised keyframe pose @ T_kf_cur."""
-        times, poses = [], []
-        for r in self.records:
-            if r.keyframe_id < 0:
-                continue
-            times.append(r.timestamp)
-            poses.append(self.keyframe_poses[r.keyframe_id] @ r.T_kf_cur)
-        return Trajectory(np.array(times), np.array(poses).reshape(-1, 4, 4), "dynslam")
+        """One pose per processed (not skipped) frame: optimised keyframe pose @ T_kf_cur.
+
+        Frames where tracking was lost have no measurement of their own; once tracking is back,
+        their poses are interpolated in time (linear + SLERP) between the last pose before and
+        the first pose after the gap, which is closer to the truth than holding the last pose.
+        frames.csv keeps them flagged ``lost``.
+        """
+        from dynslam.geometry import interpolate_poses
+
+        kept = [r for r in self.records if r.keyframe_id >= 0]
+        times = np.array([r.timestamp for r in kept])
+        poses = np.array([self.keyframe_poses[r.keyframe_id] @ r.T_kf_cur for r in kept]).reshape(-1, 4, 4)
+        lost = np.array([r.status == "lost" for r in kept], dtype=bool)
+        if lost.any() and (~lost).sum() >= 2:
+            good = np.flatnonzero(~lost)
+            inside = lost & (np.arange(len(kept)) > good[0]) & (np.arange(len(kept)) < good[-1])
+            if inside.any():
+                filled, ok = interpolate_poses(times[good], poses[good], times[inside])
+                idx = np.flatnonzero(inside)
+                poses[idx[ok]] = filled[ok]
+        return Trajectory(times, poses, "dynslam")
 
     def keyframe_trajectory(self) -> Trajectory:
         ids = sorted(self.keyframe_times)

@@ -197,3 +197,28 @@ def test_open_sequence_uses_input_config(room):
     cfg = load_config(None, ["input.camera=freiburg2"])
     seq = open_sequence(room, cfg)
     assert seq.intrinsics.fx == pytest.approx(520.9)
+
+
+def test_tracking_loss_recovers_and_every_frame_keeps_a_pose(room, tmp_path):
+    """Ten blank frames (no depth, black colour) in the middle: flagged lost, run completes,
+    tracking comes back, and the ATE stays within 1.5x of the undamaged run."""
+    from dynslam.evaluation import ate
+    from dynslam.synth import damage_sequence
+
+    damaged = str(tmp_path / "damaged")
+    damage_sequence(room, damaged, start=18, length=10)
+    overrides = ["masking.mode=motion", "mapping.enabled=false"]
+    clean = _run(room, str(tmp_path / "clean"), overrides)
+    out = str(tmp_path / "run")
+    summary = _run(damaged, out, overrides)
+    assert summary["frames"] == 48 and summary["skipped"] == 0
+    rows = open(os.path.join(out, "frames.csv")).read().splitlines()[1:]
+    status = [r.split(",")[3] for r in rows]
+    assert status[18:28] == ["lost"] * 10
+    assert "lost" not in status[:18] and status[-10:].count("lost") == 0
+    traj = read_trajectory(os.path.join(out, "trajectory.txt"))
+    assert len(traj) == 48
+    gt = read_trajectory(os.path.join(room, "groundtruth.txt"))
+    after = traj.subset(np.arange(28, 48))
+    assert ate(gt, after, align="se3").rmse <= 1.5 * max(clean["ate_rmse"], 0.005)
+    assert summary["ate_rmse"] <= 1.5 * max(clean["ate_rmse"], 0.005)
