@@ -178,6 +178,16 @@ class LoopConfig:
                                  "agrees with it (0 = accept verified loops at once)", min=0)
     consistency_translation: float = _f(0.10, "two loops agree when their cycle closes within this (m)", min=0.0)
     consistency_rotation_deg: float = _f(5.0, "... and within this rotation (deg)", min=0.0)
+    proximity_candidates: int = _f(2, "also verify this many keyframes nearest the current pose estimate "
+                                   "(within the drift budget, looking the same way)", min=0)
+    proximity_max_angle_deg: float = _f(45.0, "a proximity candidate's viewing direction differs by at most this",
+                                        min=0.0, max=180.0)
+    max_drift_ratio: float = _f(0.1, "a loop may correct the estimated relative pose by at most this fraction of "
+                                "the path travelled between its keyframes (m/m) ...", min=0.0)
+    max_drift_offset: float = _f(0.3, "... plus this (m)", min=0.0)
+    max_drift_rotation_deg_per_m: float = _f(2.0, "a loop may correct the relative rotation by at most this per "
+                                             "metre travelled ...", min=0.0)
+    max_drift_rotation_offset_deg: float = _f(10.0, "... plus this (deg)", min=0.0)
     seed: int = _f(0, "seed of vocabulary training and RANSAC (runs are reproducible)", min=0)
 
 

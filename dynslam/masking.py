@@ -290,6 +290,55 @@ class Masker:
         h, w = self._small_shape
         return cv2.resize(img, (w, h), interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
 
+    def _front_residual(self, z: np.ndarray, z_dst: np.ndarray, T_dst_src: np.ndarray,
+                        exclude_src: np.ndarray | None, exclude_dst: np.ndarray | None):
+        """How far each source pixel's point lies in FRONT of the destination view's surface.
+
+        z, z_dst: depth of the source and destination frames at the motion resolution. Returns
+        (residual, threshold, valid, u, v): residual = destination depth - the point's depth there
+        (positive = in front), the per-pixel threshold, which pixels could be compared, and where
+        they land in the destination image.
+        """
+        cfg = self.cfg
+        c = self._small_cam
+        h, w = self._small_shape
+        # Compare against the NEAREST destination depth in a small window: a pose error of a few
+        # pixels then cannot make a thin static structure (a pole, a chair leg) look like it moved.
+        z_near = np.where(z_dst > 0, z_dst, np.inf).astype(np.float32)
+        if cfg.motion_search_px > 0:
+            z_near = cv2.erode(z_near, _disk(cfg.motion_search_px))
+        valid = z > 0
+        if exclude_src is not None:
+            valid &= ~exclude_src
+        # Back-project, move into the destination camera, project (pinhole, K of this resolution).
+        T = np.asarray(T_dst_src, dtype=np.float32)
+        X = self._rays_small[..., 0] * z
+        Y = self._rays_small[..., 1] * z
+        Xr = T[0, 0] * X + T[0, 1] * Y + T[0, 2] * z + T[0, 3]
+        Yr = T[1, 0] * X + T[1, 1] * Y + T[1, 2] * z + T[1, 3]
+        Zr = T[2, 0] * X + T[2, 1] * Y + T[2, 2] * z + T[2, 3]
+        valid &= Zr > 0.05
+        Zs = np.where(valid, Zr, 1.0)
+        u = np.rint(c.fx * Xr / Zs + c.cx).astype(np.int32)
+        v = np.rint(c.fy * Yr / Zs + c.cy).astype(np.int32)
+        valid &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        u = np.where(valid, u, 0)
+        v = np.where(valid, v, 0)
+        d_meas = z_near[v, u]
+        valid &= np.isfinite(d_meas)
+        if exclude_dst is not None:
+            valid &= ~exclude_dst[v, u]
+        r = np.where(valid, np.where(valid, d_meas, 0.0) - Zr, 0.0)
+        thr = cfg.motion_depth_threshold + cfg.motion_depth_quadratic * Zr * Zr
+        if cfg.motion_mad_factor > 0 and np.count_nonzero(valid) > 100:
+            # Residuals must stay large RELATIVE to the frame's: when the first pose estimate is
+            # off, static pixels have large residuals too, and the threshold rises with them
+            # (robust scale: 1.4826 x the median absolute residual, Hampel 1974).
+            rv = r[valid]
+            scale = 1.4826 * float(np.median(np.abs(rv - np.median(rv))))
+            thr = np.maximum(thr, cfg.motion_mad_factor * scale)
+        return r, thr, valid, u, v
+
     def motion(self, ref_frame: RGBDFrame, ref_mask: np.ndarray | None, cur_frame: RGBDFrame,
                T_ref_cur: np.ndarray, known_mask: np.ndarray | None = None) -> np.ndarray:
         """New moving pixels of ``cur_frame`` (HxW bool), given its first pose in ``ref_frame``.
@@ -303,60 +352,31 @@ class Masker:
         self._check_frame(cur_frame)
         self._check_frame(ref_frame)
         cfg = self.cfg
-        c = self._small_cam
         h, w = self._small_shape
         z = self._small(cur_frame.depth, nearest=True)
         z_ref = self._small(ref_frame.depth, nearest=True)
-        # Compare against the NEAREST reference depth in a small window: a pose error of a few
-        # pixels then cannot make a thin static structure (a pole, a chair leg) look like it moved.
-        z_ref = np.where(z_ref > 0, z_ref, np.inf).astype(np.float32)
-        if cfg.motion_search_px > 0:
-            z_ref = cv2.erode(z_ref, _disk(cfg.motion_search_px))
-        valid = z > 0
-        if known_mask is not None:
-            valid &= ~self._small(known_mask.view(np.uint8), nearest=True).astype(bool)
-        # Back-project, move into the reference camera, project (pinhole, K of this resolution).
-        T = np.asarray(T_ref_cur, dtype=np.float32)
-        X = self._rays_small[..., 0] * z
-        Y = self._rays_small[..., 1] * z
-        Xr = T[0, 0] * X + T[0, 1] * Y + T[0, 2] * z + T[0, 3]
-        Yr = T[1, 0] * X + T[1, 1] * Y + T[1, 2] * z + T[1, 3]
-        Zr = T[2, 0] * X + T[2, 1] * Y + T[2, 2] * z + T[2, 3]
-        valid &= Zr > 0.05
-        Zs = np.where(valid, Zr, 1.0)
-        u = np.rint(c.fx * Xr / Zs + c.cx).astype(np.int32)
-        v = np.rint(c.fy * Yr / Zs + c.cy).astype(np.int32)
-        valid &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        u = np.where(valid, u, 0)
-        v = np.where(valid, v, 0)
-        d_meas = z_ref[v, u]
-        valid &= np.isfinite(d_meas)
+        ref_excl = np.zeros((h, w), bool)
         if ref_mask is not None:
-            valid &= ~self._small(ref_mask.view(np.uint8), nearest=True).astype(bool)[v, u]
-        # Positive residual: the current point lies in front of what the reference camera saw.
-        r = np.where(valid, np.where(valid, d_meas, 0.0) - Zr, 0.0)
-        thr = cfg.motion_depth_threshold + cfg.motion_depth_quadratic * Zr * Zr
-        if cfg.motion_mad_factor > 0 and np.count_nonzero(valid) > 100:
-            # Residuals must stay large RELATIVE to the frame's: when the first pose estimate is
-            # off, static pixels have large residuals too, and the threshold rises with them
-            # (robust scale: 1.4826 x the median absolute residual, Hampel 1974).
-            rv = r[valid]
-            scale = 1.4826 * float(np.median(np.abs(rv - np.median(rv))))
-            thr = np.maximum(thr, cfg.motion_mad_factor * scale)
+            ref_excl |= self._small(ref_mask.view(np.uint8), nearest=True).astype(bool)
+        known = None
+        if known_mask is not None:
+            known = self._small(known_mask.view(np.uint8), nearest=True).astype(bool)
+        r, thr, valid, u, v = self._front_residual(z, z_ref, T_ref_cur, known, ref_excl)
         flags = r > thr
+        # Intensity at the motion resolution (area-averaged colour, then BT.601 luma like RGBDFrame.gray).
+        g = cv2.cvtColor(self._small(cur_frame.rgb, nearest=False), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+        g_ref = cv2.cvtColor(self._small(ref_frame.rgb, nearest=False), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+        dI = np.abs(g - g_ref[v, u])
         if cfg.motion_intensity_threshold > 0:
-            g = self._small(cur_frame.gray, nearest=False)
-            g_ref = self._small(ref_frame.gray, nearest=False)
-            dI = np.abs(g - g_ref[v, u])
             flags |= (r > 0.5 * thr) & (dI > cfg.motion_intensity_threshold) & valid
-        static = valid & ~flags
+        # Verified static: compared, depth AND colour agree with the reference. A mover's region
+        # never grows over these (a person's feet touch the floor at the same depth, but the
+        # floor matches the reference view); it grows over pixels that could not be compared (the
+        # reference's mask, missing depth), over flags the opening removed, and over the part of
+        # the mover that overlaps its own old place (same depth there, but its texture moved).
+        static = valid & (np.abs(r) < 0.5 * thr) & (dI < cfg.motion_static_intensity)
         flags = cv2.morphologyEx(flags.view(np.uint8), cv2.MORPH_OPEN, _disk(1))
         n, labels, stats, _ = cv2.connectedComponentsWithStats(flags, connectivity=8)
-        # ``static``: compared and not flagged. A mover's region never grows over these (a
-        # person's feet touch the floor at the same depth, but the floor matches the reference
-        # view); it grows over the pixels that could not be compared (the reference's own mask,
-        # missing depth) and over flags the opening removed.
-        static_full = None
         out = np.zeros((H, W), bool)
         min_area = cfg.motion_min_area * h * w
         scale = W / w
@@ -374,31 +394,33 @@ class Masker:
             # Depth-consistent: one object, not a smear across depth edges.
             if np.mean(np.abs(zs - d_med) < cfg.depth_band) < 0.6:
                 continue
-            if static_full is None:
-                static_full = cv2.resize(static.view(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST)
-            out |= self._grow(cur_frame.depth, seed, stats[k], d_med, scale, static_full)
+            out |= self._grow(cur_frame.depth, seed, stats[k], d_med, scale, static)
         if known_mask is not None:
             out &= ~known_mask
         return _dilate(out, cfg.margin_px)
 
     def _grow(self, depth: np.ndarray, seed_small: np.ndarray, stat, d_med: float, scale: float,
               static: np.ndarray) -> np.ndarray:
-        """The full-resolution depth-band region around a motion seed component."""
+        """The full-resolution depth-band region around a motion seed component (``seed_small`` and
+        ``static`` at the motion resolution)."""
         H, W = self._shape
         band = self.cfg.depth_band
         x, y, bw, bh = (int(stat[i]) for i in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH,
                                                  cv2.CC_STAT_HEIGHT))
-        # Window: the seed's box grown by half its size on each side (a mover's old and new
-        # places overlap, so the residual seed is only part of it).
+        # Window: the seed's box grown by half its size on each side, and at least by a third of
+        # its length across (a mover's old and new places overlap, so the seed is often only the
+        # thin leading edge of it).
         h, w = seed_small.shape
-        gx, gy = bw // 2 + 2, bh // 2 + 2
+        gx, gy = max(bw // 2, bh // 3) + 2, max(bh // 2, bw // 3) + 2
         x0, y0, x1, y1 = max(0, x - gx), max(0, y - gy), min(w, x + bw + gx), min(h, y + bh + gy)
         X0, Y0 = int(round(x0 * scale)), int(round(y0 * scale))
         X1, Y1 = min(W, int(round(x1 * scale))), min(H, int(round(y1 * scale)))
         d = depth[Y0:Y1, X0:X1]
         seed = cv2.resize(seed_small[y0:y1, x0:x1].view(np.uint8), (X1 - X0, Y1 - Y0),
                           interpolation=cv2.INTER_NEAREST) > 0
-        region = depth_region(d, seed, d_med, band, allowed=static[Y0:Y1, X0:X1] == 0)
+        static_win = cv2.resize(static[y0:y1, x0:x1].view(np.uint8), (X1 - X0, Y1 - Y0),
+                                interpolation=cv2.INTER_NEAREST) > 0
+        region = depth_region(d, seed, d_med, band, allowed=~static_win)
         if region.sum() > self.cfg.motion_grow_max * max(int(seed.sum()), 1):
             region = seed  # grew into a floor or a wall at the same depth: trust the seed only
         out = np.zeros((H, W), bool)

@@ -150,7 +150,7 @@ def test_motion_check_finds_moved_person_and_not_static_scene(data):
         cur, true = paste(seq[k], person, 250, 150, 230, 0.75)
         moving = masker.motion(ref, ref_true, cur, T_ref_cur, known_mask=None)
         r, p = recall_precision(moving, true)
-        assert r > 0.9 and p > 0.6, (k, r, p)
+        assert r > 0.9 and p > 0.5, (k, r, p)
         # The same pair without the person: (almost) nothing moves.
         static = masker.motion(seq[ref_k], None, seq[k], T_ref_cur, known_mask=None)
         assert static.mean() < 0.01, (k, static.mean())
