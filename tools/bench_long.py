@@ -120,9 +120,10 @@ def rss_bytes() -> int:
 class ResourceSampler(threading.Thread):
     """Samples (seconds, frames done, RSS bytes, 1-min load) every ``period`` s until stopped."""
 
-    def __init__(self, frames_done, period: float = 0.5):
+    def __init__(self, frames_done, period: float = 0.5, on_tick=None, tick_every: int = 120):
         super().__init__(daemon=True, name="bench-sampler")
         self.frames_done, self.period = frames_done, period
+        self.on_tick, self.tick_every = on_tick, tick_every
         self.samples: list[tuple[float, int, int, float]] = []
         self._stop_event = threading.Event()
         self.t0 = time.perf_counter()
@@ -133,6 +134,8 @@ class ResourceSampler(threading.Thread):
     def run(self) -> None:
         while not self._stop_event.is_set():
             self.sample()
+            if self.on_tick is not None and len(self.samples) % self.tick_every == 0:
+                self.on_tick(self)
             self._stop_event.wait(self.period)
 
     def stop(self) -> None:
@@ -158,8 +161,11 @@ def _stamping_timer(base_cls, stamps: list, cpu_stamps: list):
 
 
 def run_measured(seq_path: str, out_dir: str, cfg, max_frames: int | None = None, sample_s: float = 0.5,
-                 progress: bool = False) -> dict:
+                 progress: bool = False, partial_path: str | None = None) -> dict:
     """Run the pipeline on ``seq_path`` into ``out_dir`` and measure it (see the module doc).
+
+    partial_path: every ~60 s the measurements so far are written there (JSON), so that a run
+    too long for the time available still leaves its curves.
 
     Returns dict: summary (the pipeline's), frame_ms (end-to-end ms per frame), frame_cpu_ms (main
     thread CPU ms per frame), cpu_ms_per_frame (whole process, all threads, run only: the stages are
@@ -173,9 +179,19 @@ def run_measured(seq_path: str, out_dir: str, cfg, max_frames: int | None = None
     stamps: list[float] = []
     cpu_stamps: list[float] = []
     pipeline.timer = _stamping_timer(StageTimer, stamps, cpu_stamps)
-    sampler = ResourceSampler(lambda: pipeline.next_index, sample_s)
-    sampler.start()
     t_start, cpu_start, proc_start = time.perf_counter(), time.thread_time(), _process_cpu_s()
+
+    def dump(smp) -> None:
+        from dynslam.io.files import write_json
+
+        k = len(stamps)
+        write_json(partial_path, {"frames_done": k, "frame_end_s": [x - t_start for x in stamps[:k]],
+                                  "frame_cpu_s": [x - cpu_start for x in cpu_stamps[:k]],
+                                  "samples": [list(x) for x in smp.samples]})
+
+    sampler = ResourceSampler(lambda: pipeline.next_index, sample_s, dump if partial_path else None,
+                              max(1, int(round(60.0 / sample_s))))
+    sampler.start()
     try:
         summary = pipeline.run(max_frames=max_frames)
     finally:
@@ -362,7 +378,7 @@ def main(argv=None) -> int:
 
         prepare_run_folder(run_dir, overwrite=True, resume=False)
         result = run_measured(seq, run_dir, cfg, max_frames=args.frames, sample_s=args.sample_s,
-                              progress=args.progress)
+                              progress=args.progress, partial_path=os.path.join(args.work, "partial.json"))
     except DynSlamError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
