@@ -258,15 +258,19 @@ class Pipeline:
             self._kf_executor = None
 
     def _status_text(self) -> str:
-        fps = self.next_index / max(self.elapsed_s, 1e-9)
-        return f"{fps:.1f} fps, {len(self.keyframe_times)} keyframes, {len(self.loop_log['accepted'])} loops"
+        # tqdm itself shows frames/s; add what a SLAM user watches.
+        return f"{len(self.keyframe_times)} keyframes, {len(self.loop_log['accepted'])} loops"
 
     def _progress_bar(self, n: int):
         if not self.progress:
             return None
         from tqdm import tqdm
 
-        return tqdm(total=n, initial=self.next_index, unit="frame", dynamic_ncols=True, desc="dynslam")
+        import shutil
+
+        # A terminal that reports no width (some ptys) would get an empty bar: assume 100 columns.
+        width = shutil.get_terminal_size((100, 24)).columns or 100
+        return tqdm(total=n, initial=self.next_index, unit="frame", ncols=width, desc="dynslam", mininterval=0.5)
 
     def _skip(self, index: int, error: DynSlamError) -> None:
         if self.cfg.input.on_bad_frame == "stop":
