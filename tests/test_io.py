@@ -62,8 +62,8 @@ def make_sequence(folder, n=4, size=(48, 64), dt=1.0 / 30, depth_shift=0.004, wi
     return folder, rgb, depth
 
 
-def random_trajectory(rng, n=50):
-    t = np.sort(rng.uniform(0, 100, n)) + 1.3e9
+def random_trajectory(rng, n=50, decimals=6):
+    t = np.round(np.sort(rng.uniform(0, 100, n)) + 1.3e9, decimals)
     poses = np.array([se3_exp(rng.normal(size=6) * [1, 1, 1, 3, 3, 3]) for _ in range(n)])
     return Trajectory(t, poses, "random")
 
@@ -283,8 +283,12 @@ def test_trajectory_round_trip_to_1e9(tmp_path, rng):
     assert text.startswith("# estimated by dynslam\n# second header line\n# timestamp tx ty tz qx qy qz qw\n")
     back = read_trajectory(path)
     assert back.name == "traj"
-    np.testing.assert_allclose(back.timestamps, traj.timestamps, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(back.timestamps, traj.timestamps)  # microsecond stamps, as TUM's
     np.testing.assert_allclose(back.poses, traj.poses, rtol=0, atol=1e-9)
+    # Finer timestamps are written to the microsecond, like rgb.txt/depth.txt.
+    fine = random_trajectory(rng, decimals=12)
+    write_trajectory(path, fine)
+    np.testing.assert_allclose(read_trajectory(path).timestamps, fine.timestamps, rtol=0, atol=5.1e-7)
 
 
 def test_trajectory_reader_accepts_commas_tabs_blank_lines_and_unnormalised_quaternions(tmp_path):

@@ -298,16 +298,21 @@ def read_trajectory(path: str, name: str | None = None, allow_duplicates: bool =
 
 
 def format_trajectory(traj: Trajectory, header: str | None = None) -> str:
-    """TUM trajectory text. Numbers are written in Python's shortest round-trip form, so a
-    trajectory read back is the same to the last bit (up to quaternion normalisation)."""
+    """TUM trajectory text.
+
+    Timestamps have 6 decimals (microseconds), as in the TUM files and as write_file_list
+    writes rgb.txt/depth.txt, so frame and ground-truth times written together stay equal.
+    Positions and quaternions are written in Python's shortest round-trip form, so poses read
+    back are the same to the last bit (up to quaternion normalisation).
+    """
     lines = []
     if header:
         lines.extend(f"# {h}" for h in header.splitlines())
     lines.append("# timestamp tx ty tz qx qy qz qw")
     quats = matrix_to_quat_xyzw(traj.poses[:, :3, :3]) if len(traj) else np.zeros((0, 4))
     for t, T, q in zip(traj.timestamps, traj.poses, quats):
-        values = (t, T[0, 3], T[1, 3], T[2, 3], q[0], q[1], q[2], q[3])
-        lines.append(" ".join(repr(float(v)) for v in values))
+        values = (T[0, 3], T[1, 3], T[2, 3], q[0], q[1], q[2], q[3])
+        lines.append(f"{t:.6f} " + " ".join(repr(float(v)) for v in values))
     return "\n".join(lines) + "\n"
 
 
