@@ -24,6 +24,7 @@ gtsam types never leave this module: the rest of dynslam sees 4x4 numpy arrays.
 
 from __future__ import annotations
 
+import bisect
 import math
 
 import numpy as np
@@ -92,6 +93,9 @@ class PoseGraph:
         self._removed: set[int] = set()  # indices into _factors of loops taken out as outliers
         self._log: list[tuple] = []  # public calls, for replay
         self._estimate: dict[int, np.ndarray] = {}
+        self._estimate_array = np.zeros((0, 4, 4))
+        self._ids_sorted: list[int] = []  # gtsam orders Values by key: X(i) sorts as i does
+        self._loop_indices: list[int] = []
         self.last_update: dict = {}
 
     @property
@@ -126,6 +130,7 @@ class PoseGraph:
                           None if T_prev_cur is None else T_prev_cur.copy(),
                           None if information is None else np.array(information, dtype=np.float64)))
         self._guess[id] = T_world_kf_guess.copy()
+        bisect.insort(self._ids_sorted, id)
         self._pending_ids.append(id)
         if prev_id is None:
             sigma = self.cfg.prior_sigma if not self._factors else self.cfg.segment_prior_sigma
@@ -148,6 +153,8 @@ class PoseGraph:
                     "inliers": int(loop.inliers)})
 
     def _push(self, factor: dict) -> None:
+        if factor["kind"] == "loop":
+            self._loop_indices.append(len(self._factors))
         if factor["kind"] == "odometry":
             self._odometry_into.setdefault(factor["j"], len(self._factors))
         self._factors.append(factor)
@@ -217,19 +224,37 @@ class PoseGraph:
         self._log.append(("update",))
         return self._update()
 
+    def finish(self, max_iterations: int = 100) -> dict[int, np.ndarray]:
+        """Iterate (relinearising everything above the threshold) until the estimate is settled.
+
+        For the end of a run: between loops, relinearize_skip lets iSAM2 postpone
+        relinearisation to save time; this catches up. Returns every optimised T_world_kf.
+        """
+        self._log.append(("finish", int(max_iterations)))
+        if self._pending or self._pending_ids:
+            self._update()
+        if self._guess:
+            self._iterate(max_iterations)
+            self._read_estimate()
+        return self.estimate()
+
     def _update(self) -> dict[int, np.ndarray]:
         """One update, in the steps below (only new factors/values go to iSAM2 in each step).
 
         1. new keyframes and odometry;
-        2. gate: a new loop whose error is implausible given the graph's own uncertainty
-           (Mahalanobis distance with the joint marginal of its two keyframes) is not added;
-        3. the surviving loops are added as plain Gaussian factors and iterated to convergence.
+        2. each new loop is checked against the current estimate with its own covariance. One
+           that already agrees (chi2 <= warm_start_chi2, the usual case once a region is closed)
+           goes straight in behind its robust kernel;
+        3. the others are gated: a loop whose error is implausible given the graph's own
+           uncertainty (Mahalanobis distance with the joint marginal of its two keyframes,
+           chi2 > loop_gate_chi2) is not added;
+        4. the surviving ones are added as plain Gaussian factors and iterated to convergence.
            An M-estimator judges a residual at the current linearisation point, where a TRUE
            loop after a long drift looks like an outlier too (its error is the drift); solving
            with full weight first is the first, convex step of graduated non-convexity
            [Yang et al., "Graduated non-convexity for robust spatial perception", RA-L 2020];
-        4. each new loop is swapped for its robust (Cauchy/Huber) version and iterated again:
-           a loop that disagrees with the other loops loses its weight;
+           then each is swapped for its robust (Cauchy/Huber) version and iterated again, so a
+           loop that disagrees with the other loops loses its weight;
         5. every loop whose squared whitened residual is still above loop_outlier_chi2 is removed.
         """
         import gtsam
@@ -237,54 +262,65 @@ class PoseGraph:
         if not self._guess:
             return {}
         new = list(self._pending)
-        loops = [n for n in new if self._factors[n]["kind"] == "loop"]
-        rest = [n for n in new if n not in set(loops)]
+        loop_set = {n for n in new if self._factors[n]["kind"] == "loop"}
+        loops = [n for n in new if n in loop_set]
+        rest = [n for n in new if n not in loop_set]
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
+        poses = dict(self._estimate)
         for id in self._pending_ids:
-            values.insert(_key(id), self._initial_value(id))
-        for n in rest:
+            p = self._initial_value(id)
+            values.insert(_key(id), p)
+            poses[id] = p.matrix()
+        # 2. a loop that already agrees with the estimate joins the first step.
+        direct, hard = [], []
+        for n in loops:
+            f = self._factors[n]
+            own = self._chi2(n, poses[f["i"]], poses[f["j"]])
+            f["gate_chi2"] = own
+            (direct if own <= self.cfg.warm_start_chi2 or not self.cfg.loop_warm_start else hard).append(n)
+        for n in rest + direct:
             graph.add(self._make_factor(self._factors[n]))
         # 1.
-        self._add(graph, values, rest)
+        self._add(graph, values, rest + direct)
         self._pending, self._pending_ids = [], []
         iterations = 1
-        gated, removed = [], []
-        if loops:
-            # 2.
-            if self.cfg.loop_gate_chi2 > 0.0:
-                est = self._isam.calculateEstimate()
-                for n in loops:
+        gated, removed, warm = [], [], []
+        if hard:
+            # 3.
+            est = self._isam.calculateEstimate()
+            for n in hard:
+                if self.cfg.loop_gate_chi2 > 0.0:
                     chi2 = self._predicted_chi2(n, est)
                     self._factors[n]["gate_chi2"] = chi2
                     if chi2 > self.cfg.loop_gate_chi2:
                         gated.append(n)
-                self._removed.update(gated)
-                loops = [n for n in loops if n not in set(gated)]
-        if loops:
-            # 3.
-            warm = self.cfg.loop_warm_start
-            graph = gtsam.NonlinearFactorGraph()
-            for n in loops:
-                graph.add(self._make_factor(self._factors[n], robust=not warm))
-            self._add(graph, gtsam.Values(), loops)
-            iterations += 1 + self._iterate()
+                        continue
+                warm.append(n)
+            self._removed.update(gated)
+        if warm:
             # 4.
-            if warm and self.cfg.robust_kernel != "none":
+            graph = gtsam.NonlinearFactorGraph()
+            for n in warm:
+                graph.add(self._make_factor(self._factors[n], robust=False))
+            self._add(graph, gtsam.Values(), warm)
+            iterations += 1 + self._iterate()
+            if self.cfg.robust_kernel != "none":
                 graph = gtsam.NonlinearFactorGraph()
-                for n in loops:
+                for n in warm:
                     graph.add(self._make_factor(self._factors[n]))
-                old = [self._slot[n] for n in loops]
-                self._add(graph, gtsam.Values(), loops, remove=old)
+                old = [self._slot[n] for n in warm]
+                self._add(graph, gtsam.Values(), warm, remove=old)
                 iterations += 1 + self._iterate()
+        if loops:
             # 5.
             removed = self._remove_outlier_loops()
             if removed:
                 iterations += self._iterate()
-        self._estimate = self._read_estimate()
+        self._read_estimate()
         self.last_update = {"new_factors": len(new), "iterations": iterations, "gated_loops": gated,
                             "removed_loops": removed}
-        return {k: v.copy() for k, v in self._estimate.items()}
+        return self.estimate()
 
     def _add(self, graph, values, indices: list[int], remove: list[int] | None = None) -> None:
         result = self._isam.update(graph, values, remove or [])
@@ -312,17 +348,29 @@ class PoseGraph:
         e = se3_log(inverse(f["T"]) @ T_ij)
         return float(e @ np.linalg.solve(cov, e))
 
-    def _iterate(self) -> int:
-        """Extra iSAM2 steps (no new factors) until no pose moves more than converge_tolerance."""
+    def _iterate(self, iterations: int | None = None) -> int:
+        """Extra iSAM2 steps (no new factors) until they change nothing.
+
+        A step that relinearises no variable leaves the estimate as it is (the linear system is
+        unchanged), so that ends the loop. With relinearize_threshold = 0 every step relinearises;
+        then the loop ends when no pose moves more than converge_tolerance.
+        """
         done = 0
-        before = self._isam.calculateEstimate()
-        for _ in range(self.cfg.loop_iterations):
-            self._isam.update()
+        exact = self.cfg.relinearize_threshold <= 0.0
+        before = self._isam.calculateEstimate() if exact else None
+        import gtsam
+
+        for _ in range(self.cfg.loop_iterations if iterations is None else iterations):
+            # force_relinearize: relinearise now, whatever relinearize_skip says.
+            result = self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], None, None, None, True)
             done += 1
-            after = self._isam.calculateEstimate()
-            if _max_change(before, after) <= self.cfg.converge_tolerance:
+            if result.getVariablesRelinearized() == 0:
                 break
-            before = after
+            if exact:
+                after = self._isam.calculateEstimate()
+                if _max_change(before, after) <= self.cfg.converge_tolerance:
+                    break
+                before = after
         return done
 
     def _remove_outlier_loops(self) -> list[int]:
@@ -330,12 +378,10 @@ class PoseGraph:
         gate = self.cfg.loop_outlier_chi2
         if gate <= 0.0:
             return []
-        est = self._isam.calculateEstimate()
+        self._read_estimate()
         slots, removed = [], []
-        for n, f in enumerate(self._factors):
-            if f["kind"] != "loop" or n in self._removed or n not in self._slot:
-                continue
-            if self.loop_chi2(n, est) > gate:
+        for n in self._active_loops():
+            if self.loop_chi2(n) > gate:
                 slots.append(self._slot[n])
                 removed.append(n)
         if slots:
@@ -345,6 +391,9 @@ class PoseGraph:
             self._removed.update(removed)
         return removed
 
+    def _active_loops(self) -> list[int]:
+        return [n for n in self._loop_indices if n not in self._removed and n in self._slot]
+
     def loop_chi2(self, n: int, values=None) -> float:
         """Squared whitened (non-robust) residual of factor ``n`` at the current estimate."""
         f = self._factors[n]
@@ -353,26 +402,32 @@ class PoseGraph:
         else:
             Ti = values.atPose3(_key(f["i"])).matrix()
             Tj = values.atPose3(_key(f["j"])).matrix()
+        return self._chi2(n, Ti, Tj)
+
+    def _chi2(self, n: int, Ti: np.ndarray, Tj: np.ndarray) -> float:
+        f = self._factors[n]
         e = se3_log(inverse(f["T"]) @ inverse(Ti) @ Tj)
         return float(e @ np.linalg.solve(f["cov"], e))
 
-    def _read_estimate(self) -> dict[int, np.ndarray]:
+    def _read_estimate(self) -> None:
+        """Current iSAM2 estimate into self._estimate (id -> 4x4 view of one (N, 4, 4) array)."""
         import gtsam
 
-        values = self._isam.calculateEstimate()
-        rows = gtsam.utilities.extractPose3(values)  # (N, 12): R row-major then t, keys in order
-        ids = sorted(gtsam.Symbol(k).index() for k in values.keys())
-        out = {}
-        for id, r in zip(ids, rows):
-            T = np.eye(4)
-            T[:3, :3] = r[:9].reshape(3, 3)
-            T[:3, 3] = r[9:]
-            out[int(id)] = T
-        return out
+        rows = gtsam.utilities.extractPose3(self._isam.calculateEstimate())  # (N, 12), keys in order
+        if rows.shape[0] != len(self._ids_sorted):
+            raise BackendError(f"iSAM2 holds {rows.shape[0]} poses but {len(self._ids_sorted)} keyframes were added")
+        arr = np.zeros((rows.shape[0], 4, 4))
+        arr[:, :3, :3] = rows[:, :9].reshape(-1, 3, 3)
+        arr[:, :3, 3] = rows[:, 9:]
+        arr[:, 3, 3] = 1.0
+        self._estimate_array = arr
+        self._estimate = dict(zip(self._ids_sorted, arr))
 
     def estimate(self) -> dict[int, np.ndarray]:
-        """The last optimised poses (as returned by the last ``update()``)."""
-        return {k: v.copy() for k, v in self._estimate.items()}
+        """The last optimised poses (as returned by the last ``update()``), a copy the caller may keep."""
+        if not self._estimate:
+            return {}
+        return dict(zip(self._ids_sorted, self._estimate_array.copy()))
 
     # ---- inspection ----------------------------------------------------------------------------
 
@@ -433,6 +488,8 @@ class PoseGraph:
                 self.add_loop(LoopConstraint(i, j, T, info, inliers, ti, tj))
             elif entry[0] == "update":
                 self.update()
+            elif entry[0] == "finish":
+                self.finish(entry[1])
             elif entry[0] in ("raw_keyframe", "raw_loop"):
                 _replay_raw(self, entry)
             else:
@@ -574,6 +631,7 @@ class PoseGraph:
         self._log.append(("raw_keyframe", id, T.copy(), prev, None if T_prev is None else T_prev.copy(),
                           None if cov is None else cov.copy(), sigma))
         self._guess[id] = T.copy()
+        bisect.insort(self._ids_sorted, id)
         self._pending_ids.append(id)
         if prev is None:
             self._push({"kind": "prior", "i": id, "T": T.copy(), "sigma": float(sigma)})

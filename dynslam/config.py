@@ -100,13 +100,13 @@ class OdometryConfig:
                      choices=("dvo", "open3d-hybrid", "open3d-p2plane", "open3d-intensity", "groundtruth"))
     levels: int = _f(4, "dvo: image pyramid levels (each halves the resolution)", min=1, max=8)
     finest_level: int = _f(0, "dvo: finest pyramid level used (0 = full resolution, 1 = half)", min=0, max=7)
-    max_points: int = _f(4000, "dvo: most reference pixels used per pyramid level", min=50)
+    max_points: int = _f(2500, "dvo: most reference pixels used per pyramid level", min=50)
     selection: str = _f("uniform", "dvo: which pixels to keep when more than max_points qualify: an even "
                                    "subsample of all (uniform) or the strongest gradients", choices=("uniform", "strongest"))
     min_gradient: float = _f(0.004, "dvo: reference pixels need an intensity gradient above this "
                                     "(intensity 0..1 per pixel)", min=0.0)
     iterations: int = _f(20, "dvo: most Gauss-Newton iterations per pyramid level", min=1)
-    epsilon: float = _f(1e-5, "dvo: a level has converged when the twist increment norm is below this", min=0.0)
+    epsilon: float = _f(1e-4, "dvo: a level has converged when the twist increment norm is below this", min=0.0)
     use_depth: bool = _f(True, "dvo: add the depth residual to the photometric one (IROS 2013)")
     depth_noise: str = _f("constant", "dvo: depth residual noise model: constant, or growing with depth^2 "
                                       "(structured-light sensors)", choices=("constant", "quadratic"))
@@ -246,6 +246,8 @@ class MappingConfig:
                                  "every pose update", choices=("deferred", "immediate"))
     store_memory_mb: float = _f(512.0, "compressed keyframe images kept in memory for re-fusion; beyond this "
                                        "they go to a temporary folder", min=0.0)
+    carve: bool = _f(True, "a keyframe that sees through mapped voxels pushes them towards free space, so "
+                           "what moved but was not masked fades out of the map")
 
 
 @dataclass

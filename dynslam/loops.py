@@ -278,10 +278,14 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, threshold: float, iterations:
     needed = iterations
     while done < min(needed, iterations):
         m = min(batch, iterations - done)
-        idx = np.stack([rng.choice(n, 3, replace=False) for _ in range(m)])
+        idx = rng.integers(0, n, size=(m, 3))
+        idx = idx[(idx[:, 0] != idx[:, 1]) & (idx[:, 0] != idx[:, 2]) & (idx[:, 1] != idx[:, 2])]
+        if idx.shape[0] == 0:
+            done += m
+            continue
         Ts = _umeyama_batch(src[idx], dst[idx])
-        pred = np.einsum("mij,nj->mni", Ts[:, :3, :3], src) + Ts[:, None, :3, 3]
-        inl = np.linalg.norm(pred - dst[None], axis=2) < threshold
+        pred = np.matmul(src[None], Ts[:, :3, :3].transpose(0, 2, 1)) + Ts[:, None, :3, 3]
+        inl = np.sum((pred - dst[None]) ** 2, axis=2) < threshold * threshold
         counts = inl.sum(axis=1)
         k = int(np.argmax(counts))
         if counts[k] > best_in.sum():
@@ -307,11 +311,15 @@ def point_information(points_j: np.ndarray, T_i_j: np.ndarray, sigma: float) -> 
     Residual r = T_i_j exp(xi) p - q; with T exp(xi) p ~ T p + R (w x p + v) the Jacobian is
     R [-hat(p), I], so H = sum J^T J / sigma^2 (point noise isotropic with sigma metres).
     """
-    R = T_i_j[:3, :3]
+    # J^T J = [[hat(p)^T hat(p), hat(p)], [-hat(p), I]] since R^T R = I, and
+    # hat(p)^T hat(p) = |p|^2 I - p p^T: sums over the points suffice (R drops out).
+    p = np.asarray(points_j, dtype=np.float64).reshape(-1, 3)
+    S = p.sum(axis=0)
     H = np.zeros((6, 6))
-    for p in points_j:
-        J = R @ np.hstack([-hat(p), np.eye(3)])
-        H += J.T @ J
+    H[:3, :3] = np.sum(p * p) * np.eye(3) - p.T @ p
+    H[:3, 3:] = hat(S)
+    H[3:, :3] = -hat(S)
+    H[3:, 3:] = p.shape[0] * np.eye(3)
     return H / sigma**2
 
 
@@ -338,6 +346,7 @@ class LoopDetector:
         self._bows: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._poses: dict[int, np.ndarray] = {}
         self._times: dict[int, float] = {}
+        self._path: dict[int, float] = {}  # distance travelled from the first keyframe (m), as estimated
         self._keyframes: dict[int, Keyframe] = {}
         self._hypotheses: list[dict] = []  # verified, not yet confirmed loops of recent keyframes
         self._accepted: set[tuple[int, int]] = set()
@@ -430,6 +439,9 @@ class LoopDetector:
         self._features[kid] = feats
         self._poses[kid] = np.asarray(T_world_cam, dtype=np.float64).copy()
         self._times[kid] = float(timestamp)
+        prev = self._ids[-2] if len(self._ids) > 1 else None
+        self._path[kid] = 0.0 if prev is None else self._path[prev] + float(
+            np.linalg.norm(self._poses[kid][:3, 3] - self._poses[prev][:3, 3]))
         if keyframe is not None:
             self._keyframes[kid] = keyframe
         result.timestamps = self._times
@@ -519,6 +531,34 @@ class LoopDetector:
             if any(abs(int(r) - self._row[c]) <= cfg.island_size for c, _ in out):
                 continue  # same place as a better candidate
             out.append((self._ids[int(r)], float(s[r])))
+        return out + self._proximity_candidates(kid, limit, {c for c, _ in out})
+
+    def _proximity_candidates(self, kid: int, limit: int, taken: set) -> list[tuple[int, float]]:
+        """Older keyframes nearest the current pose estimate that the drift budget allows.
+
+        Where a texture makes bag-of-words scores flat (every view has the same words), the
+        pose estimate still says where to look; the drift check bounds how far.
+        """
+        cfg = self.cfg
+        if cfg.proximity_candidates <= 0 or limit <= 0:
+            return []
+        ids = self._ids[:limit]
+        P = np.stack([self._poses[k] for k in ids])
+        T = self._poses[kid]
+        dist = np.linalg.norm(P[:, :3, 3] - T[:3, 3], axis=1)
+        path = np.abs(self._path[kid] - np.array([self._path[k] for k in ids]))
+        cos = P[:, :3, 2] @ T[:3, 2]
+        ok = (dist <= cfg.max_drift_ratio * path + cfg.max_drift_offset) & (
+            cos >= np.cos(np.radians(cfg.proximity_max_angle_deg)))
+        out: list[tuple[int, float]] = []
+        for r in np.argsort(dist, kind="stable"):
+            if not ok[r] or len(out) >= cfg.proximity_candidates:
+                continue
+            k = ids[int(r)]
+            if k in taken or any(abs(self._row[k] - self._row[c]) <= cfg.island_size for c in taken):
+                continue
+            out.append((k, 0.0))
+            taken = taken | {k}
         return out
 
     def _verify(self, i: int, j: int, refine, feats_j: _Features | None = None):
@@ -554,8 +594,30 @@ class LoopDetector:
                 return None, (f"dense refinement moved the pose {np.linalg.norm(delta[:3, 3]):.3f} m / "
                               f"{np.degrees(rotation_angle(delta[:3, :3])):.1f} deg from the RANSAC pose")
             T, info = est.T_ref_cur, est.information
+        if feats_j is None:
+            why = self._drift_check(i, j, T)
+            if why:
+                return None, why
         loop = LoopConstraint(i, j, T, info, n_in, self._times.get(i, 0.0), self._times.get(j, 0.0))
         return loop, ""
+
+    def _drift_check(self, i: int, j: int, T_i_j: np.ndarray) -> str:
+        """'' if the loop's correction of the estimated relative pose fits the drift budget.
+
+        Odometry drifts by a fraction of the distance travelled; a match that would move the
+        estimate by more (a repeated texture seen on another wall, a symmetric room) is wrong.
+        """
+        cfg = self.cfg
+        path = abs(self._path[j] - self._path[i])
+        err = inverse(inverse(self._poses[i]) @ self._poses[j]) @ T_i_j
+        dt = float(np.linalg.norm(err[:3, 3]))
+        dr = float(np.degrees(rotation_angle(err[:3, :3])))
+        max_t = cfg.max_drift_ratio * path + cfg.max_drift_offset
+        max_r = cfg.max_drift_rotation_deg_per_m * path + cfg.max_drift_rotation_offset_deg
+        if dt > max_t or dr > max_r:
+            return (f"correction {dt:.2f} m / {dr:.1f} deg exceeds the drift budget {max_t:.2f} m / {max_r:.1f} deg "
+                    f"after {path:.1f} m")
+        return ""
 
     def _match(self, di: np.ndarray, dj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mutual nearest neighbours that pass Lowe's ratio test and the distance limit."""
@@ -607,7 +669,8 @@ class LoopDetector:
             "version": STATE_VERSION,
             "ids": list(self._ids),
             "features": {k: (f.desc, f.points, f.pixels) for k, f in self._features.items()},
-            "poses": dict(self._poses), "times": dict(self._times), "keyframes": dict(self._keyframes),
+            "poses": dict(self._poses), "times": dict(self._times), "path": dict(self._path),
+            "keyframes": dict(self._keyframes),
             "vocabulary": None if self.vocabulary is None else self.vocabulary.state(),
             "hypotheses": [{k: v for k, v in h.items()} for h in self._hypotheses],
             "accepted": sorted(self._accepted),
@@ -623,6 +686,7 @@ class LoopDetector:
         self._features = {k: _Features(*v) for k, v in state["features"].items()}
         self._poses = dict(state["poses"])
         self._times = dict(state["times"])
+        self._path = dict(state["path"])
         self._keyframes = dict(state["keyframes"])
         if state["vocabulary"] is not None:
             v = state["vocabulary"]

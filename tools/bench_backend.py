@@ -106,10 +106,11 @@ def false_loops(gt: np.ndarray, rng, count: int = 1, min_error: float = 1.0) -> 
     return out
 
 
-def build_graph(cfg, gt: np.ndarray, meas, info, loops=(), update_every: int = 1, times=None):
+def build_graph(cfg, gt: np.ndarray, meas, info, loops=(), update_every: int = 1, times=None, cpu_times=None):
     """Feed a simulated run into a PoseGraph keyframe by keyframe, loops as soon as both ends exist.
 
-    Returns (graph, final poses (N, 4, 4)). ``times`` (list) collects the seconds of each update.
+    Returns (graph, final poses (N, 4, 4)). ``times`` / ``cpu_times`` (lists) collect the wall /
+    process CPU seconds of each update (CPU time is less distorted by other processes' load).
     """
     from dynslam.backend import PoseGraph
 
@@ -126,10 +127,13 @@ def build_graph(cfg, gt: np.ndarray, meas, info, loops=(), update_every: int = 1
         for loop in by_j.get(k, []):
             graph.add_loop(loop)
         if k % update_every == 0 or k == len(gt) - 1:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             est = graph.update()
             if times is not None:
                 times.append(time.perf_counter() - t0)
+            if cpu_times is not None:
+                cpu_times.append(time.process_time() - c0)
+    est = graph.finish()  # as the pipeline should at the end of a run
     return graph, np.array([est[k] for k in range(len(gt))])
 
 
@@ -261,51 +265,80 @@ def part_speed(args) -> None:
     print(f"| ratio peer / query total | {brute / (b_last + r_last + v_last).mean():.0f}x |")
 
 
-def part_synth(args) -> None:
-    """Loop detection on rendered `synth room` images; odometry between keyframes simulated
-    (ground-truth relative pose with noise and a yaw bias), so ATE isolates the back end + loops."""
-    from dynslam.config import BackendConfig, LoopConfig
-    from dynslam.geometry import rotation_angle
-    from dynslam.io.tum import TumSequence
+def run_with_detector(seq, idx, gtk, meas, info, backend_cfg, loop_cfg, use_loops: bool, masks: bool = True):
+    """The pipeline's keyframe loop with simulated odometry: graph, loop detector on the images.
+
+    The detector sees each keyframe at its current estimate (the optimised previous keyframe
+    composed with the odometry) and gets the optimised poses back after each update, as the
+    pipeline does. Returns (poses (N, 4, 4), accepted loops, rejected count, add_keyframe ms).
+    """
+    import os
+
+    from dynslam.backend import PoseGraph
     from dynslam.io.tum import read_mask
     from dynslam.loops import LoopDetector
     from dynslam.types import Keyframe
 
-    print("\nRendered sequences (real loop detection on the images; simulated drifting odometry)\n")
-    print("| sequence | keyframes | ATE loops off (m) | ATE loops on (m) | ratio | accepted loops | false accepted |"
-          " rejected candidates | mean add_keyframe (ms) |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for folder in args.sequences:
-        seq = TumSequence(folder)
-        gt, valid = seq.groundtruth_at()
-        idx = [k for k in range(0, len(seq), args.every) if valid[k]]
-        rng = np.random.default_rng(0)
-        gtk = gt[idx]
-        meas, info = simulate_odometry(gtk, rng, rot_sigma=0.002, trans_sigma=0.004, rot_bias=0.004)
-        det = LoopDetector(LoopConfig(), seq.intrinsics)
-        loops, false, rejected, ms = [], 0, 0, []
-        import os
-
-        for n, fi in enumerate(idx):
+    graph = PoseGraph(backend_cfg)
+    det = LoopDetector(loop_cfg, seq.intrinsics) if use_loops else None
+    accepted, rejected, ms = [], 0, []
+    est = {}
+    for n, fi in enumerate(idx):
+        if n == 0:
+            T = gtk[0].copy()
+            graph.add_keyframe(0, T)
+        else:
+            T = est[n - 1] @ meas[n - 1]
+            graph.add_keyframe(n, T, prev_id=n - 1, T_prev_cur=meas[n - 1], information=info)
+        if det is not None:
             f = seq[fi]
-            mask_path = os.path.join(folder, "masks", os.path.basename(f.rgb_path))
-            mask = read_mask(mask_path, f.depth.shape) if os.path.isfile(mask_path) else None
-            T = gtk[n]
+            mask_path = os.path.join(seq.folder, "masks", os.path.basename(f.rgb_path))
+            mask = read_mask(mask_path, f.depth.shape) if masks and os.path.isfile(mask_path) else None
             t0 = time.perf_counter()
             r = det.add_keyframe(Keyframe(n, fi, f.timestamp, f, T, mask))
             ms.append((time.perf_counter() - t0) * 1e3)
             rejected += len(r.rejected)
             for loop in r.accepted:
+                graph.add_loop(loop)
+                accepted.append(loop)
+        est = graph.update()
+        if det is not None:
+            det.update_poses(est)
+    est = graph.finish()
+    return np.array([est[k] for k in range(len(idx))]), accepted, rejected, ms
+
+
+def part_synth(args) -> None:
+    """Loop detection on rendered `synth room` images; odometry between keyframes simulated
+    (ground-truth relative pose with noise and a yaw bias), so ATE isolates the back end + loops."""
+    import os
+
+    from dynslam.config import BackendConfig, LoopConfig
+    from dynslam.geometry import rotation_angle
+    from dynslam.io.tum import TumSequence
+
+    print(f"\nRendered sequences, keyframe every {args.every} frames (loop detection on the images; "
+          "simulated drifting odometry)\n")
+    print("| sequence | odometry seed | keyframes | ATE loops off (m) | ATE loops on (m) | ratio | accepted loops |"
+          " false accepted | rejected candidates | mean add_keyframe (ms) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for folder in args.sequences:
+        seq = TumSequence(folder)
+        gt, valid = seq.groundtruth_at()
+        idx = [k for k in range(0, len(seq), args.every) if valid[k]]
+        gtk = gt[idx]
+        for oseed in args.seeds:
+            rng = np.random.default_rng(oseed)
+            meas, info = simulate_odometry(gtk, rng, rot_sigma=0.002, trans_sigma=0.004, rot_bias=args.bias)
+            off, _, _, _ = run_with_detector(seq, idx, gtk, meas, info, BackendConfig(), LoopConfig(), False)
+            on, loops, rejected, ms = run_with_detector(seq, idx, gtk, meas, info, BackendConfig(), LoopConfig(), True)
+            false = 0
+            for loop in loops:
                 e = inverse(inverse(gtk[loop.i]) @ gtk[loop.j]) @ loop.T_i_j
-                bad = np.linalg.norm(e[:3, 3]) > 0.2 or np.degrees(rotation_angle(e[:3, :3])) > 10
-                false += int(bad)
-                loops.append(loop)
-        cfg = BackendConfig()
-        _, odo = build_graph(cfg, gtk, meas, info, [])
-        _, closed = build_graph(cfg, gtk, meas, info, loops)
-        a0, a1 = position_ate(gtk, odo), position_ate(gtk, closed)
-        print(f"| {os.path.basename(os.path.normpath(folder))} | {len(idx)} | {a0:.3f} | {a1:.3f} | {a1 / a0:.2f} | "
-              f"{len(loops)} | {false} | {rejected} | {np.mean(ms):.1f} |")
+                false += int(np.linalg.norm(e[:3, 3]) > 0.2 or np.degrees(rotation_angle(e[:3, :3])) > 10)
+            a0, a1 = position_ate(gtk, off), position_ate(gtk, on)
+            print(f"| {os.path.basename(os.path.normpath(folder))} | {oseed} | {len(idx)} | {a0:.3f} | {a1:.3f} | "
+                  f"{a1 / a0:.2f} | {len(loops)} | {false} | {rejected} | {np.mean(ms):.1f} |", flush=True)
 
 
 def main(argv=None) -> int:
@@ -317,6 +350,8 @@ def main(argv=None) -> int:
     parser.add_argument("--keyframes", type=int, default=1000, help="keyframes of the speed part")
     parser.add_argument("--sequences", nargs="*", default=[], help="synth room folders for --part synth")
     parser.add_argument("--every", type=int, default=10, help="synth part: every Nth frame is a keyframe")
+    parser.add_argument("--bias", type=float, default=0.003,
+                        help="synth part: yaw bias of the simulated odometry per keyframe (rad)")
     args = parser.parse_args(argv)
     if args.part in ("all", "graph"):
         part_graph(args)
