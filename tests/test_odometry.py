@@ -204,7 +204,7 @@ def test_information_is_the_curvature_of_the_cost_in_the_right_perturbation():
     of the information: the robust cost must rise about 1/2 eps^T I eps / n in both."""
     ref_f, _ = render_room(np.eye(4))
     cur_f, _ = render_room(se3_exp(XI))
-    odo = make_odometry(_cfg(), CAM)
+    odo = make_odometry(_cfg(epsilon=1e-8, iterations=60), CAM)  # at the optimum: the curvature is at stake
     ref, cur = odo.prepare(ref_f), odo.prepare(cur_f)
     est = odo.track(ref, cur)
     pts, intens = odo._selection(ref.levels[0])
@@ -228,7 +228,15 @@ def test_information_is_the_curvature_of_the_cost_in_the_right_perturbation():
         # IRLS curvature of the t cost: d2/de2 mean log(1 + m/nu) ~ (2/(nu+2)) * e^T H e / n at the
         # optimum, with H = sum w J^T Sigma^-1 J (weights (nu+2)/(nu+m)).
         predicted = 0.5 * (2.0 / (5.0 + 2.0)) * float(eps @ est.information @ eps) / n
-        assert 0.3 * predicted < c1 - c0 < 3.0 * predicted, (k, c1 - c0, predicted)
+        # (the IRLS matrix omits the t-cost's negative curvature term, so it over-predicts a bit)
+        assert 0.15 * predicted < c1 - c0 < 2.0 * predicted, (k, c1 - c0, predicted)
+    # The same test rejects the wrong conventions: translation first, or the left perturbation.
+    swap = np.r_[3:6, 0:3]
+    eps = V[:, 0] * 0.5 / np.sqrt(w[0])
+    predicted = (1.0 / 7.0) * float(eps @ est.information @ eps) / n
+    for T_wrong in (est.T_ref_cur @ se3_exp(eps[swap]), se3_exp(eps) @ est.T_ref_cur):
+        plus = cost(T_wrong, Sigma)[0]
+        assert not (0.15 * predicted < plus - c0 < 2.0 * predicted), (plus - c0, predicted)
 
 
 def test_compiled_kernel_matches_python():
