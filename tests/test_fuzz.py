@@ -318,3 +318,24 @@ def test_set_strings_load_or_raise_dynslam_error(override):
         return
     event("parsed")
     check_config_result(cfg)
+
+
+# ---- association ------------------------------------------------------------------------------
+
+@FUZZ
+@given(first=st.lists(st.integers(0, 300), max_size=40, unique=True),
+       second=st.lists(st.integers(0, 300), max_size=40, unique=True),
+       scale=st.sampled_from([0.001, 0.005, 1.0 / 30.0]), max_difference=st.sampled_from([0.0, 0.005, 0.02, 0.1]),
+       offset=st.sampled_from([0.0, 0.003, -0.02]))
+def test_associate_equals_tums_rule(first, second, scale, max_difference, offset):
+    # Integer ticks times a step: many equal differences, so ties must break exactly as TUM's.
+    try:
+        from tests.test_io import tum_associate_reference
+    except ImportError:  # pragma: no cover - tests/ itself on sys.path
+        from test_io import tum_associate_reference
+    from dynslam.io.tum import associate
+
+    a = np.array(sorted(first), dtype=float) * scale
+    b = np.array(sorted(second), dtype=float) * scale
+    pairs = associate(a, b, max_difference, offset)
+    assert [(a[i], b[j]) for i, j in pairs] == tum_associate_reference(list(a), list(b), max_difference, offset)
