@@ -536,6 +536,9 @@ def describe_keys() -> str:
         lines.append(f"{f.name}:")
         for g in dataclasses.fields(section):
             default = getattr(section, g.name)
-            extra = f" [{'|'.join(map(str, g.metadata['choices']))}]" if "choices" in g.metadata else ""
-            lines.append(f"  {g.name}: {default!r}{extra}  # {g.metadata.get('help', '')}")
+            meta = g.metadata
+            extra = f" [{'|'.join(map(str, meta['choices']))}]" if "choices" in meta else ""
+            if "min" in meta or "max" in meta:  # the range the loader enforces
+                extra += f" [{meta.get('min', '')}..{meta.get('max', '')}]"
+            lines.append(f"  {g.name}: {default!r}{extra}  # {meta.get('help', '')}")
     return "\n".join(lines)

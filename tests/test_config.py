@@ -185,3 +185,13 @@ def test_empty_file_and_empty_sections_are_defaults(tmp_path):
     assert load_config(write(tmp_path, "")) == DynSlamConfig()
     assert load_config(write(tmp_path, "input:\nrun:\n")) == DynSlamConfig()
     assert load_config(write(tmp_path, "\ufeff# only a comment\n")) == DynSlamConfig()
+
+
+def test_describe_keys_lists_every_key_with_choices_and_ranges():
+    from dynslam.config import describe_keys
+
+    text = describe_keys()
+    for key in all_keys():
+        assert f"  {key.split('.')[1]}: " in text
+    assert "  threads: 1 [1..]" in text or "  threads: 2 [1..]" in text
+    assert "[auto|freiburg1|freiburg2|freiburg3|ros_default|bonn]" in text
