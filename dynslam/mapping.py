@@ -234,6 +234,7 @@ class StaticMap:
         self.integrations = 0
         self.refusions = 0
         self.grow_copies = 0
+        self.carved_blocks = 0
 
     # ---- building the map ------------------------------------------------------------------
 
@@ -340,7 +341,7 @@ class StaticMap:
             "stale": self._stale,
             "counters": {"fuse_seconds": self.fuse_seconds, "extract_seconds": self.extract_seconds,
                          "integrations": self.integrations, "refusions": self.refusions,
-                         "grow_copies": self.grow_copies},
+                         "grow_copies": self.grow_copies, "carved_blocks": self.carved_blocks},
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -395,6 +396,7 @@ class StaticMap:
             "integrations": self.integrations,
             "refusions": self.refusions,
             "grid_grows": self.grow_copies,
+            "carved_blocks": self.carved_blocks,
             "fuse_seconds": round(self.fuse_seconds, 4),
             "extract_seconds": round(self.extract_seconds, 4),
             "masked_fraction_mean": (float(np.mean(list(self._masked_fraction.values())))
@@ -468,12 +470,55 @@ class StaticMap:
         blocks = self._grid.compute_unique_block_coordinates(depth, K, extrinsic, self.depth_units,
                                                              self.max_depth, trunc)
         hashmap = self._grid.hashmap()
+        if self.cfg.carve and hashmap.size() > 0:
+            blocks = self._with_free_space_blocks(blocks, depth_u16, T_world_cam)
         if hashmap.size() + len(blocks) > hashmap.capacity():
             self._grid = self._grown(self._grid, max(2 * hashmap.capacity(), hashmap.size() + 2 * len(blocks)))
         self._grid.integrate(blocks, depth, color, K, K, extrinsic, self.depth_units, self.max_depth, trunc)
         self._fused_poses[kf_id] = T_world_cam.copy()
         self._fused_order.append(kf_id)
         self.integrations += 1
+
+    def _with_free_space_blocks(self, blocks, depth_u16: np.ndarray, T_world_cam: np.ndarray):
+        """Add to this keyframe's blocks the mapped blocks it sees through (free-space carving).
+
+        Open3D integrates only the blocks it is given, and a frame's own blocks are those within
+        the truncation band of its surfaces; a voxel block left by something that has moved away
+        is never revisited, so it would stay in the map for good. Here every allocated block whose
+        centre this camera sees, entirely in front of the measured depth (by half the block's
+        diagonal plus the truncation), is integrated too. Open3D's update clamps the SDF of such
+        voxels to +1 (free), so after as many free observations as it had surface observations,
+        the zero crossing is gone: the weighted-average TSDF of Curless & Levoy (eq. 1-2)
+        carving free space, as in Voxblox's ray clearing (Oleynikova et al., IROS 2017).
+        Each voxel still uses its own pixel, so static surfaces inside such a block are updated
+        normally; only voxels whose pixel's depth lies more than the truncation behind them move
+        towards free.
+        """
+        o3d, o3c = _o3d()
+        hashmap = self._grid.hashmap()
+        active = hashmap.active_buf_indices().numpy().astype(np.int64)
+        keys = hashmap.key_tensor().numpy()[active].astype(np.int64)
+        vs = float(self.cfg.voxel_size)
+        centres = (keys * _BLOCK_RESOLUTION + 0.5 * (_BLOCK_RESOLUTION - 1)) * vs
+        T_cam_world = inverse(T_world_cam)
+        p = centres @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+        cam = self.fuse_intrinsics
+        z = p[:, 2]
+        front = z > max(self.min_depth, 1e-3)
+        u = np.full(len(z), -1, np.int64)
+        v = np.full(len(z), -1, np.int64)
+        u[front] = np.round(cam.fx * p[front, 0] / z[front] + cam.cx).astype(np.int64)
+        v[front] = np.round(cam.fy * p[front, 1] / z[front] + cam.cy).astype(np.int64)
+        inside = front & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+        idx = np.nonzero(inside)[0]
+        d = depth_u16[v[idx], u[idx]].astype(np.float64) / self.depth_units
+        margin = 0.5 * math.sqrt(3.0) * _BLOCK_RESOLUTION * vs + self.cfg.truncation_voxels * vs
+        free = idx[(d > 0) & (d > z[idx] + margin)]
+        if not len(free):
+            return blocks
+        merged = np.unique(np.concatenate([blocks.numpy().astype(np.int64), keys[free]]), axis=0)
+        self.carved_blocks += len(free)
+        return o3c.Tensor(merged.astype(np.int32))
 
     def _grown(self, grid, capacity: int):
         """A copy of ``grid`` with room for ``capacity`` blocks.

@@ -318,3 +318,30 @@ def test_auto_integration_scale():
     assert auto_integration_scale(kinect, 0.05, 4.0) == 0.25
     smap = StaticMap(MappingConfig(), kinect, (0.1, 6.0))        # defaults: 2 cm voxels, 4 m
     assert smap.scale == 0.5 and smap.fuse_intrinsics.width == 320
+
+
+def test_free_space_carving_removes_an_unmasked_object_that_left():
+    """The object stands there (unmasked) for 3 views, then is gone: later views see through it."""
+    with_obj, static = room_mesh(with_object=True), room_mesh()
+    person = person_box()
+    # Three laps of the same 12 views: in the first, views 5-7 (yaw 150-210 deg) see the object;
+    # later laps see the place empty. A voxel's TSDF is a weighted average, so the object goes
+    # once it has been seen free more often than occupied (after two equal laps it is at 0).
+    poses = camera_poses(12) * 3
+    views = []
+    for k, T in enumerate(poses):
+        depth, rgb, _ = render(with_obj if k in (5, 6, 7) else static, T)
+        views.append((T, depth, rgb))
+
+    def on_person(smap):
+        pts = smap.points().positions
+        return int(np.sum((distances_to(person, pts) < 0.05) & (distances_to(static, pts) > 0.05)))
+
+    kept = build(views, cfg(carve=False))
+    carved = build(views, cfg(carve=True))
+    assert on_person(kept) > 100
+    assert on_person(carved) == 0
+    assert carved.stats()["carved_blocks"] > 0
+    # Carving leaves the static room as accurate as before.
+    d = distances_to(static, carved.points().positions)
+    assert np.median(d) < 0.15 * VOXEL and len(d) > 0.9 * len(kept.points())

@@ -229,9 +229,9 @@ def main(argv=None) -> int:
         warm.add_keyframe(Keyframe(0, frames[0].index, frames[0].timestamp, frames[0], poses[0], None))
         warm.close()
         for name, masks in variants:
+            fused = frames if name != "source, no people" else [src[f.index] for f in frames]
             smap = StaticMap(cfg, cam, (0.1, 6.0))
             cpu0 = time.process_time()
-            fused = frames if name != "source, no people" else [src[f.index] for f in frames]
             for k, (f, T, m) in enumerate(zip(fused, poses, masks)):
                 smap.add_keyframe(Keyframe(k, f.index, f.timestamp, f, T, m))
             fuse_cpu = time.process_time() - cpu0
