@@ -34,10 +34,11 @@ from dynslam.types import CameraIntrinsics
 MIN_COVERAGE = 0.05    # a person is "visible" in a frame from this image fraction on
 MAX_COVERAGE = 0.35    # and never covers more than this
 MIN_VISIBLE_FRACTION = 0.5
-# Candidate paths are scored against slightly tighter bounds, so the full-resolution
-# rendering (which differs from the quarter-resolution pass by pixel rounding) still holds.
-_MARGIN_VISIBLE = 0.06
-_MARGIN_COVERAGE = 0.03
+# Candidate paths are scored against slightly tighter bounds (visible fraction, coverage), so
+# the full-resolution rendering (which differs from the reduced passes by pixel rounding and,
+# for the coarse pass, by the frames it skips) still meets the rules.
+COARSE_MARGIN = (0.06, 0.01)
+FINE_MARGIN = (0.02, 0.004)
 UP = np.array([0.0, 0.0, 1.0])
 
 
@@ -186,27 +187,23 @@ def render_person(person: Person, cutout: np.ndarray, T_world_cam: np.ndarray, t
 
 
 def occluder_depth(depth: np.ndarray) -> np.ndarray:
-    """The real depth with holes (0) filled by the nearest depth around them (min pull-push).
+    """The real depth with its holes (0) filled by the depth of the nearest valid pixel.
 
     A sensor has no reading on black screens, glass and beyond its range; a person behind such
-    a hole must still be hidden by the object around it, so holes take the minimum valid depth
-    of the smallest surrounding block (2x2 min pyramid, then filled back coarse to fine).
+    a hole must still be hidden by the object around it, so every hole pixel takes the depth of
+    the closest pixel that has a reading (a Voronoi fill from cv2's distance-transform labels;
+    a black monitor screen takes the depth of its frame).
     """
     import cv2
 
-    levels = [np.where(depth > 0, depth, np.inf).astype(np.float32)]
-    while min(levels[-1].shape) > 1 and not np.all(np.isfinite(levels[-1])):
-        d = levels[-1]
-        h, w = d.shape
-        if h % 2 or w % 2:
-            d = np.pad(d, ((0, h % 2), (0, w % 2)), constant_values=np.inf)
-        levels.append(d.reshape(d.shape[0] // 2, 2, d.shape[1] // 2, 2).min(axis=(1, 3)))
-    for k in range(len(levels) - 1, 0, -1):
-        fine = levels[k - 1]
-        up = cv2.resize(levels[k], (levels[k].shape[1] * 2, levels[k].shape[0] * 2),
-                        interpolation=cv2.INTER_NEAREST)[: fine.shape[0], : fine.shape[1]]
-        levels[k - 1] = np.where(np.isfinite(fine), fine, up)
-    return np.where(np.isfinite(levels[0]), levels[0], 0.0).astype(np.float32)
+    valid = depth > 0
+    if valid.all() or not valid.any():
+        return depth.astype(np.float32)
+    _, labels = cv2.distanceTransformWithLabels((~valid).astype(np.uint8), cv2.DIST_L2, 5,
+                                                labelType=cv2.DIST_LABEL_PIXEL)
+    by_label = np.zeros(labels.max() + 1, np.float32)
+    by_label[labels[valid]] = depth[valid]
+    return np.where(valid, depth, by_label[labels]).astype(np.float32)
 
 
 def _visible(layer_depth: np.ndarray, occluder: np.ndarray) -> np.ndarray:
@@ -251,45 +248,67 @@ def _with_floor(p: Person, floor_z: float) -> Person:
     return replace(p, a=a, b=b)
 
 
-def _score(coverages: np.ndarray, margin: bool = True) -> tuple[bool, float]:
+def _score(coverages: np.ndarray, margin: tuple[float, float] = (0.0, 0.0)) -> tuple[bool, float]:
     """The rules on a person's per-frame coverages -> (ok, penalty; 0 when ok).
 
-    With ``margin`` the bounds are tightened (candidates are scored at reduced resolution).
+    margin = (visible fraction, coverage) by which the bounds are tightened (candidates are
+    scored at reduced resolution). The penalty counts frames that break the rules, plus a
+    small continuous term (how far below the visibility bound the frames are) that guides the
+    local search across plateaus.
     """
-    mv = _MARGIN_VISIBLE if margin else 0.0
-    mc = _MARGIN_COVERAGE if margin else 0.0
-    vis = np.mean(coverages >= MIN_COVERAGE + (0.01 if margin else 0.0))
-    over = float(np.mean(coverages > MAX_COVERAGE - mc))
+    mv, mc = margin
+    lo = MIN_COVERAGE + mc
+    vis = np.mean(coverages >= lo)
+    over = float(np.mean(coverages > MAX_COVERAGE - 3 * mc))
     ok = vis >= MIN_VISIBLE_FRACTION + mv and over == 0.0
-    return ok, max(0.0, MIN_VISIBLE_FRACTION + mv - vis) + 3 * over
+    if ok:
+        return True, 0.0
+    shortfall = float(np.mean(np.clip(lo - coverages, 0.0, lo))) / lo
+    return False, max(0.0, MIN_VISIBLE_FRACTION + mv - vis) + 3 * over + 0.02 * shortfall + 1e-9
 
 
 class _Scorer:
-    """Per-frame coverage of a candidate at a reduced resolution, against the real occluders."""
+    """Per-frame coverage of a candidate at a reduced resolution, against the real occluders and
+    the people planned before it, and what the candidate leaves of those people's coverage."""
 
-    def __init__(self, seq: TumSequence, poses: np.ndarray, frames: np.ndarray, scale: float, occluders: dict):
+    def __init__(self, seq: TumSequence, poses: np.ndarray, frames: np.ndarray, scale: float, occluders: dict,
+                 margin: tuple[float, float]):
         self.cam = seq.intrinsics.scaled(scale)
         self.rays = _pixel_rays(self.cam)
         self.frames = frames
         self.poses = poses
         self.times = seq.timestamps - seq.timestamps[0]
+        self.margin = margin
         k = int(round(1 / scale))
         # Nearest full-resolution pixel to each reduced pixel centre ((u + 0.5) / scale - 0.5).
         off = k // 2
         self.occ = {i: occluders[i][off::k, off::k][: self.cam.height, : self.cam.width] for i in frames}
+        self.planned: dict[int, dict] = {}  # person id -> (frame -> depth layer)
 
     def _layer(self, person: Person, cutout: np.ndarray, i: int) -> np.ndarray:
         return render_person(person, cutout, self.poses[i], self.times[i], self.cam, self.rays).depth
 
-    def coverages(self, person: Person, cutout: np.ndarray) -> np.ndarray:
-        return np.array([_visible(self._layer(person, cutout, i), self.occ[i]).mean() for i in self.frames])
+    def coverages(self, person: Person, cutout: np.ndarray) -> list[np.ndarray]:
+        """[candidate's coverages, then each other planned person's coverages with the candidate]."""
+        others = [layers for pid, layers in sorted(self.planned.items()) if pid != person.id]
+        out = [np.zeros(len(self.frames)) for _ in range(1 + len(others))]
+        for n, i in enumerate(self.frames):
+            layers = [self._layer(person, cutout, i)] + [p[i] for p in others]
+            for k, z in enumerate(layers):
+                occ = self.occ[i]
+                for m, other in enumerate(layers):
+                    if m != k:
+                        occ = np.where(np.isfinite(other) & ((occ <= 0) | (other < occ)), other, occ)
+                out[k][n] = _visible(z, occ).mean()
+        return out
 
-    def add_occluder(self, person: Person, cutout: np.ndarray) -> None:
-        """A planned person hides those planned after it: fold its depth into the occluders."""
-        for i in self.frames:
-            z = self._layer(person, cutout, i)
-            occ = self.occ[i]
-            self.occ[i] = np.where(np.isfinite(z) & ((occ <= 0) | (z < occ)), z, occ).astype(np.float32)
+    def penalty(self, person: Person, cutout: np.ndarray) -> tuple[bool, float]:
+        scores = [_score(c, self.margin) for c in self.coverages(person, cutout)]
+        return all(ok for ok, _ in scores), sum(p for _, p in scores)
+
+    def set(self, person: Person, cutout: np.ndarray) -> None:
+        """Plan (or re-plan) ``person``: it occludes, and must stay visible to, the others."""
+        self.planned[person.id] = {i: self._layer(person, cutout, i) for i in self.frames}
 
 
 def _perturb(rng, p: Person) -> Person:
@@ -314,15 +333,17 @@ COARSE_FRAMES = 48   # frames of the search itself, at 1/8 resolution
 
 def plan_people(seq: TumSequence, count: int, seed: int, cutouts: list[np.ndarray], poses: np.ndarray,
                 valid: np.ndarray, floor_z: float = 0.0, candidates: int = 120, refine: int = 60,
-                finalists: int = 4) -> tuple[list, list]:
+                finalists: int = 4, replan_rounds: int = 2) -> tuple[list, list]:
     """Draw a path for each person that meets the rules. Returns (people, report per person).
 
-    Random search, then local search, on a coarse scorer (1/8 resolution, <= 48 frames):
+    Random search, then local search, on a coarse scorer (1/8 resolution, <= 48 frames) that
+    also scores the people planned before (a new person must not hide them too often):
     ``candidates`` random paths; each of the best ``finalists`` is improved by ``refine``
     accepted-if-better perturbations (where and when the person walks matters, as the camera
     looks at different places over time). The finalists are then checked at 1/4 resolution on
     <= 240 frames; the first (best first) meeting the rules with margin is kept, else the best
-    (its report says planned_rules_met: false).
+    (its report says planned_rules_met: false). Then up to ``replan_rounds`` rounds re-plan,
+    against all the others, each person whose rules (or whose effect on others) still fail.
     """
     from dynslam.io.tum import read_depth
 
@@ -334,17 +355,17 @@ def plan_people(seq: TumSequence, count: int, seed: int, cutouts: list[np.ndarra
     occluders = {int(i): occluder_depth(read_depth(os.path.join(seq.folder, seq.records[i].depth_file),
                                                    seq.intrinsics.depth_factor, seq.shape)) for i in fine_frames}
     coarse = _Scorer(seq, poses, fine_frames[:: max(1, math.ceil(len(fine_frames) / COARSE_FRAMES))], 0.125,
-                     occluders)
-    fine = _Scorer(seq, poses, fine_frames, 0.25, occluders)
+                     occluders, COARSE_MARGIN)
+    fine = _Scorer(seq, poses, fine_frames, 0.25, occluders, FINE_MARGIN)
     centres = poses[frames, :3, 3]
     forwards = np.array([_horizontal(f) for f in poses[frames, :3, 2]])
 
     def coarse_penalty(cand: Person) -> float:
-        return _score(coarse.coverages(cand, cutouts[cand.cutout]))[1]
+        return coarse.penalty(cand, cutouts[cand.cutout])[1]
 
-    people, report = [], []
-    for pid in range(count):
-        scored = []
+    def search(pid: int, start: Person | None) -> tuple[float, Person]:
+        """Best path for person ``pid`` given the others planned so far (fine penalty, person)."""
+        scored = [] if start is None else [(coarse_penalty(start), -1, start)]
         for _ in range(candidates):
             cut = int(rng.integers(len(cutouts)))
             cand = _with_floor(_candidate(rng, pid, len(cutouts), cutouts[cut].shape[1] / cutouts[cut].shape[0],
@@ -362,16 +383,35 @@ def plan_people(seq: TumSequence, count: int, seed: int, cutouts: list[np.ndarra
                     cand, penalty = trial, tp
                     if penalty == 0.0:
                         break
-            ok, fine_penalty = _score(fine.coverages(cand, cutouts[cand.cutout]))
+            ok, fine_penalty = fine.penalty(cand, cutouts[cand.cutout])
             if best is None or fine_penalty < best[0]:
                 best = (fine_penalty, cand)
             if ok:
                 break
-        people.append(best[1])
-        report.append({"id": pid, "planned_rules_met": bool(best[0] == 0.0)})
-        if pid + 1 < count:
+        return best
+
+    # People one after the other, each against those before; then, while someone (or their
+    # effect on the others) breaks the rules, re-plan that person against all the others.
+    plan: dict[int, Person] = {}
+    penalties: dict[int, float] = {}
+    for pid in range(count):
+        penalties[pid], plan[pid] = search(pid, None)
+        for scorer in (coarse, fine):
+            scorer.set(plan[pid], cutouts[plan[pid].cutout])
+    rounds = 0
+    for _ in range(replan_rounds):
+        bad = [pid for pid in range(count) if fine.penalty(plan[pid], cutouts[plan[pid].cutout])[1] > 0]
+        if not bad:
+            break
+        rounds += 1
+        for pid in bad:
+            pen, cand = search(pid, plan[pid])
+            plan[pid], penalties[pid] = cand, pen
             for scorer in (coarse, fine):
-                scorer.add_occluder(best[1], cutouts[best[1].cutout])
+                scorer.set(cand, cutouts[cand.cutout])
+    people = [plan[pid] for pid in range(count)]
+    report = [{"id": pid, "planned_rules_met": bool(fine.penalty(plan[pid], cutouts[plan[pid].cutout])[1] == 0),
+               "replan_rounds": rounds} for pid in range(count)]
     return people, report
 
 
@@ -435,8 +475,11 @@ def insert_people(src, out_dir, people: int = 1, seed: int = 0, cutouts: list[st
                 if own.any():
                     ys, xs = np.nonzero(own)
                     box = [int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1]
+                silhouette = float(ly.alpha.sum())
                 entry["people"].append({"id": p.id, "corners_world": p.corners(t, poses[i][:3, 3]).round(6).tolist(),
-                                        "coverage": round(cov, 6), "visible_box": box})
+                                        "coverage": round(cov, 6), "visible_box": box,
+                                        # visible share of the silhouette that falls inside the image
+                                        "visible_part": round(float(own.sum()) / silhouette, 4) if silhouette else 0.0})
             if mask.any():
                 # Sensor model on the people's box only (it is per pixel plus 4-neighbour edges).
                 ys, xs = np.nonzero(mask)
