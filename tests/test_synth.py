@@ -364,3 +364,25 @@ def test_people_same_seed_same_bytes(tmp_path, shared):
             assert _read(os.path.join(a, sub, name)) == _read(os.path.join(b, sub, name))
     assert _read(os.path.join(a, "people.json")).replace(str(a).encode(), b"") == \
         _read(os.path.join(b, "people.json")).replace(str(b).encode(), b"")
+
+
+# ---- the command line ----------------------------------------------------------------------------
+
+def test_cli_synth_room_and_errors(tmp_path, capsys):
+    from dynslam.cli import main
+
+    out = tmp_path / "room"
+    assert main(["synth", "room", str(out), "--frames", "2", "--scale", "0.25", "--texture", "repeated",
+                 "--movers", "1", "--seed", "3"]) == 0
+    assert len(TumSequence(out)) == 2
+    assert os.path.isfile(out / "scene_mesh.ply") and os.path.isfile(out / "movers" / "mover0.txt")
+    # A non-empty output folder and a bad frame count are one-line errors, exit status 1.
+    capsys.readouterr()
+    assert main(["synth", "room", str(out), "--frames", "2", "--scale", "0.25"]) == 1
+    assert "not empty" in capsys.readouterr().err
+    assert main(["synth", "room", str(tmp_path / "x"), "--frames", "0"]) == 1
+    assert "frames must be at least 1" in capsys.readouterr().err
+    assert main(["synth", "damage", str(out), str(tmp_path / "d"), "--start", "5"]) == 1
+    assert "outside the sequence" in capsys.readouterr().err
+    assert main(["synth", "people", str(out), str(tmp_path / "p"), "--cutout", str(out / "camera.yaml")]) == 1
+    assert "cut-out" in capsys.readouterr().err

@@ -9,7 +9,8 @@ Measures, in one run:
 3. `synth people` on a real TUM sequence for several seeds: speed, the rules (visible in >= half
    the frames, <= 35 % coverage), and whether the YOLO-FastestV2 model finds the inserted people:
    a person counts as found in a frame when a 'person' detection overlaps its visible box with
-   IoU >= 0.3; frames where some inserted person's visible box is >= 80 px tall are scored.
+   IoU >= 0.3; frames where some inserted person's visible box is >= 80 px tall are scored, and
+   separately the person instances of which >= 70 % of the silhouette is visible.
 
 Timings on the shared 2-core machine are pessimistic (other engineers run at the same time):
 compare the ratios, not the absolute numbers.
@@ -146,9 +147,9 @@ def bench_people(args, out_root: str) -> tuple[list[str], list[str]]:
                 box = np.array(q["visible_box"], float)
                 hit = bool(len(people_boxes)) and float(box_iou(box, people_boxes).max()) >= args.iou
                 hits.append(hit)
-                # "Whole person in view": the visible box is not cut by the image border.
-                x0, y0, x1, y1 = q["visible_box"]
-                whole = x0 > 0 and y0 > 0 and x1 < seq.intrinsics.width and y1 < seq.intrinsics.height
+                # "Mostly visible": >= 70 % of the silhouette shows (little cut by the border,
+                # the desk or the others); the rest are torsos or legs only.
+                whole = q.get("visible_part", 0.0) >= 0.7
                 full += whole
                 full_found += whole and hit
             frames += 1
@@ -212,7 +213,7 @@ def main(argv=None) -> int:
         print("\n".join(rows))
         print()
         print(f"| seed | frames with a person >= {args.min_height:.0f} px | frames with a detected person | "
-              "person instances | instances detected | instances wholly in view | of those detected | "
+              "person instances | instances detected | instances >= 70 % visible | of those detected | "
               "detector ms/frame |")
         print("|---|---|---|---|---|---|---|---|")
         print("\n".join(det_rows))
