@@ -151,8 +151,10 @@ def _furniture_along(rng, start: np.ndarray, direction: np.ndarray, inward: np.n
             break
         d = rng.uniform(0.35, band - 0.12)
         h = rng.choice([rng.uniform(0.4, 0.8), rng.uniform(0.7, 1.1), rng.uniform(1.4, 2.1)])
-        yaw = wall_yaw + math.radians(rng.uniform(-6, 6))
-        gap = rng.uniform(0.03, 0.1)
+        tilt = math.radians(rng.uniform(-6, 6))
+        yaw = wall_yaw + tilt
+        # Turned boxes keep their back corners off the wall (not through it).
+        gap = rng.uniform(0.03, 0.1) + 0.5 * w * abs(math.sin(tilt)) + 0.5 * d * (1 - math.cos(tilt))
         centre_xy = start + direction * (s + w / 2) + inward * (gap + d / 2)
         half = np.array([w / 2, d / 2, h / 2])
         v, f = box_mesh(half)
