@@ -22,9 +22,16 @@ Sigma = 1/n sum_i w_i r_i r_i^T (for one residual this is ICRA's sigma^2 update 
 
     (sum_i J_i^T w_i Sigma^-1 J_i + Lambda) delta = -(sum_i J_i^T w_i Sigma^-1 r_i + Lambda e_prior)
 
-(ICRA Sec. IV-C, eqs. 19-21 with the motion prior), applied as T_cur_ref <- exp(delta) T_cur_ref,
-coarse to fine over image pyramids (ICRA Sec. IV-D). Lambda is the information of the
-constant-velocity motion prior around T_init (``odometry.prior_sigma_*``).
+(the ICRA paper's normal equations with its motion prior added), applied as
+T_cur_ref <- exp(delta) T_cur_ref, coarse to fine over image pyramids. A step that raises the
+robust cost is undone and ends the level. Lambda is the information of the constant-velocity
+motion prior around T_init (``odometry.prior_sigma_*``). The per-pixel work runs in one numba
+kernel (``_dvo_linearize``; the plain-Python function is the reference the tests compare with).
+
+Options beyond the papers (off by default, see OdometryConfig): an affine brightness model
+(``odometry.brightness``), depth noise growing with Z^2 (``odometry.depth_noise``), and a depth
+camera captured at another instant than the colour one (``prepare(..., T_color_depth)``, set by
+the Tracker when ``odometry.sync_depth``).
 
 Masked (dynamic) pixels never enter the cost: they are never selected as reference pixels,
 and a warped point whose bilinear footprint, or the support of the gradients there, touches a
