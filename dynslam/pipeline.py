@@ -551,13 +551,20 @@ class Pipeline:
 
 
 def run_sequence(sequence_path: str, out_dir: str, cfg: DynSlamConfig, max_frames: int | None = None,
-                 save_masks: bool = False, resume: bool = False, progress: bool = False) -> dict:
-    """Library entry point of `dynslam run`: open, (resume,) run, return the summary."""
+                 save_masks: bool = False, resume: bool = False, progress: bool = False,
+                 overwrite: bool = False) -> dict:
+    """Library entry point of `dynslam run`: check the input, prepare the folder, (resume,) run.
+
+    The sequence is opened and checked BEFORE the run folder is touched, so bad input leaves
+    no empty or half-made run folder behind.
+    """
+    from dynslam.io.run_folder import prepare_run_folder
     from dynslam.io.tum import validate_sequence
 
     seq = open_sequence(sequence_path, cfg)
     # Fail in a second, not after an hour: list files, files present, first frame's sizes, ground truth.
     check = validate_sequence(seq, check_images="first", on_bad_frame=cfg.input.on_bad_frame)
+    prepare_run_folder(out_dir, overwrite=overwrite, resume=resume)
     for text in check.warnings:
         log.warning(text)
     if check.bad_frames:

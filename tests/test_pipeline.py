@@ -15,7 +15,6 @@ import pytest
 
 from dynslam.config import load_config
 from dynslam.errors import DynSlamError
-from dynslam.io.run_folder import prepare_run_folder
 from dynslam.io.tum import read_trajectory
 from dynslam.pipeline import Pipeline, open_sequence, run_sequence
 
@@ -34,8 +33,7 @@ def room(tmp_path_factory):
 
 def _run(seq, out, overrides, **kw):
     cfg = load_config(None, FAST + overrides)
-    prepare_run_folder(out, overwrite=True)
-    return run_sequence(seq, out, cfg, **kw)
+    return run_sequence(seq, out, cfg, overwrite=True, **kw)
 
 
 def test_groundtruth_poses_give_zero_ate_and_valid_outputs(room, tmp_path):
@@ -101,7 +99,6 @@ def test_interrupted_run_resumes_to_the_same_trajectory(room, tmp_path, monkeypa
     # What the interrupted run wrote is valid: its trajectory so far reads back.
     assert len(read_trajectory(os.path.join(part, "trajectory.txt"))) == 26
     cfg = load_config(None, FAST + overrides)
-    prepare_run_folder(part, resume=True)
     run_sequence(room, part, cfg, resume=True)
     a = read_trajectory(os.path.join(full, "trajectory.txt"))
     b = read_trajectory(os.path.join(part, "trajectory.txt"))
@@ -181,6 +178,7 @@ def test_cli_errors_are_one_line(room, tmp_path):
         (cmd + ["--out", str(tmp_path / "x"), "--set", "mapping.voxel_size=-1"], 1, "minimum"),
         ([sys.executable, "-m", "dynslam", "run", str(tmp_path / "nope"), "--out", str(tmp_path / "y")], 1,
          "sequence folder not found"),
+        ([sys.executable, "-m", "dynslam", "run", str(foreign), "--out", str(tmp_path / "z")], 1, "rgb.txt"),
         ([sys.executable, "-m", "dynslam", "run", room], 2, "--out"),
     ]
     for argv, code, text in cases:
@@ -191,6 +189,8 @@ def test_cli_errors_are_one_line(room, tmp_path):
         if code == 1:
             assert len(p.stderr.strip().splitlines()) == 1, p.stderr
     assert (foreign / "thesis.tex").read_text() == "keep me"
+    # Bad input is found before the run folder is made: nothing is left behind.
+    assert not (tmp_path / "y").exists() and not (tmp_path / "z").exists()
 
 
 def test_open_sequence_uses_input_config(room):

@@ -27,7 +27,6 @@ def run(args) -> int:
     from dynslam.cli.common import print_summary, setup_logging
     from dynslam.config import load_config
     from dynslam.errors import ConfigError, OutputError
-    from dynslam.io.run_folder import prepare_run_folder
     from dynslam.pipeline import run_sequence
     from dynslam.synth import generate_room
 
@@ -39,10 +38,11 @@ def run(args) -> int:
     if os.path.isdir(seq_dir) and os.listdir(seq_dir) and not args.overwrite:
         raise OutputError(f"{os.path.abspath(seq_dir)}: an earlier demo is there (pass --overwrite or another --out)")
     cfg = load_config(None, ["masking.mode=motion", *args.overrides])
-    prepare_run_folder(run_dir, overwrite=args.overwrite)
+    if os.path.isdir(run_dir) and os.listdir(run_dir) and not args.overwrite:
+        raise OutputError(f"{os.path.abspath(run_dir)}: an earlier demo run is there (pass --overwrite or another --out)")
     print(f"generating {args.frames} frames of a synthetic room with {args.movers} moving objects ...", flush=True)
     generate_room(seq_dir, frames=args.frames, loop=True, movers=args.movers, seed=args.seed, overwrite=True)
     print(f"sequence: {os.path.abspath(seq_dir)}", flush=True)
-    summary = run_sequence(seq_dir, run_dir, cfg, progress=sys.stderr.isatty())
+    summary = run_sequence(seq_dir, run_dir, cfg, progress=sys.stderr.isatty(), overwrite=args.overwrite)
     print_summary(run_dir, summary)
     return 0

@@ -38,16 +38,15 @@ def run(args) -> int:
     from dynslam.cli.common import print_summary, setup_logging
     from dynslam.config import load_config
     from dynslam.errors import ConfigError
-    from dynslam.io.run_folder import prepare_run_folder
     from dynslam.pipeline import run_sequence
 
     if args.max_frames is not None and args.max_frames < 1:
         raise ConfigError(f"--max-frames {args.max_frames}: expected a positive number of frames")
     setup_logging(args.quiet)
     cfg = load_config(args.config, args.overrides)
-    prepare_run_folder(args.out, overwrite=args.overwrite, resume=args.resume)
     summary = run_sequence(args.sequence, args.out, cfg, max_frames=args.max_frames, save_masks=args.save_masks,
-                           resume=args.resume, progress=not args.quiet and sys.stderr.isatty())
+                           resume=args.resume, overwrite=args.overwrite,
+                           progress=not args.quiet and sys.stderr.isatty())
     if not args.quiet:
         print_summary(args.out, summary)
     return 0
