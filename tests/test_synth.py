@@ -279,7 +279,10 @@ def test_people_rules_hold_and_json_matches(people_run):
         assert 1.5 <= p["height_m"] <= 1.95
         # Upright on the floor (z = 0): bottom corners at z ~ 0 (gait bob < 3 cm), top at the height.
         for f in info["frames"]:
-            c = np.array(next(q["corners_world"] for q in f["people"] if q["id"] == k))
+            q = next(q for q in f["people"] if q["id"] == k)
+            assert q["visible_part"] is None or 0.0 <= q["visible_part"] <= 1.0
+            assert (q["visible_box"] is None) == (q["coverage"] == 0.0)
+            c = np.array(q["corners_world"])
             assert np.all(np.abs(c[2:, 2]) < 0.03)
             assert np.allclose(c[:2, 2] - c[2:, 2][::-1], p["height_m"], atol=1e-5)
     # The original ground truth is copied byte for byte.

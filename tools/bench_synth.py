@@ -149,7 +149,7 @@ def bench_people(args, out_root: str) -> tuple[list[str], list[str]]:
                 hits.append(hit)
                 # "Mostly visible": >= 70 % of the silhouette shows (little cut by the border,
                 # the desk or the others); the rest are torsos or legs only.
-                whole = q.get("visible_part", 0.0) >= 0.7
+                whole = (q.get("visible_part") or 0.0) >= 0.7
                 full += whole
                 full_found += whole and hit
             frames += 1

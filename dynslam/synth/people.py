@@ -206,6 +206,20 @@ def occluder_depth(depth: np.ndarray) -> np.ndarray:
     return np.where(valid, depth, by_label[labels]).astype(np.float32)
 
 
+def _silhouette_area(corners: np.ndarray, T_world_cam: np.ndarray, cam: CameraIntrinsics,
+                     fill: float) -> float | None:
+    """Approximate image area (px) of the whole silhouette, inside the image or not: the area of
+    the projected quad (shoelace formula) times the cut-out's silhouette share. None when a
+    corner is behind the camera."""
+    c = (corners - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
+    if np.any(c[:, 2] <= 0.05):
+        return None
+    u = cam.fx * c[:, 0] / c[:, 2] + cam.cx
+    v = cam.fy * c[:, 1] / c[:, 2] + cam.cy
+    area = 0.5 * abs(float(np.dot(u, np.roll(v, -1)) - np.dot(v, np.roll(u, -1))))
+    return area * fill
+
+
 def _visible(layer_depth: np.ndarray, occluder: np.ndarray) -> np.ndarray:
     """Person pixels in front of the real scene (``occluder`` = occluder_depth of the frame)."""
     return np.isfinite(layer_depth) & ((occluder <= 0) | (layer_depth < occluder))
@@ -445,6 +459,7 @@ def insert_people(src, out_dir, people: int = 1, seed: int = 0, cutouts: list[st
     writer = SequenceWriter(out_dir, cam, with_masks=True)
     rays = _pixel_rays(cam)
     t0 = seq.timestamps[0]
+    fill = [float(np.mean(c[..., 3] >= 0.5)) for c in images]  # silhouette share of each cut-out
     frames_json = []
     visible_count = np.zeros(people, int)
     max_cov = np.zeros(people)
@@ -475,11 +490,14 @@ def insert_people(src, out_dir, people: int = 1, seed: int = 0, cutouts: list[st
                 if own.any():
                     ys, xs = np.nonzero(own)
                     box = [int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1]
-                silhouette = float(ly.alpha.sum())
-                entry["people"].append({"id": p.id, "corners_world": p.corners(t, poses[i][:3, 3]).round(6).tolist(),
+                corners = p.corners(t, poses[i][:3, 3])
+                silhouette = _silhouette_area(corners, poses[i], cam, fill[p.cutout])
+                entry["people"].append({"id": p.id, "corners_world": corners.round(6).tolist(),
                                         "coverage": round(cov, 6), "visible_box": box,
-                                        # visible share of the silhouette that falls inside the image
-                                        "visible_part": round(float(own.sum()) / silhouette, 4) if silhouette else 0.0})
+                                        # visible share of the whole silhouette (in or out of the
+                                        # image); null when the person is partly behind the camera
+                                        "visible_part": (round(min(1.0, float(own.sum()) / silhouette), 4)
+                                                         if silhouette else None)})
             if mask.any():
                 # Sensor model on the people's box only (it is per pixel plus 4-neighbour edges).
                 ys, xs = np.nonzero(mask)
