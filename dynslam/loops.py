@@ -352,6 +352,7 @@ class LoopDetector:
         self._accepted: set[tuple[int, int]] = set()
         self.last_timing: dict = {}
         self.bow_ms = 0.0
+        self.bow_cpu_ms = 0.0
 
     def __len__(self) -> int:
         return len(self._ids)
@@ -450,16 +451,17 @@ class LoopDetector:
         if self.vocabulary is None:
             self._train_if_ready()
             return result
-        t_bow = time.perf_counter()
+        t_bow, c_bow = time.perf_counter(), time.process_time()
         self._index_keyframe(kid)
         self.bow_ms = (time.perf_counter() - t_bow) * 1e3
+        self.bow_cpu_ms = (time.process_time() - c_bow) * 1e3
         # Hypotheses older than the consistency window can no longer be confirmed.
         self._hypotheses = [h for h in self._hypotheses
                             if self._row[kid] - self._row[h["j"]] <= self.cfg.consistency_window]
         verified = []
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         candidates = self._candidates(kid)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         for i, score in candidates:
             loop, reason = self._verify(i, kid, refine)
             if loop is None:
@@ -467,7 +469,8 @@ class LoopDetector:
             else:
                 verified.append(loop)
         self.last_timing = {"retrieval_ms": (t1 - t0) * 1e3, "verification_ms": (time.perf_counter() - t1) * 1e3,
-                            "candidates": len(candidates)}
+                            "retrieval_cpu_ms": (c1 - c0) * 1e3,
+                            "verification_cpu_ms": (time.process_time() - c1) * 1e3, "candidates": len(candidates)}
         new_hyp = []
         for loop in verified:
             h = {"i": loop.i, "j": loop.j, "T": loop.T_i_j, "loop": loop, "confirmed": False}

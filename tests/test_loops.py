@@ -83,12 +83,18 @@ def test_point_information_matches_numeric_hessian(rng):
     assert np.allclose(H, A, rtol=1e-5, atol=1e-9 * np.abs(A).max())
 
 
-def test_loops_on_real_frames_match_ground_truth(rpy_keyframes):
+@pytest.fixture(scope="module")
+def rpy_run(rpy_keyframes):
+    """One detector run over the fr1_rpy keyframes: (detector, results per keyframe)."""
     _, kfs = rpy_keyframes
     det = LoopDetector(LoopConfig(skip_recent=8), _cam(rpy_keyframes))
-    accepted = []
-    for kf in kfs:
-        accepted += det.add_keyframe(kf).accepted
+    return det, [det.add_keyframe(kf) for kf in kfs]
+
+
+def test_loops_on_real_frames_match_ground_truth(rpy_keyframes, rpy_run):
+    _, kfs = rpy_keyframes
+    det, results = rpy_run
+    accepted = [loop for r in results for loop in r.accepted]
     assert len(accepted) >= 10
     errors = []
     for loop in accepted:
@@ -145,11 +151,10 @@ def test_features_avoid_masked_pixels(rpy_keyframes):
         det.features(frame, mask[:10])
 
 
-def test_resume_gives_same_loops(rpy_keyframes):
+def test_resume_gives_same_loops(rpy_keyframes, rpy_run):
     _, kfs = rpy_keyframes
     cfg = LoopConfig(skip_recent=8)
-    full = LoopDetector(cfg, _cam(rpy_keyframes))
-    ref = [full.add_keyframe(kf).to_dict() for kf in kfs]
+    ref = [r.to_dict() for r in rpy_run[1]]
     half = LoopDetector(cfg, _cam(rpy_keyframes))
     out = [half.add_keyframe(kf).to_dict() for kf in kfs[:25]]
     resumed = LoopDetector(cfg, _cam(rpy_keyframes))

@@ -221,24 +221,38 @@ def part_speed(args) -> None:
     meas, info = simulate_odometry(gt, rng)
     loops = simulate_loops(gt, rng, every=5)
     times: list[float] = []
-    build_graph(BackendConfig(), gt, meas, info, loops, times=times)
-    t = np.array(times) * 1e3
-    last = t[-100:]
-    print(f"\nBack end at {n} keyframes ({len(loops)} loops, 3 laps)\n")
-    print("| measure | ms |")
-    print("|---|---|")
-    print(f"| update, mean over all keyframes | {t.mean():.2f} |")
-    print(f"| update, mean over the last 100 keyframes | {last.mean():.2f} |")
-    print(f"| update, median / 95th percentile / max | {np.median(t):.2f} / {np.percentile(t, 95):.2f} / {t.max():.1f} |")
+    cpu: list[float] = []
+    graph, _ = build_graph(BackendConfig(), gt, meas, info, loops, times=times, cpu_times=cpu)
+    # Peer: a batch Levenberg-Marquardt solve of the same graph (what re-solving from scratch
+    # per keyframe would cost at the end).
+    t0, c0 = time.perf_counter(), time.process_time()
+    graph.batch_solve()
+    lm_wall, lm_cpu = (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
+    print(f"\nBack end at {n} keyframes ({len(loops)} loops, 3 laps): per-keyframe update()\n")
+    print("| measure | wall ms | CPU ms (this process) |")
+    print("|---|---|---|")
+    for name, sel in (("mean over all keyframes", slice(None)), ("mean over the last 100 keyframes", slice(-100, None))):
+        print(f"| {name} | {1e3 * np.mean(times[sel]):.2f} | {1e3 * np.mean(cpu[sel]):.2f} |")
+    for name, fn in (("median", np.median), ("95th percentile", lambda a: np.percentile(a, 95)), ("max", np.max)):
+        print(f"| {name} | {1e3 * fn(times):.2f} | {1e3 * fn(cpu):.2f} |")
+    print(f"| peer: one batch LM solve of the final graph | {lm_wall:.1f} | {lm_cpu:.1f} |")
 
     poses, feats = synthetic_place_features(n, rng)
     cam = CameraIntrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
     det = LoopDetector(LoopConfig(), cam)
     retr, ver, bow, found = [], [], [], 0
+    cpu_stage = {"bow": [], "retrieval": [], "verification": []}
+    cpu_q = []
     for k, (T, f) in enumerate(zip(poses, feats)):
+        c0 = time.process_time()
         r = det.add_features(k, f, T, float(k))
+        cq = (time.process_time() - c0) * 1e3
         found += len(r.accepted)
         if det.last_timing:
+            cpu_q.append(cq)
+            cpu_stage["bow"].append(det.bow_cpu_ms)
+            cpu_stage["retrieval"].append(det.last_timing["retrieval_cpu_ms"])
+            cpu_stage["verification"].append(det.last_timing["verification_cpu_ms"])
             retr.append(det.last_timing["retrieval_ms"])
             ver.append(det.last_timing["verification_ms"])
             bow.append(det.bow_ms)
@@ -255,22 +269,26 @@ def part_speed(args) -> None:
     v_last = np.array(ver[-100:])
     print(f"\nLoop query at {n} keyframes (synthetic descriptors, {feats[-1].desc.shape[0]} per keyframe, "
           f"vocabulary {det.vocabulary.size} words; {found} loops accepted)\n")
-    print("| measure (last 100 keyframes) | ms |")
-    print("|---|---|")
-    print(f"| words + index insert | {b_last.mean():.2f} |")
-    print(f"| retrieval (inverted-index scores, candidates) | {r_last.mean():.2f} |")
-    print(f"| verification of <= {det.cfg.candidates} candidates (match + RANSAC) | {v_last.mean():.2f} |")
-    print(f"| query total (words + retrieval + verification) | {(b_last + r_last + v_last).mean():.2f} |")
-    print(f"| peer: brute-force kNN matching against every keyframe | {brute:.1f} |")
-    print(f"| ratio peer / query total | {brute / (b_last + r_last + v_last).mean():.0f}x |")
+    c = {k: np.mean(v[-100:]) for k, v in cpu_stage.items()}
+    n_cand = det.cfg.candidates + det.cfg.proximity_candidates
+    print("| measure (mean of the last 100 keyframes) | wall ms | CPU ms (this process) |")
+    print("|---|---|---|")
+    print(f"| words + index insert | {b_last.mean():.2f} | {c['bow']:.2f} |")
+    print(f"| retrieval (inverted-index scores + proximity, candidates) | {r_last.mean():.2f} | {c['retrieval']:.2f} |")
+    print(f"| verification of <= {n_cand} candidates (match + RANSAC) | {v_last.mean():.2f} | {c['verification']:.2f} |")
+    print(f"| query total | {(b_last + r_last + v_last).mean():.2f} | {np.mean(cpu_q[-100:]):.2f} |")
+    print(f"| peer: brute-force kNN matching against every keyframe (one query) | {brute:.1f} | |")
+    print(f"| ratio peer / query total (wall) | {brute / (b_last + r_last + v_last).mean():.0f}x | |")
 
 
-def run_with_detector(seq, idx, gtk, meas, info, backend_cfg, loop_cfg, use_loops: bool, masks: bool = True):
+def run_with_detector(seq, idx, gtk, meas, info, backend_cfg, loop_cfg, use_loops: bool, masks: bool = True,
+                      inject: LoopConstraint | None = None):
     """The pipeline's keyframe loop with simulated odometry: graph, loop detector on the images.
 
     The detector sees each keyframe at its current estimate (the optimised previous keyframe
     composed with the odometry) and gets the optimised poses back after each update, as the
-    pipeline does. Returns (poses (N, 4, 4), accepted loops, rejected count, add_keyframe ms).
+    pipeline does. ``inject``: a (false) loop given to the graph as if the detector had accepted
+    it. Returns (poses (N, 4, 4), accepted loops, rejected count, add_keyframe ms).
     """
     import os
 
@@ -301,6 +319,8 @@ def run_with_detector(seq, idx, gtk, meas, info, backend_cfg, loop_cfg, use_loop
             for loop in r.accepted:
                 graph.add_loop(loop)
                 accepted.append(loop)
+        if inject is not None and inject.j == n:
+            graph.add_loop(inject)
         est = graph.update()
         if det is not None:
             det.update_poses(est)
@@ -319,9 +339,10 @@ def part_synth(args) -> None:
 
     print(f"\nRendered sequences, keyframe every {args.every} frames (loop detection on the images; "
           "simulated drifting odometry)\n")
-    print("| sequence | odometry seed | keyframes | ATE loops off (m) | ATE loops on (m) | ratio | accepted loops |"
-          " false accepted | rejected candidates | mean add_keyframe (ms) |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| sequence | odometry seed | keyframes | ATE loops off (m) | ATE loops on (m) | on / off | accepted loops |"
+          " false accepted | rejected candidates | ATE + injected false loop (its error) | injected / on |"
+          " mean add_keyframe (ms) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for folder in args.sequences:
         seq = TumSequence(folder)
         gt, valid = seq.groundtruth_at()
@@ -336,9 +357,16 @@ def part_synth(args) -> None:
             for loop in loops:
                 e = inverse(inverse(gtk[loop.i]) @ gtk[loop.j]) @ loop.T_i_j
                 false += int(np.linalg.norm(e[:3, 3]) > 0.2 or np.degrees(rotation_angle(e[:3, :3])) > 10)
-            a0, a1 = position_ate(gtk, off), position_ate(gtk, on)
+            # A false loop on purpose: keyframe 2N/3 "is back at" keyframe N/3 (metres away).
+            n = len(idx)
+            wrong = LoopConstraint(n // 3, 2 * n // 3, np.eye(4), np.diag([1 / 0.003**2] * 3 + [1 / 0.01**2] * 3), 60)
+            bad, _, _, _ = run_with_detector(seq, idx, gtk, meas, info, BackendConfig(), LoopConfig(), True,
+                                             inject=wrong)
+            a0, a1, a2 = position_ate(gtk, off), position_ate(gtk, on), position_ate(gtk, bad)
+            gap = np.linalg.norm(gtk[n // 3][:3, 3] - gtk[2 * n // 3][:3, 3])
             print(f"| {os.path.basename(os.path.normpath(folder))} | {oseed} | {len(idx)} | {a0:.3f} | {a1:.3f} | "
-                  f"{a1 / a0:.2f} | {len(loops)} | {false} | {rejected} | {np.mean(ms):.1f} |", flush=True)
+                  f"{a1 / a0:.2f} | {len(loops)} | {false} | {rejected} | {a2:.3f} ({gap:.1f} m) | {a2 / a1:.2f} | "
+                  f"{np.mean(ms):.1f} |", flush=True)
 
 
 def main(argv=None) -> int:
