@@ -139,7 +139,7 @@ class KeyframeConfig:
     min_valid_fraction: float = _f(0.45, "new keyframe when fewer reference pixels than this still match",
                                    min=0.0, max=1.0)
     max_frames: int = _f(60, "new keyframe at least every this many frames", min=1)
-    max_residual: float = _f(0.09, "new keyframe when the odometry residual (robust photometric scale, intensity "
+    max_residual: float = _f(0.07, "new keyframe when the odometry residual (robust photometric scale, intensity "
                                    "0..1) exceeds this (0 = off)", min=0.0)
     reset_after_lost: int = _f(30, "after this many lost frames in a row, start a new keyframe at the last pose "
                                    "(0 = keep trying the old keyframe forever)", min=0)
