@@ -4,8 +4,7 @@
 What a user would get from Open3D alone (open3d-cpu 0.19) on the same frames: each frame is
 aligned to the previous one (frame to frame) or to the current keyframe (frame to keyframe,
 new keyframe when the fitness drops or the camera moved) with
-`o3d.t.pipelines.odometry.rgbd_odometry_multi_scale` (Hybrid photometric + geometric, three
-scales), poses are chained, and every --fuse-every-th frame is integrated into a
+`o3d.t.pipelines.odometry.rgbd_odometry_multi_scale` (point-to-plane by default, three scales), poses are chained, and every --fuse-every-th frame is integrated into a
 `o3d.t.geometry.VoxelBlockGrid` TSDF at the chained pose. Nothing is masked (Open3D has no notion
 of dynamic objects) unless masks="truth" (the sequence's masks/, an upper bound). Frames are read
 with dynslam.io.TumSequence and reading is timed apart from odometry and fusion.
@@ -26,14 +25,16 @@ _INITIAL_BLOCKS = 20000
 _DEPTH_UNITS = 5000.0  # 16-bit depth units per metre handed to the TSDF (TUM's factor)
 
 
-def run_open3d_baseline(sequence: str, max_frames: int | None = None, mode: str = "f2f", method: str = "hybrid",
+def run_open3d_baseline(sequence: str, max_frames: int | None = None, mode: str = "f2f", method: str = "point2plane",
                         voxel_size: float = 0.02, depth_max: float = 4.0, fuse_every: int = 1,
                         masks: str = "none", keyframe_fitness: float = 0.7, keyframe_translation: float = 0.1,
                         keyframe_rotation_deg: float = 8.0) -> dict:
     """Run the Open3D peer on a TUM-layout sequence.
 
     mode: "f2f" (each frame against the previous one) or "f2kf" (against the current keyframe).
-    method: Open3D odometry method, "hybrid" | "intensity" | "point2plane".
+    method: Open3D odometry method, "point2plane" (default: Open3D's most accurate on freiburg1_rpy,
+    ATE 0.095 m over 120 frames vs 0.19 m for hybrid and 0.18 m for intensity, measured here) |
+    "hybrid" | "intensity".
     Returns dict: trajectory (dynslam.types.Trajectory, T_world_cam, first frame = identity),
     frames, ms (per-frame arrays, milliseconds: read, odometry, fusion, total wall time, and cpu =
     process CPU time, which the other jobs on a shared machine inflate far less than wall time), failures (frames whose odometry
@@ -131,7 +132,7 @@ def _parse(argv):
     p.add_argument("sequence", metavar="SEQUENCE", help="TUM-layout sequence folder")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
     p.add_argument("--mode", choices=("f2f", "f2kf"), default="f2f", help="frame to frame or frame to keyframe")
-    p.add_argument("--method", choices=("hybrid", "intensity", "point2plane"), default="hybrid")
+    p.add_argument("--method", choices=("point2plane", "hybrid", "intensity"), default="point2plane")
     p.add_argument("--voxel-size", type=float, default=0.02, help="TSDF voxel (m), as dynslam's mapping default")
     p.add_argument("--fuse-every", type=int, default=1, help="fuse every Nth frame (default every frame)")
     p.add_argument("--masks", choices=("none", "truth"), default="none", help="mask the true movers' depth")

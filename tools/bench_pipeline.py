@@ -6,7 +6,8 @@ For each seed: `synth people` (2 walking people) into a copy of freiburg1_rpy (g
   1. dynslam (dynslam.pipeline.Pipeline) with the YOLO-FastestV2 detector on every frame and
      semantic+motion masking (configs/semantic.yaml, the model path made absolute);
   2. the peer: Open3D's tensor RGB-D odometry + VoxelBlockGrid TSDF fusion of every frame
-     (tools/baseline_open3d.py, frame to frame, unmasked; and with the true masks as a reference).
+     (tools/baseline_open3d.py, frame to frame, point-to-plane, unmasked; and with the true masks as
+     a reference).
 It prints markdown tables: frames/s (wall), CPU ms per frame (the whole process, and dynslam's main
 thread vs its reader/detector thread), ATE, the ratios to Open3D, the load average during each
 run (the machine is shared: wall-clock figures are pessimistic), and dynslam's per-stage
@@ -70,7 +71,7 @@ def run_dynslam(seq: str, out_dir: str, cfg, max_frames: int | None) -> dict:
     return run_measured(seq, out_dir, cfg, max_frames=max_frames, sample_s=0.5)
 
 
-def run_peer(seq: str, max_frames: int | None, masks: str) -> dict:
+def run_peer(seq: str, max_frames: int | None, masks: str, method: str = "point2plane") -> dict:
     from baseline_open3d import run_open3d_baseline
 
     from dynslam.evaluation import ate
@@ -78,7 +79,7 @@ def run_peer(seq: str, max_frames: int | None, masks: str) -> dict:
 
     load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
-    r = run_open3d_baseline(seq, max_frames, mode="f2f", masks=masks)
+    r = run_open3d_baseline(seq, max_frames, mode="f2f", method=method, masks=masks)
     r["wall_s"] = time.perf_counter() - t0
     r["load"] = (load0, os.getloadavg()[0])
     r["ate"] = ate(TumSequence(seq).groundtruth, r["trajectory"], align="se3").rmse
@@ -107,6 +108,8 @@ def _parse(argv):
                    help="dynslam config (default configs/semantic.yaml; its model path is made absolute)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra config override")
     p.add_argument("--no-peer", action="store_true", help="skip the Open3D runs")
+    p.add_argument("--peer-method", choices=("point2plane", "hybrid", "intensity"), default="point2plane",
+                   help="Open3D odometry method of the peer (default point2plane, its best on fr1_rpy)")
     return p.parse_args(argv)
 
 
@@ -127,18 +130,19 @@ def main(argv=None) -> int:
             seq = make_people(src, os.path.join(args.work, f"people{args.people}_s{seed}"), seed, args.people,
                               cutouts)
             d = run_dynslam(seq, os.path.join(args.work, f"run_s{seed}"), cfg, args.max_frames)
-            peers = {} if args.no_peer else {m: run_peer(seq, args.max_frames, m) for m in ("none", "truth")}
+            peers = {} if args.no_peer else {m: run_peer(seq, args.max_frames, m, args.peer_method)
+                                             for m in ("none", "truth")}
             rows.append((seed, d, peers))
             stage_tables.append((seed, d))
     except DynSlamError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     print(f"dynslam config: {args.config} + {' '.join(semantic_overrides(root) + args.set)}\n")
-    print(markdown_tables(rows, stage_tables))
+    print(markdown_tables(rows, stage_tables, args.peer_method))
     return 0
 
 
-def markdown_tables(rows, stage_tables) -> str:
+def markdown_tables(rows, stage_tables, peer_method: str = "point2plane") -> str:
     out = ["| seed | system | frames | frames/s (wall) | CPU ms/frame | main / other threads CPU ms | "
            "CPU-bound frames/s (est.) | ATE rmse (m) | load avg (1 min) |",
            "|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
@@ -155,7 +159,8 @@ def markdown_tables(rows, stage_tables) -> str:
                    f"{s.get('ate_rmse', float('nan')):.4f} | {load.mean():.1f} |")
         for masks, p in peers.items():
             pf = p["frames"] / p["wall_s"]
-            label = "Open3D f2f odometry + TSDF, " + ("unmasked" if masks == "none" else "true masks (reference)")
+            label = (f"Open3D f2f {peer_method} odometry + TSDF, "
+                     + ("unmasked" if masks == "none" else "true masks (reference)"))
             pcpu = float(p["ms"]["cpu"].mean())
             out.append(f"| {seed} | {label} | {p['frames']} | {pf:.2f} | {pcpu:.0f} | - | {1000.0 / pcpu:.1f} | "
                        f"{p['ate']:.4f} | {np.mean(p['load']):.1f} |")
