@@ -77,6 +77,26 @@ def bench_room(args, out_root: str) -> list[str]:
     return rows
 
 
+def bench_long(args, out_root: str) -> list[str]:
+    """Resident memory while a long looping room streams to disk (it must stay flat)."""
+    from dynslam.synth.room import generate_room
+
+    marks = []
+    t0 = time.perf_counter()
+    step = max(1, args.long // 8)
+
+    def progress(done, total):
+        if done == 50 or done % step == 0:
+            marks.append((done, rss_mb(), time.perf_counter() - t0))
+
+    generate_room(os.path.join(out_root, "room_long"), frames=args.long, loop=True, movers=3, seed=args.seed,
+                  scale=args.long_scale, progress=progress)
+    rows = [f"| {d} | {r:.1f} | {t:.0f} |" for d, r, t in marks]
+    rows.append(f"| growth frame 50 -> {marks[-1][0]} | {marks[-1][1] - marks[0][1]:+.1f} MB "
+                f"({1024 * (marks[-1][1] - marks[0][1]) / max(marks[-1][0] - 50, 1):.2f} KB/frame) | |")
+    return rows
+
+
 def image_stats(folder: str, every: int = 1) -> dict:
     import cv2
 
@@ -180,6 +200,9 @@ def main(argv=None) -> int:
     ap.add_argument("--min-height", type=float, default=80.0, help="score frames with a person this tall (px)")
     ap.add_argument("--iou", type=float, default=0.3, help="IoU for a detection to match an inserted person")
     ap.add_argument("--score", type=float, default=0.25, help="detector score threshold (default 0.25)")
+    ap.add_argument("--long", type=int, default=0, metavar="N",
+                    help="also stream an N-frame looping room and sample resident memory (default off)")
+    ap.add_argument("--long-scale", type=float, default=0.125, help="image scale of the --long run (default 1/8)")
     ap.add_argument("--skip-room", action="store_true")
     ap.add_argument("--skip-people", action="store_true")
     ap.add_argument("--keep", metavar="DIR", help="write the sequences here (default: a temporary folder)")
@@ -205,6 +228,11 @@ def main(argv=None) -> int:
                   f"{s['valid']:.3f} |")
         print(f"| real fr1_rpy (peer) | {real['frames']} | {real['orb']:.0f} | {real['cells']:.2f} | "
               f"{real['grad']:.1f} | {real['valid']:.3f} |")
+        print()
+    if args.long:
+        print(f"| --long: frame | RSS MB | s since start |")
+        print("|---|---|---|")
+        print("\n".join(bench_long(args, root)))
         print()
     if not args.skip_people:
         rows, det_rows = bench_people(args, root)
