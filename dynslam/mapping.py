@@ -8,8 +8,14 @@ KinectFusion, Newcombe et al. ISMAR 2011, eq. 11-12). Open3D's ``VoxelBlockGrid`
 field in 8^3-voxel blocks allocated only where surfaces are seen (hash map, Niessner et al.,
 "Real-time 3D reconstruction at scale using voxel hashing", SIGGRAPH Asia 2013), so memory
 grows with the observed surface, not with the scene's bounding box. Open3D 0.19's
-VoxelBlockGrid integrates 640x480 frames 1.3-3x faster than its ScalableTSDFVolume here and
-gives access to the weights; see BENCHMARKS.md "Mapping (issue 7)".
+VoxelBlockGrid is about as fast as its legacy ScalableTSDFVolume (the peer in
+tools/bench_mapping.py: 0.84-1.3x our time) and, unlike it, exposes the block list and the
+voxel buffers, which the free-space carving, the grid growth and the checkpoints below need.
+
+Free-space carving (``mapping.carve``): each keyframe also integrates the already mapped
+blocks it sees through, so a surface left by something that moved away without being masked
+is averaged towards free space and disappears once it has been seen free more often than
+occupied (see ``_with_free_space_blocks``).
 
 Loop closures move keyframe poses after they were fused. A TSDF cannot be moved after the
 fact, and Open3D has no de-integration, so the map keeps every keyframe's cleaned images
@@ -27,6 +33,7 @@ Use (the pipeline)::
     after each back-end update:   smap.update_poses({kf_id: T_world_kf, ...})
     at the end:                   smap.finalize(); smap.save(run_dir); smap.stats()
 
+Resume: ``state_dict()`` / ``load_state_dict()`` (compressed images, poses, integration order).
 Open3D types never leave this module: ``points()`` and ``mesh()`` return numpy arrays.
 """
 
