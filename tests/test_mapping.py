@@ -345,3 +345,15 @@ def test_free_space_carving_removes_an_unmasked_object_that_left():
     # Carving leaves the static room as accurate as before.
     d = distances_to(static, carved.points().positions)
     assert np.median(d) < 0.15 * VOXEL and len(d) > 0.9 * len(kept.points())
+
+
+def test_removed_keyframe_leaves_the_map(room_views):
+    _, views = room_views
+    smap = build(views[:3])
+    only_two = build(views[:2])
+    smap.remove_keyframe(2)
+    np.testing.assert_array_equal(np.sort(smap.points().positions, axis=0),
+                                  np.sort(only_two.points().positions, axis=0))
+    assert smap.stats()["keyframes"] == 2 and smap.stats()["refusions"] == 1
+    with pytest.raises(MappingError, match="never added"):
+        smap.remove_keyframe(2)
