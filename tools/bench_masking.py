@@ -20,7 +20,7 @@ the same run: the detector alone, and full-resolution GrabCut (5 iterations) fro
 every 20th frame (the naive way to turn boxes into masks).
 
 Example (the figures in BENCHMARKS.md):
-  OMP_NUM_THREADS=1 python tools/bench_masking.py --seeds 1 2 3 --work /tmp/bench_masking
+  OMP_NUM_THREADS=1 python tools/bench_masking.py --engine pipeline --seeds 1 2 3 --max-frames 100
 """
 
 from __future__ import annotations
@@ -57,14 +57,16 @@ def make_people_sequence(src: str, out: str, seed: int, n_people: int = 2, perso
     t0 = seq.timestamps[0]
     people = []
     for _ in range(n_people):
-        # Start 0.75..1.05 m in front of the first camera, within the central part of its view.
-        z = rng.uniform(0.75, 1.05)
+        # Start 0.7..1.0 m in front of the first camera, within the central part of its view.
+        z = rng.uniform(0.7, 1.0)
         p_cam = np.array([rng.uniform(-0.25, 0.25) * z, rng.uniform(-0.15, 0.1) * z, z, 1.0])
         p_world = (poses[0] @ p_cam)[:3]
         ang = rng.uniform(0, 2 * np.pi)
         direction = np.array([np.cos(ang), np.sin(ang), 0.0])  # mocap world: z up, so walk horizontally
-        people.append(dict(p=p_world, d=direction, amp=rng.uniform(0.15, 0.3), period=rng.uniform(3.0, 6.0),
-                           phase=rng.uniform(0, 2 * np.pi), height=rng.uniform(0.32, 0.42)))
+        # Billboard heights are scaled to the room: the desk scene is 0.8..2.5 m away, so a person in
+        # front of it, 300..500 px tall, covers 5..10 % of the image like a real person 2 m away.
+        people.append(dict(p=p_world, d=direction, amp=rng.uniform(0.2, 0.4), period=rng.uniform(2.5, 5.0),
+                           phase=rng.uniform(0, 2 * np.pi), height=rng.uniform(0.5, 0.7)))
     os.makedirs(os.path.join(out, "rgb"), exist_ok=True)
     os.makedirs(os.path.join(out, "depth"), exist_ok=True)
     os.makedirs(os.path.join(out, "masks"), exist_ok=True)
@@ -371,7 +373,7 @@ def main(argv=None) -> int:
                    help="use this dynamic sequence (with masks/) instead of making one (repeatable)")
     p.add_argument("--seeds", type=int, nargs="*", default=[1, 2, 3], help="seeds of the sequences made here")
     p.add_argument("--people", type=int, default=2, help="people per made sequence")
-    p.add_argument("--work", default="/tmp/bench_masking", help="folder for made sequences and runs (not the repo)")
+    p.add_argument("--work", default="/tmp/bench_masking2", help="folder for made sequences and runs (not the repo)")
     p.add_argument("--model", default=os.path.join(SHARED, "models", "yolo_fastestv2_onnx", "yolo-fastestv2_352.onnx"),
                    help="YOLO ONNX model for the semantic modes")
     p.add_argument("--modes", nargs="*", default=list(MODES), choices=MODES)
