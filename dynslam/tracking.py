@@ -156,7 +156,10 @@ class Tracker:
             self._lost_count += 1
             self._velocity = np.eye(4)
             limit = self.cfg.keyframes.reset_after_lost
-            if limit and self._lost_count >= limit:
+            # Never restart on a frame that cannot be tracked against (blank or depth-less, as
+            # when the sensor is covered): a keyframe there would make every later frame fail.
+            usable = np.count_nonzero(frame.depth) >= 0.1 * frame.depth.size
+            if limit and self._lost_count >= limit and usable:
                 # Start over at the last known pose; the edge says only "somewhere near".
                 edge_T = self._T_kf_last.copy()
                 step = self._start_keyframe(

@@ -130,13 +130,19 @@ def test_after_long_loss_a_new_keyframe_starts_with_an_unreliable_edge(sequence)
     tracker = Tracker(_cfg(reset_after_lost=2), CAM)
     steps = _track(tracker, frames[:3])
     out = []
-    for k in (3, 4):
+    for k in (3, 4):  # blind frames (no depth): lost, and never a keyframe to restart from
         blind = RGBDFrame(k, k / 30, frames[k].rgb, np.zeros_like(frames[k].depth))
         out.append(tracker.commit(blind, None, tracker.estimate(blind, None)))
-    assert out[0].lost and out[0].new_keyframe is None
-    assert out[1].lost and out[1].new_keyframe is not None and not out[1].edge.reliable
-    np.testing.assert_allclose(out[1].T_world_cam, steps[-1].T_world_cam)
-    assert np.linalg.eigvalsh(out[1].edge.information).max() < 10.0  # weak
+    assert all(s.lost and s.new_keyframe is None for s in out)
+    # A frame with depth that still cannot be tracked (noise): now the tracker restarts there.
+    rng = np.random.default_rng(5)
+    h, w = frames[5].depth.shape
+    noise = RGBDFrame(5, 5 / 30, rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+                      rng.uniform(0.5, 4.0, (h, w)).astype(np.float32))
+    step = tracker.commit(noise, None, tracker.estimate(noise, None))
+    assert step.lost and step.new_keyframe is not None and not step.edge.reliable
+    np.testing.assert_allclose(step.T_world_cam, steps[-1].T_world_cam)
+    assert np.linalg.eigvalsh(step.edge.information).max() < 10.0  # weak
 
 
 def test_set_keyframe_poses_moves_the_following_frames(sequence):
