@@ -365,6 +365,12 @@ class Pipeline:
                 else:
                     self.graph.add_keyframe(kf.id, kf.T_world_cam, prev_id=edge.prev_id,
                                             T_prev_cur=edge.T_prev_new, information=edge.information)
+            if self.loops is not None and edge is not None and not edge.reliable:
+                # Started after tracking was lost: its edge says only "somewhere near". Look it up
+                # among ALL earlier keyframes (loop detection skips the recent ones, which are the
+                # likeliest match after a short loss) and tie it back with a verified constraint.
+                with _Clock(self.timer, "relocalise"):
+                    self._relocalise(kf)
             if self.loops is not None:
                 with _Clock(self.timer, "loops"):
                     result = self.loops.add_keyframe(kf, refine=self._refine)
@@ -382,6 +388,22 @@ class Pipeline:
                 if self.graph is not None:
                     self.map.update_poses(poses)
         return poses
+
+    def _relocalise(self, kf) -> None:
+        from dynslam.types import LoopConstraint
+
+        found = self.loops.query(kf.frame, kf.mask)
+        if found is None:
+            self.loop_log.setdefault("relocalised", []).append({"keyframe": kf.id, "found": False})
+            return
+        # A RANSAC pose from >= loops.min_inliers 3-D matches: about 2 cm and 2 deg.
+        rot, trans = 1.0 / np.radians(2.0) ** 2, 1.0 / 0.02 ** 2
+        info = np.diag([rot, rot, rot, trans, trans, trans])
+        loop = LoopConstraint(found.keyframe_id, kf.id, found.T_kf_cur, info, found.inliers,
+                              self.keyframe_times.get(found.keyframe_id, 0.0), kf.timestamp)
+        self.graph.add_loop(loop)
+        self.loop_log.setdefault("relocalised", []).append(
+            {"keyframe": kf.id, "found": True, "against": found.keyframe_id, "inliers": found.inliers})
 
     def _refine(self, kf_i, kf_j, T_i_j):
         """Dense alignment of keyframe j to keyframe i for loop verification (T_ref_cur = T_i_j)."""
