@@ -169,3 +169,34 @@ def test_disabled_detects_nothing(rpy_keyframes):
     assert not any(det.add_keyframe(kf).accepted for kf in kfs[:40])
     with pytest.raises(LoopError, match="already"):
         det.add_keyframe(kfs[0])
+
+
+@pytest.mark.slow
+def test_no_false_loop_on_repeated_texture(tmp_path):
+    """A room with a periodic 1 m texture on every wall: matches onto the wrong wall (90 and 180
+    degree turns) verify geometrically; the drift budget must reject them, and the true loop at
+    the end of the lap must still be found."""
+    from dynslam.io.tum import TumSequence
+    from dynslam.synth.room import generate_room
+
+    out = generate_room(tmp_path / "rep", frames=100, loop=True, texture="repeated", fps=3.0, scale=0.3)
+    seq = TumSequence(str(out))
+    gt, valid = seq.groundtruth_at()
+    assert valid.all()
+
+    def run(cfg):
+        det = LoopDetector(cfg, seq.intrinsics)
+        loops = []
+        for n in range(len(seq)):
+            f = seq[n]
+            loops += det.add_keyframe(Keyframe(n, n, f.timestamp, f, gt[n])).accepted
+        errors = [_error(loop.T_i_j, inverse(gt[loop.i]) @ gt[loop.j]) for loop in loops]
+        return sum(t > 0.2 or r > 10.0 for t, r in errors), sum(t < 0.1 and r < 3.0 for t, r in errors)
+
+    false, true = run(LoopConfig(skip_recent=8))
+    assert false == 0 and true >= 1
+    # Without the drift budget the same detector is fooled: the sequence does tempt it.
+    unbounded = LoopConfig(skip_recent=8, max_drift_ratio=100.0, max_drift_rotation_deg_per_m=1000.0,
+                           max_drift_rotation_offset_deg=180.0)
+    false, _ = run(unbounded)
+    assert false >= 3
