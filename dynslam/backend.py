@@ -312,12 +312,15 @@ class PoseGraph:
                 old = [self._slot[n] for n in warm]
                 self._add(graph, gtsam.Values(), warm, remove=old)
                 iterations += 1 + self._iterate()
+        fresh = False
         if loops:
             # 5.
             removed = self._remove_outlier_loops()
+            fresh = not removed and self.cfg.loop_outlier_chi2 > 0.0  # its estimate is still current
             if removed:
                 iterations += self._iterate()
-        self._read_estimate()
+        if not fresh:
+            self._read_estimate()
         self.last_update = {"new_factors": len(new), "iterations": iterations, "gated_loops": gated,
                             "removed_loops": removed}
         return self.estimate()
