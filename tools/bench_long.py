@@ -248,7 +248,7 @@ def plot_run(path: str, result: dict, window: int, title: str) -> None:
 
     s = result["samples"]
     ms = result["frame_ms"]
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    fig, (ax1, ax2, ax4) = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
     ax1.plot(s[:, 1], s[:, 2] / 2 ** 20, lw=1, color="tab:blue", label="RSS (sampled)")
     ax1.axhline(2048, color="tab:red", ls="--", lw=1, label="2 GB target")
     ax1.set_ylabel("RSS (MiB)")
@@ -259,12 +259,19 @@ def plot_run(path: str, result: dict, window: int, title: str) -> None:
     rw = max(1, min(100, ms.size // 10))
     roll = rolling_mean(ms, rw)
     ax2.plot(frames[rw - 1:], roll, lw=1.2, color="tab:green", label=f"wall, rolling mean ({rw} frames)")
-    cpu = result["frame_cpu_ms"]
-    ax2.plot(frames[rw - 1:], rolling_mean(cpu, rw), lw=1.2, color="tab:purple",
-             label="main-thread CPU, rolling mean")
     first, last, ratio = flatness(ms, window)
     ax2.set_ylabel("end-to-end ms / frame")
-    ax2.set_xlabel("frame")
+    cpu = result["frame_cpu_ms"]
+    c_first, c_last, c_ratio = flatness(cpu, window)
+    ax4.plot(frames[:cpu.size], cpu, lw=0.3, color="0.7", label="per frame")
+    ax4.plot(frames[rw - 1:cpu.size], rolling_mean(cpu, rw), lw=1.2, color="tab:purple",
+             label=f"rolling mean ({rw} frames)")
+    ax4.set_ylim(0, np.percentile(cpu, 99.5) * 1.1 if cpu.size else 1)
+    ax4.set_ylabel("main-thread CPU ms / frame")
+    ax4.set_xlabel("frame")
+    ax4.legend(loc="upper right", fontsize=8)
+    ax4.text(0.01, 0.95, f"first {window}: {c_first:.1f} ms, last {window}: {c_last:.1f} ms, ratio {c_ratio:.2f}",
+             transform=ax4.transAxes, fontsize=8, va="top")
     ax2.set_ylim(0, np.percentile(ms, 99.5) * 1.1 if ms.size else 1)
     ax2.legend(loc="upper right", fontsize=8)
     ax2.text(0.01, 0.95, f"first {window}: {first:.0f} ms, last {window}: {last:.0f} ms, ratio {ratio:.2f}",
@@ -298,7 +305,7 @@ def markdown(result: dict, window: int, args) -> str:
     peak_gb = result["peak_rss_bytes"] / GB
     rows = [
         ("frames (processed / lost / skipped)", f"{s['frames']} ({s['processed']} / {s['lost']} / {s['skipped']})", ""),
-        ("keyframes / loops", f"{s['keyframes']} / {s['loops']}", ""),
+        ("keyframes / loops", f"{s['keyframes']} / {s['loops'] if s['loops'] >= 0 else 'n/a'}", ""),
         ("wall time (s), frames/s", f"{result['wall_s']:.0f}, {s['frames'] / result['wall_s']:.2f}", ""),
         ("peak RSS (GB; sampled / ru_maxrss)", f"{result['peak_rss_sampled_bytes'] / GB:.2f} / {peak_gb:.2f}",
          f"<= 2 GB: {'yes' if peak_gb <= 2.0 else 'NO'}"),
@@ -309,6 +316,17 @@ def markdown(result: dict, window: int, args) -> str:
          ""),
         (f"main-thread CPU ms/frame, first {window} -> last {window}",
          f"{c_first:.1f} -> {c_last:.1f} (x{c_ratio:.2f})", "load-insensitive"),
+    ]
+    period = 2 * (args.render - 1) if args.frames != args.render and args.render > 1 else 0
+    if period:
+        # The played-back path repeats every 2 (render - 1) frames and the per-frame work follows
+        # the scene; windows of whole periods compare like with like.
+        pw = max(period, int(round(window / period)) * period)
+        pf, pl, pr = flatness(result["frame_cpu_ms"], pw)
+        wf, wl, wr = flatness(result["frame_ms"], pw)
+        rows += [(f"same, windows of {pw} frames (whole path periods): wall / main-thread CPU",
+                  f"x{wr:.2f} / x{pr:.2f} ({pf:.1f} -> {pl:.1f} ms CPU)", "")]
+    rows += [
         ("load average 1 min, first / last window", _load_windows(result, window), ""),
         ("ATE rmse (m, SE(3)-aligned)", f"{s.get('ate_rmse', float('nan')):.4f}", ""),
         ("load average 1 min (min / median / max)", f"{load.min():.1f} / {np.median(load):.1f} / {load.max():.1f}",
@@ -338,6 +356,38 @@ def _rss_growth(result: dict, window: int) -> str:
     return f"{after[0, 2] / GB:.2f} -> {s[-1, 2] / GB:.2f}"
 
 
+def result_from_partial(partial_path: str, run_dir: str, seq_path: str) -> dict:
+    """The measurements of an unfinished run: partial.json (written every minute by run_measured)
+    plus the run folder's last checkpoint files (frames.csv, trajectory.txt).
+
+    Same keys as run_measured's result; frame_total_ms comes from frames.csv's ms column,
+    loops are unknown (-1: loops.json is written at the end), the ATE is of the checkpointed
+    trajectory, stages is empty (timings.json is written at the end).
+    """
+    from dynslam.evaluation import ate
+    from dynslam.io.tum import TumSequence, read_trajectory
+
+    with open(partial_path, encoding="utf-8") as fh:
+        part = json.load(fh)
+    ends = np.asarray(part["frame_end_s"], float)
+    cpu = np.asarray(part["frame_cpu_s"], float)
+    samples = np.asarray(part["samples"], float).reshape(-1, 4)
+    with open(os.path.join(run_dir, "frames.csv"), newline="", encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    status = [r["status"] for r in rows]
+    traj = read_trajectory(os.path.join(run_dir, "trajectory.txt"))
+    summary = {"frames": len(ends), "processed": sum(s != "skipped" for s in status[:len(ends)]),
+               "lost": status.count("lost"), "skipped": status.count("skipped"), "keyframes": status.count("keyframe"),
+               "loops": -1, "ate_rmse": ate(TumSequence(seq_path).groundtruth, traj, align="se3").rmse,
+               "checkpointed_frames": len(rows)}
+    peak = int(samples[:, 2].max(initial=0))
+    return {"summary": summary, "frame_ms": np.diff(np.concatenate([[0.0], ends])) * 1000.0,
+            "frame_cpu_ms": np.diff(np.concatenate([[0.0], cpu])) * 1000.0,
+            "frame_total_ms": np.array([float(r["ms"]) for r in rows if r.get("ms")], float),
+            "cpu_ms_per_frame": float("nan"), "samples": samples, "peak_rss_bytes": peak,
+            "peak_rss_sampled_bytes": peak, "wall_s": float(ends[-1]) if ends.size else 0.0, "stages": {}}
+
+
 def _parse(argv):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -353,6 +403,8 @@ def _parse(argv):
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
     p.add_argument("--plot", default=None, help="PNG to write (default WORK/long.png)")
     p.add_argument("--progress", action="store_true", help="show the pipeline's progress bar")
+    p.add_argument("--from-partial", action="store_true",
+                   help="do not run: report an unfinished (killed) run from WORK/partial.json and its run folder")
     return p.parse_args(argv)
 
 
@@ -376,12 +428,21 @@ def main(argv=None) -> int:
         run_dir = os.path.join(args.work, f"run{args.frames}")
         from dynslam.io.run_folder import prepare_run_folder
 
+        if args.from_partial:
+            result = result_from_partial(os.path.join(args.work, "partial.json"), run_dir, seq)
+            return _report(args, seq, run_dir, result)
         prepare_run_folder(run_dir, overwrite=True, resume=False)
         result = run_measured(seq, run_dir, cfg, max_frames=args.frames, sample_s=args.sample_s,
                               progress=args.progress, partial_path=os.path.join(args.work, "partial.json"))
     except DynSlamError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    return _report(args, seq, run_dir, result)
+
+
+def _report(args, seq: str, run_dir: str, result: dict) -> int:
+    from dynslam.io.files import write_json
+
     write_frames_csv(os.path.join(args.work, f"frames{args.frames}.csv"), result)
     write_json(os.path.join(args.work, f"samples{args.frames}.json"),
                {"columns": ["s", "frames_done", "rss_bytes", "load1"], "samples": result["samples"].tolist()})
