@@ -137,11 +137,14 @@ def bench_people(args, out_root: str) -> tuple[list[str], list[str]]:
     cutouts = [os.path.join(SHARED, "people", "person_01.png")]
     src = os.path.join(SHARED, "rgbd_dataset_freiburg1_rpy")
     rows, det_rows = [], []
-    totals = {"frames": 0, "found": 0, "inst": 0, "inst_found": 0, "full": 0, "full_found": 0}
+    totals = {"frames": 0, "found": 0, "inst": 0, "inst_found": 0, "full": 0, "full_found": 0, "heads": 0,
+              "heads_found": 0}
     for seed in args.people_seeds:
         out = os.path.join(out_root, f"people_seed{seed}")
         t0 = time.perf_counter()
-        insert_people(src, out, people=args.people, seed=seed, cutouts=cutouts)
+        reused = args.reuse and os.path.isfile(os.path.join(out, "people.json"))
+        if not reused:
+            insert_people(src, out, people=args.people, seed=seed, cutouts=cutouts)
         wall = time.perf_counter() - t0
         with open(os.path.join(out, "people.json"), encoding="utf-8") as fh:
             info = json.load(fh)
@@ -149,9 +152,12 @@ def bench_people(args, out_root: str) -> tuple[list[str], list[str]]:
         for p in info["people"]:
             rows.append(f"| {seed} | {p['id']} | {p['visible_frames']}/{n} ({100 * p['visible_frames'] / n:.0f} %) | "
                         f"{100 * p['max_coverage']:.1f} % | {p['speed_mps']:.2f} | {p['rules_met']} | "
-                        f"{n / wall:.2f} |")
+                        f"{'(reused)' if reused else f'{n / wall:.2f}'} |")
         seq = TumSequence(out)
+        poses, _ = seq.groundtruth_at()
+        K = seq.intrinsics
         frames = found = inst = inst_found = full = full_found = 0
+        heads = heads_found = 0
         t_det = 0.0
         for i in range(len(seq)):
             tall = [q for q in info["frames"][i]["people"]
@@ -172,19 +178,31 @@ def bench_people(args, out_root: str) -> tuple[list[str], list[str]]:
                 whole = (q.get("visible_part") or 0.0) >= 0.7
                 full += whole
                 full_found += whole and hit
+                # Head in view: the point 0.12 m below the top edge's middle projects inside the
+                # image and inside the person's visible box (the camera often looks down past it).
+                c = np.array(q["corners_world"])
+                head = (c[0] + c[1]) / 2 - np.array([0.0, 0.0, 0.12])
+                hc = (head - poses[i][:3, 3]) @ poses[i][:3, :3]
+                if hc[2] > 0.1:
+                    u, v = K.fx * hc[0] / hc[2] + K.cx, K.fy * hc[1] / hc[2] + K.cy
+                    bx = q["visible_box"]
+                    if bx[0] <= u < bx[2] and bx[1] <= v < bx[3] and 0 <= u < K.width and 0 <= v < K.height:
+                        heads += 1
+                        heads_found += hit
             frames += 1
             found += any(hits)
             inst += len(hits)
             inst_found += sum(hits)
-        for k, v in zip(totals, (frames, found, inst, inst_found, full, full_found)):
+        for k, v in zip(totals, (frames, found, inst, inst_found, full, full_found, heads, heads_found)):
             totals[k] += v
         det_rows.append(f"| {seed} | {frames} | {100 * found / max(frames, 1):.1f} % | {inst} | "
                         f"{100 * inst_found / max(inst, 1):.1f} % | {full} | {100 * full_found / max(full, 1):.1f} % | "
-                        f"{1000 * t_det / max(frames, 1):.1f} |")
+                        f"{heads} | {100 * heads_found / max(heads, 1):.1f} % | {1000 * t_det / max(frames, 1):.1f} |")
     t = totals
     det_rows.append(f"| all | {t['frames']} | {100 * t['found'] / max(t['frames'], 1):.1f} % | {t['inst']} | "
                     f"{100 * t['inst_found'] / max(t['inst'], 1):.1f} % | {t['full']} | "
-                    f"{100 * t['full_found'] / max(t['full'], 1):.1f} % | |")
+                    f"{100 * t['full_found'] / max(t['full'], 1):.1f} % | {t['heads']} | "
+                    f"{100 * t['heads_found'] / max(t['heads'], 1):.1f} % | |")
     return rows, det_rows
 
 
@@ -203,6 +221,8 @@ def main(argv=None) -> int:
     ap.add_argument("--long", type=int, default=0, metavar="N",
                     help="also stream an N-frame looping room and sample resident memory (default off)")
     ap.add_argument("--long-scale", type=float, default=0.125, help="image scale of the --long run (default 1/8)")
+    ap.add_argument("--reuse", action="store_true",
+                    help="with --keep: use people sequences already in DIR instead of generating them")
     ap.add_argument("--skip-room", action="store_true")
     ap.add_argument("--skip-people", action="store_true")
     ap.add_argument("--keep", metavar="DIR", help="write the sequences here (default: a temporary folder)")
@@ -242,8 +262,8 @@ def main(argv=None) -> int:
         print()
         print(f"| seed | frames with a person >= {args.min_height:.0f} px | frames with a detected person | "
               "person instances | instances detected | instances >= 70 % visible | of those detected | "
-              "detector ms/frame |")
-        print("|---|---|---|---|---|---|---|---|")
+              "instances with the head in view | of those detected | detector ms/frame |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
         print("\n".join(det_rows))
     print(f"\nload average at end: {os.getloadavg()[0]:.1f}; sequences in {root}")
     return 0
