@@ -451,6 +451,10 @@ class Pipeline:
                 fh.write(f"{r.index},{r.timestamp:.6f},{r.keyframe_id},{r.status},{r.ms:.3f}\n")
 
     def _finish(self, n: int) -> dict:
+        if self.graph is not None:
+            # iSAM2 postpones some relinearisation between loops (relinearize_skip): settle it.
+            with _Clock(self.timer, "backend"):
+                self._apply_poses(self.graph.finish())
         if self.map is not None:
             with _Clock(self.timer, "mapping_finalize"):
                 self.map.update_poses(self.keyframe_poses)
