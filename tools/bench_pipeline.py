@@ -51,7 +51,8 @@ def stage_shares(stages: dict, frames: int) -> list[tuple[str, float, float, int
 
     ms per frame = mean * count / frames (a stage run per keyframe costs its mean times the
     keyframe rate). 'read' and 'detect+semantic_mask' run in the reader thread, beside the loop;
-    frame_total is the main thread's per-frame work; the share is relative to it.
+    frame_total is the main thread's per-frame work; the share is relative to it (with
+    run.async_keyframes, backend/loops/mapping run in a keyframe thread too, beside the loop).
     """
     total = stages.get("frame_total", {}).get("mean_ms", float("nan"))
     rows = []
@@ -173,7 +174,8 @@ def markdown_tables(rows, stage_tables, peer_method: str = "point2plane") -> str
     for seed, d in stage_tables:
         n = d["summary"]["frames"]
         out += ["", f"dynslam stages, seed {seed} ({n} frames, {d['summary']['keyframes']} keyframes, "
-                    f"{d['summary']['loops']} loops; read and detect+semantic_mask run in the reader thread):", "",
+                    f"{d['summary']['loops']} loops; read and detect+semantic_mask run in the reader thread, and "
+                    "with run.async_keyframes backend, loops and mapping in the keyframe thread):", "",
                 "| stage | mean ms | ms per frame | count | share of main-thread frame_total |",
                 "|---|---:|---:|---:|---:|"]
         for name, mean, per_frame, count, share in stage_shares(d["stages"], n):
