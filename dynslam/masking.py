@@ -387,7 +387,8 @@ class Masker:
             if stats[k, cv2.CC_STAT_AREA] < 0.2 * bw_k * bh_k:
                 continue  # a thin diagonal band: the trace of a pose error along a depth edge
             seed = labels == k
-            if np.median(r[seed]) < 1.5 * np.median(thr[seed] if np.ndim(thr) else thr):
+            # float64: residuals of unmatched pixels are huge and their float32 mean overflows
+            if np.median(r[seed].astype(np.float64)) < 1.5 * np.median(thr[seed] if np.ndim(thr) else thr):
                 continue  # barely above the threshold: noise or a small pose error
             zs = z[seed]
             d_med = float(np.median(zs))
