@@ -143,6 +143,8 @@ class KeyframeConfig:
                                    "0..1) exceeds this (0 = off)", min=0.0)
     reset_after_lost: int = _f(30, "after this many lost frames in a row, start a new keyframe at the last pose "
                                    "(0 = keep trying the old keyframe forever)", min=0)
+    verify_after_lost: int = _f(5, "after this many lost frames, the first tracked frame starts a keyframe with a "
+                                   "weak edge (relocalisation decides its pose; 0 = trust the tracker)", min=0)
     reset_sigma_rot_deg: float = _f(30.0, "std (deg) of the weak edge to a keyframe started after loss", min=1e-3)
     reset_sigma_trans: float = _f(1.0, "std (m) of the weak edge to a keyframe started after loss", min=1e-3)
 

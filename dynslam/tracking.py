@@ -172,8 +172,17 @@ class Tracker:
         T_kf_cur = _rigid(estimate.T_ref_cur)
         # After lost frames the step since the last pose spans several frames: no velocity.
         self._velocity = _rigid(inverse(self._T_kf_last) @ T_kf_cur) if self._lost_count == 0 else np.eye(4)
+        lost_before = self._lost_count
         self._lost_count = 0
         T_world_cur = self._kf_poses[self._current.id] @ T_kf_cur
+        verify = self.cfg.keyframes.verify_after_lost
+        if verify and lost_before >= verify:
+            # Re-acquired after a long loss: the camera may have moved far, and dense alignment
+            # can converge to a wrong pose that still looks "ok". Do not trust it as an odometry
+            # edge: start a keyframe here with a weak edge, so that relocalisation against the
+            # earlier keyframes (pipeline) decides where it is.
+            return self._start_keyframe(frame, mask, estimate, T_world=T_world_cur,
+                                        edge=(T_kf_cur, self.policy.reset_information(), False))
         why = self.policy.decide(T_kf_cur, estimate, self._frames_since_kf + 1)
         if why:
             return self._start_keyframe(frame, mask, estimate, T_world=T_world_cur,
