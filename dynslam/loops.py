@@ -96,6 +96,47 @@ class _Features:
     pixels: np.ndarray  # (N, 2) float32
 
 
+@dataclass(frozen=True)
+class _PackedKeyframe:
+    """A keyframe kept for later dense refinement, compressed (~0.25 MB instead of 2.5 MB at 640x480).
+
+    Every keyframe of a long run is kept, so full frames would grow memory by ~2.5 MB each. Depth
+    is stored losslessly as 16-bit PNG in 1/5000 m units (TUM's own), colour as JPEG (quality 95:
+    the dense refinement is robust to its sub-level errors), the mask bit-packed.
+    """
+
+    id: int
+    frame_index: int
+    timestamp: float
+    T_world_cam: np.ndarray
+    rgb_jpeg: bytes
+    depth_png: bytes
+    mask_bits: bytes | None
+    shape: tuple[int, int]
+
+    @classmethod
+    def pack(cls, kf: Keyframe) -> "_PackedKeyframe":
+        f = kf.frame
+        depth_u16 = np.clip(np.round(f.depth * 5000.0), 0, 65535).astype(np.uint16)
+        ok1, rgb = cv2.imencode(".jpg", f.rgb, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        ok2, depth = cv2.imencode(".png", depth_u16, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        if not (ok1 and ok2):
+            raise LoopError(f"keyframe {kf.id}: could not compress its images")
+        bits = None if kf.mask is None else np.packbits(kf.mask.astype(bool)).tobytes()
+        return cls(int(kf.id), int(kf.frame_index), float(kf.timestamp), np.array(kf.T_world_cam, dtype=np.float64),
+                   rgb.tobytes(), depth.tobytes(), bits, tuple(f.depth.shape))
+
+    def unpack(self) -> Keyframe:
+        rgb = cv2.imdecode(np.frombuffer(self.rgb_jpeg, np.uint8), cv2.IMREAD_COLOR)
+        depth = cv2.imdecode(np.frombuffer(self.depth_png, np.uint8), cv2.IMREAD_UNCHANGED).astype(np.float32) / 5000.0
+        mask = None
+        if self.mask_bits is not None:
+            n = self.shape[0] * self.shape[1]
+            mask = np.unpackbits(np.frombuffer(self.mask_bits, np.uint8))[:n].reshape(self.shape).astype(bool)
+        frame = RGBDFrame(self.frame_index, self.timestamp, rgb, depth)
+        return Keyframe(self.id, self.frame_index, self.timestamp, frame, self.T_world_cam.copy(), mask)
+
+
 # ---- binary descriptors ------------------------------------------------------------------------
 
 def _hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -347,7 +388,7 @@ class LoopDetector:
         self._poses: dict[int, np.ndarray] = {}
         self._times: dict[int, float] = {}
         self._path: dict[int, float] = {}  # distance travelled from the first keyframe (m), as estimated
-        self._keyframes: dict[int, Keyframe] = {}
+        self._keyframes: dict[int, _PackedKeyframe] = {}  # compressed, for dense refinement
         self._hypotheses: list[dict] = []  # verified, not yet confirmed loops of recent keyframes
         self._accepted: set[tuple[int, int]] = set()
         self.last_timing: dict = {}
@@ -444,7 +485,7 @@ class LoopDetector:
         self._path[kid] = 0.0 if prev is None else self._path[prev] + float(
             np.linalg.norm(self._poses[kid][:3, 3] - self._poses[prev][:3, 3]))
         if keyframe is not None:
-            self._keyframes[kid] = keyframe
+            self._keyframes[kid] = _PackedKeyframe.pack(keyframe)
         result.timestamps = self._times
         if not self.cfg.enabled:
             return result
@@ -587,7 +628,7 @@ class LoopDetector:
             return None, f"inlier ratio {ratio:.2f} < {cfg.min_inlier_ratio}"
         info = point_information(fj.points[m_j][inl], T, cfg.ransac_threshold / 2.0)
         if refine is not None and feats_j is None and i in self._keyframes and j in self._keyframes:
-            est = refine(self._keyframes[i], self._keyframes[j], T)
+            est = refine(self._keyframes[i].unpack(), self._keyframes[j].unpack(), T)
             if not isinstance(est, OdometryEstimate) or not est.ok:
                 why = getattr(est, "reason", "") or "not ok"
                 return None, f"dense refinement failed ({why})"
