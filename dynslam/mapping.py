@@ -460,6 +460,10 @@ class StaticMap:
         )
 
     def _integrate(self, kf_id: int, depth_u16: np.ndarray, rgb: np.ndarray, T_world_cam: np.ndarray) -> None:
+        if not depth_u16.any():
+            # Nothing left to fuse (all masked or no reading); Open3D would raise "No block is
+            # touched in TSDF volume".
+            return
         o3d, o3c = _o3d()
         if self._grid is None:
             self._grid = self._new_grid()

@@ -116,6 +116,7 @@ class Pipeline:
         self.elapsed_s = 0.0
         self._kf_job = None
         self._kf_executor = None
+        self._job_failed = False
         self._gt = None
         configure_threads(cfg.run.threads)
         self._build_stages()
@@ -230,11 +231,11 @@ class Pipeline:
                     self._write_checkpoint()
         except BaseException:
             executor.shutdown(wait=True, cancel_futures=True)
-            consistent = True
             try:
                 self._sync_keyframe_work()
             except Exception:  # the keyframe job failed half-way: its stages cannot be checkpointed
-                self._kf_job, consistent = None, False
+                self._kf_job = None
+            consistent = not self._job_failed
             self._shutdown_keyframe_thread()
             if self.next_index > 0 and consistent:
                 self._write_checkpoint()
@@ -331,10 +332,11 @@ class Pipeline:
         (or at a checkpoint / the end), never "when it happens to finish", so a run gives the same
         result every time and a resumed run the same as an uninterrupted one.
         """
-        self._sync_keyframe_work()
         kf = step.new_keyframe
+        # Recorded first: the frame's record already names this keyframe, whatever happens next.
         self.keyframe_times[kf.id] = kf.timestamp
         self.keyframe_poses[kf.id] = kf.T_world_cam
+        self._sync_keyframe_work()
         if self._kf_executor is None:
             self._apply_poses(self._keyframe_job(step))
         else:
@@ -344,7 +346,12 @@ class Pipeline:
         """Wait for the pending keyframe job and apply its optimised poses."""
         if self._kf_job is not None:
             job, self._kf_job = self._kf_job, None
-            self._apply_poses(job.result())
+            try:
+                poses = job.result()
+            except BaseException:
+                self._job_failed = True  # the stages may be half-updated: no checkpoint of them
+                raise
+            self._apply_poses(poses)
 
     def _apply_poses(self, poses: dict) -> None:
         self.keyframe_poses.update(poses)

@@ -357,3 +357,16 @@ def test_removed_keyframe_leaves_the_map(room_views):
     assert smap.stats()["keyframes"] == 2 and smap.stats()["refusions"] == 1
     with pytest.raises(MappingError, match="never added"):
         smap.remove_keyframe(2)
+
+
+def test_keyframe_without_any_depth_is_stored_not_fused():
+    """A keyframe whose depth is all masked or missing adds nothing and raises nothing."""
+    from dynslam.config import MappingConfig
+    from dynslam.mapping import StaticMap
+    from dynslam.types import CameraIntrinsics, Keyframe, RGBDFrame
+
+    cam = CameraIntrinsics(100.0, 100.0, 39.5, 29.5, 80, 60)
+    smap = StaticMap(MappingConfig(voxel_size=0.05), cam, (0.1, 4.0))
+    blank = RGBDFrame(0, 0.0, np.zeros((60, 80, 3), np.uint8), np.zeros((60, 80), np.float32))
+    smap.add_keyframe(Keyframe(0, 0, 0.0, blank, np.eye(4), None))
+    assert smap.stats()["points"] == 0 and smap.stats()["keyframes"] == 1

@@ -222,3 +222,23 @@ def test_tracking_loss_recovers_and_every_frame_keeps_a_pose(room, tmp_path):
     after = traj.subset(np.arange(28, 48))
     assert ate(gt, after, align="se3").rmse <= 1.5 * max(clean["ate_rmse"], 0.005)
     assert summary["ate_rmse"] <= 1.5 * max(clean["ate_rmse"], 0.005)
+
+
+def test_a_failing_keyframe_stage_surfaces_its_own_error(room, tmp_path, monkeypatch):
+    """An error inside the keyframe thread reaches the caller as itself (not hidden by a
+    follow-up error while saving), and no checkpoint is taken of half-updated stages."""
+    calls = {"n": 0}
+    original = Pipeline._keyframe_job
+
+    def failing(self, step):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise RuntimeError("stage exploded")
+        return original(self, step)
+
+    monkeypatch.setattr(Pipeline, "_keyframe_job", failing)
+    out = str(tmp_path / "run")
+    with pytest.raises(RuntimeError, match="stage exploded"):
+        _run(room, out, ["masking.mode=none", "mapping.enabled=false"])
+    assert json.load(open(os.path.join(out, "run.json")))["status"] == "interrupted"
+    assert not os.path.exists(os.path.join(out, "checkpoint", "state.pkl"))
