@@ -117,6 +117,7 @@ class Pipeline:
         self._kf_job = None
         self._kf_executor = None
         self._job_failed = False
+        self._refine_cache = None  # (keyframe id, prepared frame) of the keyframe being verified
         self._gt = None
         configure_threads(cfg.run.threads)
         self._build_stages()
@@ -413,9 +414,14 @@ class Pipeline:
             {"keyframe": kf.id, "found": True, "against": found.keyframe_id, "inliers": found.inliers})
 
     def _refine(self, kf_i, kf_j, T_i_j):
-        """Dense alignment of keyframe j to keyframe i for loop verification (T_ref_cur = T_i_j)."""
+        """Dense alignment of keyframe j to keyframe i for loop verification (T_ref_cur = T_i_j).
+
+        All candidates of one new keyframe j share its preparation (pyramids, pixel selection).
+        """
         odo = self.tracker.odometry
-        return odo.track(odo.prepare(kf_i.frame, kf_i.mask), odo.prepare(kf_j.frame, kf_j.mask), T_i_j)
+        if self._refine_cache is None or self._refine_cache[0] != kf_j.id:
+            self._refine_cache = (kf_j.id, odo.prepare(kf_j.frame, kf_j.mask))
+        return odo.track(odo.prepare(kf_i.frame, kf_i.mask), self._refine_cache[1], T_i_j)
 
     # ---- outputs ------------------------------------------------------------------------------
 
