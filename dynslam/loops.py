@@ -96,6 +96,10 @@ class _Features:
     pixels: np.ndarray  # (N, 2) float32
 
 
+# Decoded keyframes kept for refinement (each ~2.5 MB at 640x480).
+_UNPACK_CACHE = 6
+
+
 @dataclass(frozen=True)
 class _PackedKeyframe:
     """A keyframe kept for later dense refinement, compressed (~0.25 MB instead of 2.5 MB at 640x480).
@@ -389,6 +393,7 @@ class LoopDetector:
         self._times: dict[int, float] = {}
         self._path: dict[int, float] = {}  # distance travelled from the first keyframe (m), as estimated
         self._keyframes: dict[int, _PackedKeyframe] = {}  # compressed, for dense refinement
+        self._unpack_cache: dict[int, Keyframe] = {}  # a few decoded ones (see _unpacked)
         self._hypotheses: list[dict] = []  # verified, not yet confirmed loops of recent keyframes
         self._accepted: set[tuple[int, int]] = set()
         self.last_timing: dict = {}
@@ -448,6 +453,19 @@ class LoopDetector:
 
     def _scores(self, words, weights) -> np.ndarray:
         return self._index.scores(words, weights, len(self._ids))
+
+    def _unpacked(self, kid: int) -> Keyframe:
+        """The stored keyframe decoded, from a small cache: the new keyframe is compared with
+        several candidates, and on a revisit the same old keyframes come up again and again."""
+        cache = self._unpack_cache
+        if kid in cache:
+            cache[kid] = cache.pop(kid)  # most recently used last
+            return cache[kid]
+        kf = self._keyframes[kid].unpack()
+        cache[kid] = kf
+        while len(cache) > _UNPACK_CACHE:
+            cache.pop(next(iter(cache)))
+        return kf
 
     def update_poses(self, poses: dict[int, np.ndarray]) -> None:
         """Refresh the stored keyframe poses (e.g. with the back end's optimised ones)."""
@@ -628,7 +646,7 @@ class LoopDetector:
             return None, f"inlier ratio {ratio:.2f} < {cfg.min_inlier_ratio}"
         info = point_information(fj.points[m_j][inl], T, cfg.ransac_threshold / 2.0)
         if refine is not None and feats_j is None and i in self._keyframes and j in self._keyframes:
-            est = refine(self._keyframes[i].unpack(), self._keyframes[j].unpack(), T)
+            est = refine(self._unpacked(i), self._unpacked(j), T)
             if not isinstance(est, OdometryEstimate) or not est.ok:
                 why = getattr(est, "reason", "") or "not ok"
                 return None, f"dense refinement failed ({why})"
@@ -732,6 +750,7 @@ class LoopDetector:
         self._times = dict(state["times"])
         self._path = dict(state["path"])
         self._keyframes = dict(state["keyframes"])
+        self._unpack_cache = {}
         if state["vocabulary"] is not None:
             v = state["vocabulary"]
             self.vocabulary = Vocabulary(v["centers"], v["children"], v["words"], v["idf"])

@@ -117,7 +117,7 @@ class Pipeline:
         self._kf_job = None
         self._kf_executor = None
         self._job_failed = False
-        self._refine_cache = None  # (keyframe id, prepared frame) of the keyframe being verified
+        self._refine_cache: dict = {}  # keyframe id -> prepared images, for loop refinement
         self._gt = None
         configure_threads(cfg.run.threads)
         self._build_stages()
@@ -416,12 +416,22 @@ class Pipeline:
     def _refine(self, kf_i, kf_j, T_i_j):
         """Dense alignment of keyframe j to keyframe i for loop verification (T_ref_cur = T_i_j).
 
-        All candidates of one new keyframe j share its preparation (pyramids, pixel selection).
+        Preparations (pyramids, pixel selection) are cached: all candidates of a new keyframe share
+        its own, and on a revisit the same old keyframes are candidates again and again.
         """
-        odo = self.tracker.odometry
-        if self._refine_cache is None or self._refine_cache[0] != kf_j.id:
-            self._refine_cache = (kf_j.id, odo.prepare(kf_j.frame, kf_j.mask))
-        return odo.track(odo.prepare(kf_i.frame, kf_i.mask), self._refine_cache[1], T_i_j)
+        return self.tracker.odometry.track(self._prepared(kf_i), self._prepared(kf_j), T_i_j)
+
+    def _prepared(self, kf):
+        """Odometry preparation of a keyframe, from a small cache (most recently used last)."""
+        cache = self._refine_cache
+        if kf.id in cache:
+            cache[kf.id] = cache.pop(kf.id)
+            return cache[kf.id]
+        prepared = self.tracker.odometry.prepare(kf.frame, kf.mask)
+        cache[kf.id] = prepared
+        while len(cache) > 6:
+            cache.pop(next(iter(cache)))
+        return prepared
 
     # ---- outputs ------------------------------------------------------------------------------
 
