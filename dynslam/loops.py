@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from dynslam.cache import BoundedCache
 from dynslam.config import LoopConfig
 from dynslam.errors import DynSlamError
 from dynslam.geometry import hat, inverse, make_transform, rotation_angle
@@ -393,7 +394,7 @@ class LoopDetector:
         self._times: dict[int, float] = {}
         self._path: dict[int, float] = {}  # distance travelled from the first keyframe (m), as estimated
         self._keyframes: dict[int, _PackedKeyframe] = {}  # compressed, for dense refinement
-        self._unpack_cache: dict[int, Keyframe] = {}  # a few decoded ones (see _unpacked)
+        self._unpack_cache = BoundedCache(_UNPACK_CACHE)  # a few decoded ones (see _unpacked)
         self._hypotheses: list[dict] = []  # verified, not yet confirmed loops of recent keyframes
         self._accepted: set[tuple[int, int]] = set()
         self.last_timing: dict = {}
@@ -457,15 +458,7 @@ class LoopDetector:
     def _unpacked(self, kid: int) -> Keyframe:
         """The stored keyframe decoded, from a small cache: the new keyframe is compared with
         several candidates, and on a revisit the same old keyframes come up again and again."""
-        cache = self._unpack_cache
-        if kid in cache:
-            cache[kid] = cache.pop(kid)  # most recently used last
-            return cache[kid]
-        kf = self._keyframes[kid].unpack()
-        cache[kid] = kf
-        while len(cache) > _UNPACK_CACHE:
-            cache.pop(next(iter(cache)))
-        return kf
+        return self._unpack_cache.get(kid, self._keyframes[kid].unpack)
 
     def update_poses(self, poses: dict[int, np.ndarray]) -> None:
         """Refresh the stored keyframe poses (e.g. with the back end's optimised ones)."""
@@ -750,7 +743,7 @@ class LoopDetector:
         self._times = dict(state["times"])
         self._path = dict(state["path"])
         self._keyframes = dict(state["keyframes"])
-        self._unpack_cache = {}
+        self._unpack_cache.clear()
         if state["vocabulary"] is not None:
             v = state["vocabulary"]
             self.vocabulary = Vocabulary(v["centers"], v["children"], v["words"], v["idf"])

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dynslam.cache import BoundedCache
 from dynslam.config import DynSlamConfig, dump_config
 from dynslam.errors import DynSlamError, InputError, TrackingError
 from dynslam.io.files import atomic_open, write_json, write_png, write_text
@@ -35,7 +36,7 @@ CHECKPOINT_VERSION = 1
 
 
 @dataclass
-class FrameRecord:
+class FrameResult:
     """What the run knows about one input frame (kept for every frame; small)."""
 
     index: int
@@ -107,7 +108,7 @@ class Pipeline:
         self.progress = progress
         self.cam = sequence.intrinsics
         self.timer = StageTimer()
-        self.records: list[FrameRecord] = []
+        self.records: list[FrameResult] = []
         self.warnings: list[str] = []
         self.loop_log: dict = {"accepted": [], "rejected": []}
         self.keyframe_times: dict[int, float] = {}
@@ -117,8 +118,9 @@ class Pipeline:
         self._kf_job = None
         self._kf_executor = None
         self._job_failed = False
-        self._refine_cache: dict = {}  # keyframe id -> prepared images, for loop refinement
+        self._refine_cache = BoundedCache(6)  # keyframe id -> prepared images, for loop refinement
         self._gt = None
+        self.ate_result = None
         configure_threads(cfg.run.threads)
         self._build_stages()
 
@@ -280,7 +282,7 @@ class Pipeline:
         message = f"skipped frame {index}: {error}"
         log.warning(message)
         self.warnings.append(message)
-        self.records.append(FrameRecord(index, self.seq.records[index].timestamp, -1, np.eye(4), "skipped"))
+        self.records.append(FrameResult(index, self.seq.records[index].timestamp, -1, np.eye(4), "skipped"))
 
     def _process(self, frame, semantic) -> None:
         cfg = self.cfg
@@ -309,7 +311,7 @@ class Pipeline:
                 mask = self.masker.combine(frame.index, sem, motion_mask, T_guess, depth=frame.depth)
         step = self.tracker.commit(frame, mask, estimate)
         status = "lost" if step.lost else ("keyframe" if step.new_keyframe is not None else "ok")
-        self.records.append(FrameRecord(frame.index, frame.timestamp, step.keyframe_id, step.T_kf_cur, status))
+        self.records.append(FrameResult(frame.index, frame.timestamp, step.keyframe_id, step.T_kf_cur, status))
         if self.save_masks:
             out = np.zeros(frame.depth.shape, np.uint8) if mask is None else (mask.astype(np.uint8) * 255)
             write_png(os.path.join(self.out, "masks", frame.name + ".png"), out)
@@ -422,16 +424,8 @@ class Pipeline:
         return self.tracker.odometry.track(self._prepared(kf_i), self._prepared(kf_j), T_i_j)
 
     def _prepared(self, kf):
-        """Odometry preparation of a keyframe, from a small cache (most recently used last)."""
-        cache = self._refine_cache
-        if kf.id in cache:
-            cache[kf.id] = cache.pop(kf.id)
-            return cache[kf.id]
-        prepared = self.tracker.odometry.prepare(kf.frame, kf.mask)
-        cache[kf.id] = prepared
-        while len(cache) > 6:
-            cache.pop(next(iter(cache)))
-        return prepared
+        """Odometry preparation of a keyframe, from a small cache."""
+        return self._refine_cache.get(kf.id, lambda: self.tracker.odometry.prepare(kf.frame, kf.mask))
 
     # ---- outputs ------------------------------------------------------------------------------
 
@@ -524,6 +518,7 @@ class Pipeline:
         except DynSlamError as exc:
             self.warnings.append(f"no metrics: {exc}")
             return None
+        self.ate_result = a  # the report plots it
         return {"ate": a.to_dict(), "rpe": r.to_dict(), "align": "se3", "rpe_delta": "1 frame"}
 
     # ---- checkpoints --------------------------------------------------------------------------

@@ -59,7 +59,7 @@ def write_report(pipeline, summary: dict, metrics: dict | None) -> None:
         for stage, s in stages.items():
             lines.append(f"| {stage} | {s['mean_ms']:.1f} | {s['median_ms']:.1f} | {s['max_ms']:.1f} | {s['count']} |")
     pictures = []
-    if metrics is not None:
+    if pipeline.ate_result is not None:
         try:
             pictures = _plots(pipeline, out)
         except Exception as exc:  # a plot must never lose the run's results
@@ -76,12 +76,9 @@ def write_report(pipeline, summary: dict, metrics: dict | None) -> None:
 
 
 def _plots(pipeline, out: str) -> list[tuple[str, str]]:
-    from dynslam.evaluation import ate
     from dynslam.evaluation.plots import plot_errors, plot_trajectories
 
-    gt = pipeline.seq.groundtruth
-    est = pipeline.trajectory()
-    result = ate(gt, est, align="se3")
-    plot_trajectories(gt, [result.aligned], os.path.join(out, "trajectory.png"))
+    result = pipeline.ate_result
+    plot_trajectories(pipeline.seq.groundtruth, [result.aligned], os.path.join(out, "trajectory.png"))
     plot_errors(result, os.path.join(out, "errors.png"))
     return [("Trajectory over ground truth (SE(3)-aligned)", "trajectory.png"), ("ATE over time", "errors.png")]
