@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dynslam.errors import DynSlamError, OutputError
+from dynslam.errors import DynSlamError
 from dynslam.geometry import make_transform
 from dynslam.io.files import write_json
 from dynslam.synth.sensor import Exposure, SensorModel, apply_color_model, apply_depth_model
