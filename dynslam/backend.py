@@ -377,14 +377,22 @@ class PoseGraph:
         return done
 
     def _remove_outlier_loops(self) -> list[int]:
-        """Take out of iSAM2 every active loop whose squared whitened residual exceeds the gate."""
+        """Take out of iSAM2 every active loop whose squared whitened residual exceeds the gate.
+
+        Every active loop is checked after every loop update (a new loop can turn an old one
+        into the outlier), so the residuals are computed for all of them at once
+        (``_loop_chi2_batch``): per loop in python this was most of a loop update's cost at
+        1,000 keyframes.
+        """
         gate = self.cfg.loop_outlier_chi2
         if gate <= 0.0:
             return []
         self._read_estimate()
+        active = self._active_loops()
+        chi2 = self._loop_chi2_batch(active)
         slots, removed = [], []
-        for n in self._active_loops():
-            if self.loop_chi2(n) > gate:
+        for n, c in zip(active, chi2.tolist()):
+            if c > gate:
                 slots.append(self._slot[n])
                 removed.append(n)
         if slots:
@@ -411,6 +419,22 @@ class PoseGraph:
         f = self._factors[n]
         e = se3_log(inverse(f["T"]) @ inverse(Ti) @ Tj)
         return float(e @ np.linalg.solve(f["cov"], e))
+
+    def _loop_chi2_batch(self, indices: list[int]) -> np.ndarray:
+        """``loop_chi2`` of the factors ``indices`` at the current estimate, all at once."""
+        if not indices:
+            return np.zeros(0)
+        fs = [self._factors[n] for n in indices]
+        for f in fs:
+            if "info" not in f:
+                f["info"] = np.linalg.inv(f["cov"])  # the covariance never changes once added
+        Ti = np.stack([self._estimate[f["i"]] for f in fs])
+        Tj = np.stack([self._estimate[f["j"]] for f in fs])
+        M = np.stack([f["T"] for f in fs])
+        E = _inverse_batch(M) @ _inverse_batch(Ti) @ Tj
+        e = _se3_log_batch(E)
+        info = np.stack([f["info"] for f in fs])
+        return np.einsum("ni,nij,nj->n", e, info, e)
 
     def _read_estimate(self) -> None:
         """Current iSAM2 estimate into self._estimate (id -> 4x4 view of one (N, 4, 4) array)."""
@@ -649,6 +673,45 @@ def _replay_raw(graph: PoseGraph, entry) -> None:
         _, i, j, T, cov, inliers = entry
         graph._log.append(entry)
         graph._push({"kind": "loop", "i": i, "j": j, "T": T.copy(), "cov": cov.copy(), "inliers": inliers})
+
+
+def _inverse_batch(T: np.ndarray) -> np.ndarray:
+    """Inverses of (N, 4, 4) rigid transforms."""
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(T[:, :3, :3], 1, 2)
+    out[:, :3, :3] = Rt
+    out[:, :3, 3] = -np.einsum("nij,nj->ni", Rt, T[:, :3, 3])
+    out[:, 3, 3] = 1.0
+    return out
+
+
+def _se3_log_batch(T: np.ndarray) -> np.ndarray:
+    """(N, 6) twists (w, v) of (N, 4, 4) transforms: dynslam.geometry.se3_log for many at once.
+
+    w = theta / (2 sin theta) vee(R - R^T) and v = J_l(w)^-1 t with the closed-form inverse
+    left Jacobian J_l^-1 = I - W/2 + (1/theta^2 - (1 + cos theta) / (2 theta sin theta)) W^2
+    [Barfoot, "State Estimation for Robotics", 2017, ch. 7]. Small angles use the
+    series (theta / (2 sin theta) ~ (1 + theta^2/6) / 2, the W^2 coefficient ~ 1/12); rotations
+    near pi, where the antisymmetric part vanishes, go through the scalar se3_log.
+    """
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    v = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    sin_t = 0.5 * np.linalg.norm(v, axis=1)
+    cos_t = 0.5 * (np.trace(R, axis1=1, axis2=2) - 1.0)
+    theta = np.arctan2(sin_t, cos_t)
+    small = theta < 1e-4
+    ts = np.where(small, 1.0, theta)
+    ss = np.where(small, 1.0, sin_t)
+    w = np.where(small, 0.5 * (1.0 + theta**2 / 6.0), ts / (2.0 * ss))[:, None] * v
+    c2 = np.where(small, 1.0 / 12.0 + theta**2 / 720.0, 1.0 / ts**2 - (1.0 + cos_t) / (2.0 * ts * ss))
+    W = np.zeros((T.shape[0], 3, 3))
+    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    W[:, 1, 0], W[:, 2, 0], W[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    Jinv = np.eye(3) - 0.5 * W + c2[:, None, None] * (W @ W)
+    out = np.concatenate([w, np.einsum("nij,nj->ni", Jinv, t)], axis=1)
+    for k in np.nonzero(cos_t <= -0.99)[0]:
+        out[k] = se3_log(T[k])
+    return out
 
 
 def _max_change(a, b) -> float:

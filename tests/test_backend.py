@@ -184,3 +184,23 @@ def test_new_segment_gets_weak_prior():
     est = g.update()
     assert np.allclose(est[2], T2, atol=1e-9)
     assert np.allclose(inverse(est[0]) @ est[1], se3_exp([0, 0, 0, 0.1, 0, 0]), atol=1e-9)
+
+
+def test_batched_loop_residuals_equal_scalar(scene, rng):
+    """The outlier check computes every loop's chi2 at once; it must equal the scalar se3_log path,
+    including rotations near 0 and near pi."""
+    from dynslam.backend import _se3_log_batch
+    from dynslam.geometry import se3_log
+
+    twists = []
+    for scale in (1e-9, 1e-5, 1e-2, 1.0, 3.0, np.pi - 1e-6):
+        for _ in range(10):
+            w = rng.normal(size=3)
+            twists.append(np.r_[w / np.linalg.norm(w) * scale, rng.normal(size=3)])
+    T = np.stack([se3_exp(x) for x in twists])
+    assert np.abs(_se3_log_batch(T) - np.stack([se3_log(t) for t in T])).max() < 1e-9
+    gt, meas, info, loops = scene
+    graph, _ = sim.build_graph(BackendConfig(), gt, meas, info, loops)
+    active = graph._active_loops()
+    assert len(active) > 5
+    assert np.allclose(graph._loop_chi2_batch(active), [graph.loop_chi2(n) for n in active], rtol=1e-9, atol=1e-12)
