@@ -49,12 +49,18 @@ class FrameResult:
 
 @dataclass
 class StageTimer:
-    """Wall-clock milliseconds per stage and per frame."""
+    """Milliseconds per stage and per call: wall clock, and the CPU time of the thread that ran it.
 
-    samples: dict = field(default_factory=dict)
+    The machine is shared, so wall time mixes in other jobs; thread CPU time is the stage's own cost.
+    """
 
-    def add(self, stage: str, ms: float) -> None:
+    samples: dict = field(default_factory=dict)  # stage -> wall ms per call
+    cpu: dict = field(default_factory=dict)  # stage -> thread CPU ms per call (stages timed with _Clock)
+
+    def add(self, stage: str, ms: float, cpu_ms: float | None = None) -> None:
         self.samples.setdefault(stage, []).append(float(ms))
+        if cpu_ms is not None:
+            self.cpu.setdefault(stage, []).append(float(cpu_ms))
 
     def summary(self) -> dict:
         out = {}
@@ -62,6 +68,8 @@ class StageTimer:
             v = np.asarray(values)
             out[stage] = {"mean_ms": float(v.mean()), "median_ms": float(np.median(v)),
                           "max_ms": float(v.max()), "count": int(v.size)}
+            if self.cpu.get(stage):
+                out[stage]["cpu_mean_ms"] = float(np.mean(self.cpu[stage]))
         return out
 
 
@@ -70,11 +78,11 @@ class _Clock:
         self.timer, self.stage = timer, stage
 
     def __enter__(self):
-        self.t0 = time.perf_counter()
+        self.t0, self.c0 = time.perf_counter(), time.thread_time()
         return self
 
     def __exit__(self, *exc):
-        self.timer.add(self.stage, (time.perf_counter() - self.t0) * 1000.0)
+        self.timer.add(self.stage, (time.perf_counter() - self.t0) * 1000.0, (time.thread_time() - self.c0) * 1000.0)
         return False
 
 
@@ -172,19 +180,20 @@ class Pipeline:
 
     def _read(self, index: int):
         """Read frame ``index`` and its semantic mask (runs in the worker thread)."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             # A frame without any depth reading is not bad input but a tracking problem (sensor
             # blinded, covered): it goes through the tracker and is flagged lost, keeping a pose.
             frame = self.seq.frame(index, allow_empty_depth=True)
         except InputError as exc:
-            return index, None, None, exc, (time.perf_counter() - t0) * 1000.0, 0.0
+            return index, None, None, exc, ((time.perf_counter() - t0) * 1000.0, (time.thread_time() - c0) * 1000.0), None
         frame = self._clip_depth(frame)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.thread_time()
         semantic = None
         if self.masker is not None and self.cfg.masking.mode in ("semantic", "semantic+motion"):
             semantic = self.masker.semantic(frame)
-        return index, frame, semantic, None, (t1 - t0) * 1000.0, (time.perf_counter() - t1) * 1000.0
+        return (index, frame, semantic, None, ((t1 - t0) * 1000.0, (c1 - c0) * 1000.0),
+                ((time.perf_counter() - t1) * 1000.0, (time.thread_time() - c1) * 1000.0))
 
     def _clip_depth(self, frame):
         from dataclasses import replace
@@ -213,16 +222,16 @@ class Pipeline:
             while pending is not None:
                 index, frame, semantic, error, read_ms, sem_ms = pending.result()
                 pending = executor.submit(self._read, index + 1) if index + 1 < n else None
-                t_frame = time.perf_counter()
-                self.timer.add("read", read_ms)
+                t_frame, c_frame = time.perf_counter(), time.thread_time()
+                self.timer.add("read", *read_ms)
                 if semantic is not None:
-                    self.timer.add("detect+semantic_mask", sem_ms)
+                    self.timer.add("detect+semantic_mask", *sem_ms)
                 if error is not None:
                     self._skip(index, error)
                 else:
                     self._process(frame, semantic)
                 frame_ms = (time.perf_counter() - t_frame) * 1000.0
-                self.timer.add("frame_total", frame_ms)
+                self.timer.add("frame_total", frame_ms, (time.thread_time() - c_frame) * 1000.0)
                 if self.records and self.records[-1].index == index:
                     self.records[-1].ms = frame_ms
                 self.next_index = index + 1
@@ -540,6 +549,7 @@ class Pipeline:
             "keyframe_poses": self.keyframe_poses,
             "keyframe": self._keyframe,
             "timer": self.timer.samples,
+            "timer_cpu": self.timer.cpu,
             **{name: (stage.state_dict() if stage is not None else None) for name, stage in self._stages().items()},
         }
 
@@ -589,6 +599,7 @@ class Pipeline:
         self.keyframe_poses = state["keyframe_poses"]
         self._keyframe = state["keyframe"]
         self.timer.samples = state["timer"]
+        self.timer.cpu = state.get("timer_cpu", {})
         for name, stage in self._stages().items():
             if stage is not None:
                 stage.load_state_dict(state[name])

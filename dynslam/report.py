@@ -55,9 +55,14 @@ def write_report(pipeline, summary: dict, metrics: dict | None) -> None:
         lines.append("| map | " + ", ".join(f"{k} {v}" for k, v in stats.items()) + " |")
     stages = pipeline.timer.summary()
     if stages:
-        lines += ["", "## Time per stage", "", "| stage | mean ms | median ms | max ms | calls |", "|---|---|---|---|---|"]
+        lines += ["", "## Time per stage", "",
+                  "Wall-clock ms, and the CPU ms of the thread that ran the stage (on a busy machine the "
+                  "wall time also holds waiting for the cores).", "",
+                  "| stage | mean ms | CPU mean ms | median ms | max ms | calls |", "|---|---|---|---|---|---|"]
         for stage, s in stages.items():
-            lines.append(f"| {stage} | {s['mean_ms']:.1f} | {s['median_ms']:.1f} | {s['max_ms']:.1f} | {s['count']} |")
+            cpu = f"{s['cpu_mean_ms']:.1f}" if "cpu_mean_ms" in s else "-"
+            lines.append(f"| {stage} | {s['mean_ms']:.1f} | {cpu} | {s['median_ms']:.1f} | {s['max_ms']:.1f} | "
+                         f"{s['count']} |")
     pictures = []
     if pipeline.ate_result is not None:
         try:

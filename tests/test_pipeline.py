@@ -53,6 +53,8 @@ def test_groundtruth_poses_give_zero_ate_and_valid_outputs(room, tmp_path):
     timings = json.load(open(os.path.join(out, "timings.json")))
     assert timings["frames"] == 48 and timings["fps"] > 0
     assert "odometry" in timings["stages"]
+    assert all(0.0 <= st["cpu_mean_ms"] for st in timings["stages"].values() if "cpu_mean_ms" in st)
+    assert "cpu_mean_ms" in timings["stages"]["frame_total"] and "cpu_mean_ms" in timings["stages"]["read"]
     assert len(os.listdir(os.path.join(out, "masks"))) == 48
     import open3d as o3d
 
@@ -242,3 +244,22 @@ def test_a_failing_keyframe_stage_surfaces_its_own_error(room, tmp_path, monkeyp
         _run(room, out, ["masking.mode=none", "mapping.enabled=false"])
     assert json.load(open(os.path.join(out, "run.json")))["status"] == "interrupted"
     assert not os.path.exists(os.path.join(out, "checkpoint", "state.pkl"))
+
+
+def test_stage_timer_separates_cpu_from_waiting():
+    """_Clock records the calling thread's CPU time beside the wall time: a stage that waits
+    (sleep, another thread, a loaded machine) costs wall time but no CPU."""
+    from dynslam.pipeline import StageTimer, _Clock
+
+    timer = StageTimer()
+    with _Clock(timer, "waits"):
+        time.sleep(0.05)
+    with _Clock(timer, "works"):
+        t_end = time.thread_time() + 0.03
+        while time.thread_time() < t_end:
+            pass
+    s = timer.summary()
+    assert s["waits"]["mean_ms"] >= 49.0 and s["waits"]["cpu_mean_ms"] < 5.0
+    assert s["works"]["cpu_mean_ms"] >= 29.0 and s["works"]["mean_ms"] >= s["works"]["cpu_mean_ms"] - 1.0
+    timer.add("no_cpu", 3.0)  # a stage timed elsewhere with wall time only has no CPU entry
+    assert "cpu_mean_ms" not in timer.summary()["no_cpu"]

@@ -151,8 +151,8 @@ def _stamping_timer(base_cls, stamps: list, cpu_stamps: list):
     on the machine than wall time, so it shows growth of the per-frame work itself."""
 
     class StampingTimer(base_cls):
-        def add(self, stage: str, ms: float) -> None:
-            super().add(stage, ms)
+        def add(self, stage: str, ms: float, cpu_ms: float | None = None) -> None:
+            super().add(stage, ms, cpu_ms)
             if stage == "frame_total":
                 stamps.append(time.perf_counter())
                 cpu_stamps.append(time.thread_time())
