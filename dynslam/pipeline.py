@@ -17,6 +17,7 @@ import logging
 import os
 import pickle
 import time
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -123,7 +124,7 @@ class Pipeline:
         self.keyframe_poses: dict[int, np.ndarray] = {}
         self.next_index = 0
         self.elapsed_s = 0.0
-        self._kf_job = None
+        self._kf_jobs: deque = deque()  # pending keyframe jobs, oldest first
         self._kf_executor = None
         self._job_failed = False
         self._refine_cache = BoundedCache(6)  # keyframe id -> prepared images, for loop refinement
@@ -245,8 +246,8 @@ class Pipeline:
             executor.shutdown(wait=True, cancel_futures=True)
             try:
                 self._sync_keyframe_work()
-            except Exception:  # the keyframe job failed half-way: its stages cannot be checkpointed
-                self._kf_job = None
+            except Exception:  # a keyframe job failed half-way: its stages cannot be checkpointed
+                self._kf_jobs.clear()
             consistent = not self._job_failed
             self._shutdown_keyframe_thread()
             if self.next_index > 0 and consistent:
@@ -340,28 +341,34 @@ class Pipeline:
         """Hand a new keyframe to the back end, loop closure and the map.
 
         That work runs in the keyframe thread while the next frames are tracked. Its result (the
-        optimised keyframe poses) is taken back at a fixed point, when the NEXT keyframe arrives
-        (or at a checkpoint / the end), never "when it happens to finish", so a run gives the same
-        result every time and a resumed run the same as an uninterrupted one.
+        optimised keyframe poses) is taken back at a fixed point, when the ``run.keyframe_queue``-th
+        keyframe after it arrives (or at a checkpoint / the end), never "when it happens to
+        finish", so a run gives the same result every time and a resumed run the same as an
+        uninterrupted one. Up to that many jobs may wait, so one slow keyframe (a burst of loop
+        candidates, a big relinearisation) does not stall tracking at the next keyframe.
         """
         kf = step.new_keyframe
         # Recorded first: the frame's record already names this keyframe, whatever happens next.
         self.keyframe_times[kf.id] = kf.timestamp
         self.keyframe_poses[kf.id] = kf.T_world_cam
-        self._sync_keyframe_work()
         if self._kf_executor is None:
             self._apply_poses(self._keyframe_job(step))
-        else:
-            self._kf_job = self._kf_executor.submit(self._keyframe_job, step)
+            return
+        self._sync_keyframe_work(keep=self.cfg.run.keyframe_queue - 1)
+        self._kf_jobs.append(self._kf_executor.submit(self._keyframe_job, step))
 
-    def _sync_keyframe_work(self) -> None:
-        """Wait for the pending keyframe job and apply its optimised poses."""
-        if self._kf_job is not None:
-            job, self._kf_job = self._kf_job, None
+    def _sync_keyframe_work(self, keep: int = 0) -> None:
+        """Wait for the oldest pending keyframe jobs, in order, until ``keep`` are left, applying
+        their optimised poses."""
+        while len(self._kf_jobs) > keep:
+            job = self._kf_jobs.popleft()
             try:
                 poses = job.result()
             except BaseException:
                 self._job_failed = True  # the stages may be half-updated: no checkpoint of them
+                for later in self._kf_jobs:  # they would run on the half-updated stages
+                    later.cancel()
+                self._kf_jobs.clear()
                 raise
             self._apply_poses(poses)
 

@@ -77,8 +77,10 @@ def test_dvo_tracks_the_room(room, tmp_path):
     assert summary["ate_rmse"] < 0.05
 
 
-def test_interrupted_run_resumes_to_the_same_trajectory(room, tmp_path, monkeypatch):
-    overrides = ["masking.mode=motion", "run.checkpoint_every=10", "mapping.voxel_size=0.05"]
+@pytest.mark.parametrize("queue", [1, 3])
+def test_interrupted_run_resumes_to_the_same_trajectory(room, tmp_path, monkeypatch, queue):
+    overrides = ["masking.mode=motion", "run.checkpoint_every=10", "mapping.voxel_size=0.05",
+                 f"run.keyframe_queue={queue}"]
     full = str(tmp_path / "full")
     _run(room, full, overrides)
     part = str(tmp_path / "part")
@@ -263,3 +265,29 @@ def test_stage_timer_separates_cpu_from_waiting():
     assert s["works"]["cpu_mean_ms"] >= 29.0 and s["works"]["mean_ms"] >= s["works"]["cpu_mean_ms"] - 1.0
     timer.add("no_cpu", 3.0)  # a stage timed elsewhere with wall time only has no CPU entry
     assert "cpu_mean_ms" not in timer.summary()["no_cpu"]
+
+
+@pytest.mark.parametrize("queue", [1, 3])
+def test_keyframe_results_reach_tracking_at_fixed_points(room, tmp_path, monkeypatch, queue):
+    """With run.keyframe_queue = Q, the optimised poses of keyframe i's job are applied when
+    keyframe i + Q arrives, however fast the keyframe thread is (here it is slowed down)."""
+    applied = []
+    original_job, original_apply = Pipeline._keyframe_job, Pipeline._apply_poses
+
+    def slow_job(self, step):
+        time.sleep(0.05)
+        return original_job(self, step)
+
+    def apply(self, poses):
+        applied.append((max(poses), len(self.keyframe_times)))
+        return original_apply(self, poses)
+
+    monkeypatch.setattr(Pipeline, "_keyframe_job", slow_job)
+    monkeypatch.setattr(Pipeline, "_apply_poses", apply)
+    summary = _run(room, str(tmp_path / "run"), ["masking.mode=none", "mapping.enabled=false",
+                                                  "run.checkpoint_every=1000", f"run.keyframe_queue={queue}"])
+    n = summary["keyframes"]
+    assert n >= 6
+    during = [(kf, known) for kf, known in applied if kf < n - queue]
+    assert [kf for kf, _ in during] == list(range(n - queue))  # each job once, in order
+    assert all(known == kf + queue + 1 for kf, known in during)
