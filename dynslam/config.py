@@ -259,6 +259,10 @@ class RunConfig:
     checkpoint_every: int = _f(200, "frames between resume checkpoints", min=1)
     async_keyframes: bool = _f(True, "do keyframe work (loops, pose graph, map) in a background thread, one "
                                      "keyframe behind tracking (results do not depend on timing)")
+    keyframe_queue: int = _f(1, "with async_keyframes: keyframe jobs that may be pending before tracking waits for "
+                                "the oldest; each job's optimised poses reach tracking when the keyframe this many "
+                                "keyframes later arrives (a fixed point: results still do not depend on timing)",
+                             min=1)
 
 
 @dataclass
@@ -285,10 +289,6 @@ def _sections(cfg=None) -> dict:
     cfg = cfg if cfg is not None else DynSlamConfig()
     return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
 
-    keyframe_queue: int = _f(1, "with async_keyframes: keyframe jobs that may be pending before tracking waits for "
-                                "the oldest; each job's optimised poses reach tracking when the keyframe this many "
-                                "keyframes later arrives (a fixed point: results still do not depend on timing)",
-                             min=1)
 
 def _suggest(dotted: str) -> str:
     """'; did you mean X?' for an unknown dotted key: the same key name in another section
