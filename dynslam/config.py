@@ -161,6 +161,10 @@ class LoopConfig:
     vocabulary_iterations: int = _f(8, "k-majority iterations per tree node", min=1)
     skip_recent: int = _f(15, "the most recent this many keyframes are never loop candidates", min=1)
     candidates: int = _f(3, "best-scoring candidates verified per keyframe", min=1)
+    max_verified: int = _f(1, "candidates are verified best first until this many passed (the rest are not "
+                           "verified)", min=1)
+    closed_place_keyframes: int = _f(10, "for this many keyframes after a loop is accepted, candidates near its older "
+                                     "end are skipped: the place is already closed (0 = never skip)", min=0)
     min_normalized_score: float = _f(0.3, "candidate score divided by the score against the previous "
                                      "keyframe must reach this", min=0.0)
     island_size: int = _f(2, "candidates within this many keyframes of a better one are the same place", min=0)

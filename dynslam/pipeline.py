@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import logging
 import os
-import pickle
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -26,6 +25,7 @@ import numpy as np
 from dynslam.cache import BoundedCache
 from dynslam.config import DynSlamConfig, dump_config
 from dynslam.errors import DynSlamError, InputError, TrackingError
+from dynslam.io.checkpoint import CheckpointStore
 from dynslam.io.files import atomic_open, write_json, write_png, write_text
 from dynslam.io.run_folder import write_marker
 from dynslam.io.tum import TumSequence, write_trajectory
@@ -33,7 +33,7 @@ from dynslam.types import Trajectory
 
 log = logging.getLogger("dynslam")
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: large byte strings in checkpoint/blobs.bin (dynslam.io.checkpoint)
 
 
 @dataclass
@@ -127,6 +127,7 @@ class Pipeline:
         self._kf_jobs: deque = deque()  # pending keyframe jobs, oldest first
         self._kf_executor = None
         self._job_failed = False
+        self._checkpoints = CheckpointStore(os.path.join(self.out, "checkpoint"))
         self._refine_cache = BoundedCache(6)  # keyframe id -> prepared images, for loop refinement
         self._gt = None
         self.ate_result = None
@@ -540,7 +541,7 @@ class Pipeline:
     # ---- checkpoints --------------------------------------------------------------------------
 
     def _checkpoint_path(self) -> str:
-        return os.path.join(self.out, "checkpoint", "state.pkl")
+        return self._checkpoints.state_path
 
     def _state(self) -> dict:
         return {
@@ -568,16 +569,13 @@ class Pipeline:
     def _write_checkpoint(self) -> None:
         self._sync_keyframe_work()
         with _Clock(self.timer, "checkpoint"):
-            with atomic_open(self._checkpoint_path(), "wb", encoding=None) as fh:
-                pickle.dump(self._state(), fh, protocol=pickle.HIGHEST_PROTOCOL)
+            # Keyframe images already in an earlier checkpoint are not written again (see
+            # dynslam.io.checkpoint), so the cost stays flat over a long run.
+            self._checkpoints.write(self._state())
             self._write_trajectory_files()
 
     def _remove_checkpoint(self) -> None:
-        try:
-            os.unlink(self._checkpoint_path())
-            os.rmdir(os.path.dirname(self._checkpoint_path()))
-        except OSError:
-            pass
+        self._checkpoints.remove()
 
     def resume(self) -> None:
         """Load the checkpoint of an interrupted run in this run folder."""
@@ -586,8 +584,7 @@ class Pipeline:
             raise TrackingError(f"{path}: no checkpoint to resume from (the run stopped before its first "
                                 "checkpoint: start it again with --overwrite)")
         try:
-            with open(path, "rb") as fh:
-                state = pickle.load(fh)
+            state = self._checkpoints.read()
         except Exception as exc:
             raise InputError(path, f"unreadable checkpoint ({exc.__class__.__name__})") from None
         if state.get("version") != CHECKPOINT_VERSION:

@@ -1,0 +1,91 @@
+"""Resume checkpoints with an append-only blob file (dynslam.io.checkpoint)."""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import numpy as np
+import pytest
+
+from dynslam.io.checkpoint import CheckpointStore
+
+
+def _state(rng, n_blobs=4, size=40_000):
+    blobs = {k: rng.integers(0, 256, size + k, dtype=np.uint8).tobytes() for k in range(n_blobs)}
+    return {"keyframes": blobs, "small": b"tiny", "poses": rng.normal(size=(5, 4, 4)), "n": 7}
+
+
+def _equal(a, b):
+    assert a["keyframes"] == b["keyframes"] and a["small"] == b["small"] and a["n"] == b["n"]
+    np.testing.assert_array_equal(a["poses"], b["poses"])
+
+
+def test_round_trip_and_blobs_written_once(tmp_path, rng):
+    store = CheckpointStore(str(tmp_path / "ck"))
+    state = _state(rng)
+    store.write(state)
+    size_blobs = sum(len(v) for v in state["keyframes"].values())
+    assert os.path.getsize(store.blobs_path) == size_blobs == store.last_new_bytes
+    # The state pickle holds references, not the images.
+    assert os.path.getsize(store.state_path) < 5_000
+    _equal(CheckpointStore(store.folder).read(), state)
+    # The same objects again: nothing appended. One new blob: only it is appended.
+    state["n"] = 8
+    store.write(state)
+    assert store.last_new_bytes == 0 and os.path.getsize(store.blobs_path) == size_blobs
+    state["keyframes"][9] = rng.integers(0, 256, 30_000, dtype=np.uint8).tobytes()
+    store.write(state)
+    assert store.last_new_bytes == 30_000
+    _equal(CheckpointStore(store.folder).read(), state)
+
+
+def test_equal_but_distinct_bytes_are_not_confused(tmp_path, rng):
+    """Reuse is by identity: a new bytes object is written even if an old one was freed."""
+    store = CheckpointStore(str(tmp_path / "ck"), min_blob=10)
+    a = {"x": bytes(range(200)) * 100}
+    store.write(a)
+    b = {"x": bytes(reversed(range(200))) * 100}
+    del a
+    store.write(b)
+    assert CheckpointStore(store.folder).read()["x"] == b["x"]
+
+
+def test_resumed_store_reuses_the_blobs_it_read(tmp_path, rng):
+    folder = str(tmp_path / "ck")
+    state = _state(rng)
+    CheckpointStore(folder).write(state)
+    size = os.path.getsize(os.path.join(folder, "blobs.bin"))
+    again = CheckpointStore(folder)
+    loaded = again.read()
+    loaded["n"] = 9
+    again.write(loaded)  # a resumed run checkpoints its loaded state: no blob is rewritten
+    assert again.last_new_bytes == 0 and os.path.getsize(again.blobs_path) == size
+    assert CheckpointStore(folder).read()["n"] == 9
+
+
+def test_failed_or_torn_write_leaves_the_last_checkpoint(tmp_path, rng):
+    store = CheckpointStore(str(tmp_path / "ck"))
+    state = _state(rng)
+    store.write(state)
+    # A write that fails half-way (an unpicklable object after new blobs were appended).
+    bad = dict(state, extra=rng.integers(0, 256, 50_000, dtype=np.uint8).tobytes(), lock=threading.Lock())
+    with pytest.raises(TypeError):
+        store.write(bad)
+    # A torn append (the process killed while appending): garbage at the end of the blob file.
+    with open(store.blobs_path, "ab") as fh:
+        fh.write(b"\x00" * 1234)
+    _equal(CheckpointStore(store.folder).read(), state)
+    assert not [f for f in os.listdir(store.folder) if f.endswith(".tmp")]
+    store.write(dict(state, n=10))  # and writing goes on after the garbage
+    assert CheckpointStore(store.folder).read()["n"] == 10
+
+
+def test_missing_blob_file_is_an_error_and_remove_cleans_up(tmp_path, rng):
+    store = CheckpointStore(str(tmp_path / "ck"))
+    store.write(_state(rng))
+    os.unlink(store.blobs_path)
+    with pytest.raises(Exception):
+        CheckpointStore(store.folder).read()
+    store.remove()
+    assert not os.path.exists(store.folder)
