@@ -397,6 +397,7 @@ class LoopDetector:
         self._unpack_cache = BoundedCache(_UNPACK_CACHE)  # a few decoded ones (see _unpacked)
         self._hypotheses: list[dict] = []  # verified, not yet confirmed loops of recent keyframes
         self._accepted: set[tuple[int, int]] = set()
+        self._closed: list[tuple[int, int]] = []  # accepted loops recent enough to mark a closed place
         self.last_timing: dict = {}
         self.bow_ms = 0.0
         self.bow_cpu_ms = 0.0
@@ -510,11 +511,24 @@ class LoopDetector:
         # Hypotheses older than the consistency window can no longer be confirmed.
         self._hypotheses = [h for h in self._hypotheses
                             if self._row[kid] - self._row[h["j"]] <= self.cfg.consistency_window]
+        self._closed = [(i, j) for i, j in self._closed
+                        if self._row[kid] - self._row[j] <= self.cfg.closed_place_keyframes]
         verified = []
         t0, c0 = time.perf_counter(), time.process_time()
         candidates = self._candidates(kid)
         t1, c1 = time.perf_counter(), time.process_time()
+        tried = 0
+        # Best first (word score, then pose proximity); stop once max_verified loops passed: a
+        # keyframe gains little from a second loop to the same revisit, and each verification
+        # (matching, RANSAC, dense refinement) is the detector's main cost.
         for i, score in candidates:
+            if len(verified) >= self.cfg.max_verified:
+                break
+            closed = self._closed_by(i, kid)
+            if closed is not None:
+                result.rejected.append(((i, kid), f"place already closed by loop {closed[0]}-{closed[1]}"))
+                continue
+            tried += 1
             loop, reason = self._verify(i, kid, refine)
             if loop is None:
                 result.rejected.append(((i, kid), reason))
@@ -522,7 +536,8 @@ class LoopDetector:
                 verified.append(loop)
         self.last_timing = {"retrieval_ms": (t1 - t0) * 1e3, "verification_ms": (time.perf_counter() - t1) * 1e3,
                             "retrieval_cpu_ms": (c1 - c0) * 1e3,
-                            "verification_cpu_ms": (time.process_time() - c1) * 1e3, "candidates": len(candidates)}
+                            "verification_cpu_ms": (time.process_time() - c1) * 1e3, "candidates": len(candidates),
+                            "verified_candidates": tried}
         new_hyp = []
         for loop in verified:
             h = {"i": loop.i, "j": loop.j, "T": loop.T_i_j, "loop": loop, "confirmed": False}
@@ -544,7 +559,26 @@ class LoopDetector:
         if key in self._accepted:
             return
         self._accepted.add(key)
+        self._closed.append(key)
         result.accepted.append(h["loop"])
+
+    def _closed_by(self, i: int, j: int) -> tuple[int, int] | None:
+        """A recently accepted loop (i', j') that already closes the place of candidate i, or None.
+
+        Within ``closed_place_keyframes`` keyframes after j', keyframe j is close to j' and the
+        candidates near i' (as far as the camera can have moved since, plus an island) lie in the
+        same overlap; a further loop there adds almost no information to the pose graph (it
+        repeats the cycle the accepted pair closed) but costs a full verification. ORB-SLAM
+        likewise waits a number of keyframes after a loop correction [Mur-Artal and Tardos,
+        "ORB-SLAM2", IEEE T-RO 33(5), 2017]; here only the closed place is skipped, not other ones.
+        """
+        W = self.cfg.closed_place_keyframes
+        if W <= 0:
+            return None
+        for ci, cj in self._closed:
+            if 0 < self._row[j] - self._row[cj] <= W and abs(self._row[i] - self._row[ci]) <= W + self.cfg.island_size:
+                return ci, cj
+        return None
 
     def _consistent(self, a: dict, b: dict) -> bool:
         """Cycle check of two loops (i, j) and (i', j') through the stored keyframe poses.
@@ -605,8 +639,15 @@ class LoopDetector:
         cos = P[:, :3, 2] @ T[:3, 2]
         ok = (dist <= cfg.max_drift_ratio * path + cfg.max_drift_offset) & (
             cos >= np.cos(np.radians(cfg.proximity_max_angle_deg)))
+        # Rank by how far the seen scene moves between the two views, not by camera distance
+        # alone: turning by an angle a moves the points at the keyframe's median feature depth z
+        # by about z * a, which for a room at 1-3 m weighs as much as the translation (a camera
+        # 3 cm nearer but turned 4 deg further away sees less of the same scene).
+        pts = self._features[kid].points
+        depth = float(np.median(pts[:, 2])) if pts.shape[0] else 0.0
+        rank = dist + depth * np.arccos(np.clip(cos, -1.0, 1.0))
         out: list[tuple[int, float]] = []
-        for r in np.argsort(dist, kind="stable"):
+        for r in np.argsort(rank, kind="stable"):
             if not ok[r] or len(out) >= cfg.proximity_candidates:
                 continue
             k = ids[int(r)]
@@ -630,7 +671,7 @@ class LoopDetector:
         if m_i.shape[0] < cfg.min_inliers:
             return None, f"{m_i.shape[0]} descriptor matches < {cfg.min_inliers}"
         rng = np.random.default_rng([cfg.seed, i, max(j, 0), 0 if feats_j is None else 1])
-        T, inl = ransac_rigid(fj.points[m_j], fi.points[m_i], cfg.ransac_threshold, cfg.ransac_iterations, rng)
+        T, inl = ransac_rigid(fj.points[m_j], fi.points[m_i], cfg.ransac_threshold, self._ransac_budget(), rng)
         n_in = int(inl.sum())
         if n_in < cfg.min_inliers:
             return None, f"{n_in} RANSAC inliers < {cfg.min_inliers}"
@@ -638,6 +679,12 @@ class LoopDetector:
         if ratio < cfg.min_inlier_ratio:
             return None, f"inlier ratio {ratio:.2f} < {cfg.min_inlier_ratio}"
         info = point_information(fj.points[m_j][inl], T, cfg.ransac_threshold / 2.0)
+        if feats_j is None:
+            # The cheap drift check on the RANSAC pose first: the dense refinement (the costly
+            # step) may move it only by refine_max_*, so a pose far outside the budget fails anyway.
+            why = self._drift_check(i, j, T)
+            if why:
+                return None, why
         if refine is not None and feats_j is None and i in self._keyframes and j in self._keyframes:
             est = refine(self._unpacked(i), self._unpacked(j), T)
             if not isinstance(est, OdometryEstimate) or not est.ok:
@@ -655,6 +702,18 @@ class LoopDetector:
                 return None, why
         loop = LoopConstraint(i, j, T, info, n_in, self._times.get(i, 0.0), self._times.get(j, 0.0))
         return loop, ""
+
+    def _ransac_budget(self) -> int:
+        """Most RANSAC hypotheses worth drawing: enough to find an all-inlier sample of 3 with
+        probability 0.999 when the inlier ratio is min_inlier_ratio (a lower ratio is rejected
+        anyway), capped by ransac_iterations. Candidates that fail spend no more than that."""
+        cfg = self.cfg
+        w3 = cfg.min_inlier_ratio ** 3
+        if w3 <= 0.0:
+            return cfg.ransac_iterations
+        if w3 >= 1.0:
+            return min(cfg.ransac_iterations, 1)
+        return min(cfg.ransac_iterations, int(np.ceil(np.log(1e-3) / np.log(1.0 - w3))))
 
     def _drift_check(self, i: int, j: int, T_i_j: np.ndarray) -> str:
         """'' if the loop's correction of the estimated relative pose fits the drift budget.
@@ -752,3 +811,5 @@ class LoopDetector:
                 self._index_keyframe(k)
         self._hypotheses = list(state["hypotheses"])
         self._accepted = {tuple(a) for a in state["accepted"]}
+        # The recent ones are pruned by age at the next keyframe, as in an uninterrupted run.
+        self._closed = sorted(self._accepted, key=lambda a: self._row[a[1]])

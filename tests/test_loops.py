@@ -200,3 +200,69 @@ def test_no_false_loop_on_repeated_texture(tmp_path):
                            max_drift_rotation_offset_deg=180.0)
     false, _ = run(unbounded)
     assert false >= 3
+
+
+def test_verification_stops_early_and_skips_closed_places(rpy_keyframes):
+    """Best-first verification stops at the first verified candidate and a place closed by a recent
+    loop is not verified again: far fewer verifications, loops still found and accurate."""
+    _, kfs = rpy_keyframes
+
+    def run(cfg):
+        det = LoopDetector(cfg, _cam(rpy_keyframes))
+        loops, verified, skipped = [], 0, 0
+        for kf in kfs:
+            r = det.add_keyframe(kf)
+            loops += r.accepted
+            verified += det.last_timing.get("verified_candidates", 0)
+            skipped += sum("already closed" in why for _, why in r.rejected)
+        return loops, verified, skipped
+
+    loops, verified, skipped = run(LoopConfig(skip_recent=8))
+    all_loops, all_verified, all_skipped = run(LoopConfig(skip_recent=8, max_verified=1000, closed_place_keyframes=0))
+    assert skipped > 0 and all_skipped == 0
+    assert verified < 0.5 * all_verified, (verified, all_verified)
+    assert 5 <= len(loops) < len(all_loops)
+    for loop in loops:
+        t_err, r_err = _error(loop.T_i_j, inverse(kfs[loop.i].T_world_cam) @ kfs[loop.j].T_world_cam)
+        assert t_err < 0.2 and r_err < 10.0
+
+
+def test_dense_refinement_runs_only_within_the_drift_budget(rpy_keyframes):
+    """The drift check on the RANSAC pose comes before the (costly) dense refinement."""
+    _, kfs = rpy_keyframes
+    shift = np.eye(4)
+    shift[0, 3] = 3.0  # from keyframe 25 on, the pose estimate has "drifted" by 3 m at once
+    moved = [Keyframe(kf.id, kf.frame_index, kf.timestamp, kf.frame,
+                      shift @ kf.T_world_cam if kf.id >= 25 else kf.T_world_cam) for kf in kfs]
+    calls = []
+
+    def refine(kf_i, kf_j, T_init):
+        calls.append((kf_i.id, kf_j.id))
+        return OdometryEstimate(T_init, np.eye(6) * 1e4, ok=True)
+
+    det = LoopDetector(LoopConfig(skip_recent=8), _cam(rpy_keyframes))
+    results = [det.add_keyframe(kf, refine=refine) for kf in moved]
+    assert calls
+    assert not any(i < 25 <= j for i, j in calls), calls
+    crossing = [why for r in results for (i, j), why in r.rejected if i < 25 <= j]
+    assert any("drift budget" in why for why in crossing)
+
+
+def test_proximity_ranks_by_scene_motion_not_camera_distance():
+    """Of two old keyframes, the one turned less wins over one slightly nearer but turned more."""
+    from dynslam.loops import _Features
+    from dynslam.types import CameraIntrinsics
+
+    cfg = LoopConfig(skip_recent=1, proximity_candidates=1, island_size=0, vocabulary_keyframes=100)
+    det = LoopDetector(cfg, CameraIntrinsics(300.0, 300.0, 160.0, 120.0, 320, 240))
+    pts = np.column_stack([np.zeros(50), np.zeros(50), np.full(50, 2.0)])  # scene 2 m ahead
+    feats = _Features(np.zeros((50, 4), np.uint64), pts, np.zeros((50, 2), np.float32))
+
+    def pose(x, yaw_deg):
+        return se3_exp([0.0, np.radians(yaw_deg), 0.0, x, 0.0, 0.0])
+
+    det.add_features(0, feats, pose(0.35, 16.0), 0.0)  # 0.35 m away, turned 16 deg
+    det.add_features(1, feats, pose(0.38, 11.6), 1.0)  # 0.38 m away, turned 11.6 deg
+    det.add_features(2, feats, pose(5.0, 0.0), 2.0)  # elsewhere (the path in between)
+    det.add_features(3, feats, pose(0.0, 0.0), 3.0)
+    assert det._proximity_candidates(3, 2, set()) == [(1, 0.0)]

@@ -212,7 +212,6 @@ def part_speed(args) -> None:
     import cv2
 
     from dynslam.config import BackendConfig, LoopConfig
-    from dynslam.loops import LoopDetector
     from dynslam.types import CameraIntrinsics
 
     n = args.keyframes
@@ -239,23 +238,12 @@ def part_speed(args) -> None:
 
     poses, feats = synthetic_place_features(n, rng)
     cam = CameraIntrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
-    det = LoopDetector(LoopConfig(), cam)
-    retr, ver, bow, found = [], [], [], 0
-    cpu_stage = {"bow": [], "retrieval": [], "verification": []}
-    cpu_q = []
-    for k, (T, f) in enumerate(zip(poses, feats)):
-        c0 = time.process_time()
-        r = det.add_features(k, f, T, float(k))
-        cq = (time.process_time() - c0) * 1e3
-        found += len(r.accepted)
-        if det.last_timing:
-            cpu_q.append(cq)
-            cpu_stage["bow"].append(det.bow_cpu_ms)
-            cpu_stage["retrieval"].append(det.last_timing["retrieval_cpu_ms"])
-            cpu_stage["verification"].append(det.last_timing["verification_cpu_ms"])
-            retr.append(det.last_timing["retrieval_ms"])
-            ver.append(det.last_timing["verification_ms"])
-            bow.append(det.bow_ms)
+    # Peer in the same run: the detector as it was before best-first verification and closed-place
+    # skipping (every candidate verified, no place ever skipped).
+    variants = [("default", LoopConfig()),
+                ("peer: verify every candidate", LoopConfig(max_verified=1000, closed_place_keyframes=0))]
+    stats = [_query_costs(cfg, poses, feats, cam) for _, cfg in variants]
+    det = stats[0]["detector"]
     # Peer: linear scan, matching the query's descriptors against every keyframe's (what the
     # index avoids).
     matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
@@ -264,21 +252,53 @@ def part_speed(args) -> None:
     for f in feats[:-det.cfg.skip_recent]:
         matcher.knnMatch(q, f.desc.view(np.uint8), k=2)
     brute = (time.perf_counter() - t0) * 1e3
-    r_last = np.array(retr[-100:])
-    b_last = np.array(bow[-100:])
-    v_last = np.array(ver[-100:])
-    print(f"\nLoop query at {n} keyframes (synthetic descriptors, {feats[-1].desc.shape[0]} per keyframe, "
-          f"vocabulary {det.vocabulary.size} words; {found} loops accepted)\n")
-    c = {k: np.mean(v[-100:]) for k, v in cpu_stage.items()}
     n_cand = det.cfg.candidates + det.cfg.proximity_candidates
-    print("| measure (mean of the last 100 keyframes) | wall ms | CPU ms (this process) |")
-    print("|---|---|---|")
-    print(f"| words + index insert | {b_last.mean():.2f} | {c['bow']:.2f} |")
-    print(f"| retrieval (inverted-index scores + proximity, candidates) | {r_last.mean():.2f} | {c['retrieval']:.2f} |")
-    print(f"| verification of <= {n_cand} candidates (match + RANSAC) | {v_last.mean():.2f} | {c['verification']:.2f} |")
-    print(f"| query total | {(b_last + r_last + v_last).mean():.2f} | {np.mean(cpu_q[-100:]):.2f} |")
-    print(f"| peer: brute-force kNN matching against every keyframe (one query) | {brute:.1f} | |")
-    print(f"| ratio peer / query total (wall) | {brute / (b_last + r_last + v_last).mean():.0f}x | |")
+    print(f"\nLoop query at {n} keyframes (synthetic descriptors, {feats[-1].desc.shape[0]} per keyframe, "
+          f"vocabulary {det.vocabulary.size} words; up to {n_cand} candidates per keyframe)\n")
+    print("| measure (mean of the last 100 keyframes) | " + " | ".join(f"{name} wall ms | {name} CPU ms"
+                                                                      for name, _ in variants) + " |")
+    print("|---|" + "---|---|" * len(variants))
+    rows = [("words + index insert", "bow"), ("retrieval (inverted-index scores + proximity, candidates)", "retrieval"),
+            ("verification (match + RANSAC)", "verification"), ("query total", "total")]
+    for label, key in rows:
+        print(f"| {label} | " + " | ".join(f"{st['wall'][key]:.2f} | {st['cpu'][key]:.2f}" for st in stats) + " |")
+    print("| candidates verified per keyframe | " + " | ".join(f"{st['verified']:.2f} | " for st in stats) + " |")
+    print("| candidates skipped (place already closed) per keyframe | "
+          + " | ".join(f"{st['skipped']:.2f} | " for st in stats) + " |")
+    print("| loops accepted over the run | " + " | ".join(f"{st['accepted']} | " for st in stats) + " |")
+    total = stats[0]["wall"]["total"]
+    print(f"\npeer: brute-force kNN matching of one query against every keyframe: {brute:.1f} ms wall "
+          f"({brute / total:.0f}x the default query total)")
+
+
+def _query_costs(cfg, poses, feats, cam) -> dict:
+    """Feed the synthetic keyframes to a LoopDetector(cfg); mean costs of the last 100 keyframes."""
+    from dynslam.loops import LoopDetector
+
+    det = LoopDetector(cfg, cam)
+    wall = {"bow": [], "retrieval": [], "verification": []}
+    cpu = {"bow": [], "retrieval": [], "verification": [], "total": []}
+    verified, skipped, accepted = [], [], 0
+    for k, (T, f) in enumerate(zip(poses, feats)):
+        c0 = time.process_time()
+        r = det.add_features(k, f, T, float(k))
+        cq = (time.process_time() - c0) * 1e3
+        accepted += len(r.accepted)
+        if det.last_timing:
+            cpu["total"].append(cq)
+            cpu["bow"].append(det.bow_cpu_ms)
+            cpu["retrieval"].append(det.last_timing["retrieval_cpu_ms"])
+            cpu["verification"].append(det.last_timing["verification_cpu_ms"])
+            wall["bow"].append(det.bow_ms)
+            wall["retrieval"].append(det.last_timing["retrieval_ms"])
+            wall["verification"].append(det.last_timing["verification_ms"])
+            verified.append(det.last_timing["verified_candidates"])
+            skipped.append(sum("already closed" in why for _, why in r.rejected))
+    w = {k: float(np.mean(v[-100:])) for k, v in wall.items()}
+    w["total"] = w["bow"] + w["retrieval"] + w["verification"]
+    return {"detector": det, "wall": w, "cpu": {k: float(np.mean(v[-100:])) for k, v in cpu.items()},
+            "verified": float(np.mean(verified[-100:])), "skipped": float(np.mean(skipped[-100:])),
+            "accepted": accepted}
 
 
 def run_with_detector(seq, idx, gtk, meas, info, backend_cfg, loop_cfg, use_loops: bool, masks: bool = True,
