@@ -147,6 +147,14 @@ class KeyframeConfig:
                                    "weak edge (relocalisation decides its pose; 0 = trust the tracker)", min=0)
     reset_sigma_rot_deg: float = _f(30.0, "std (deg) of the weak edge to a keyframe started after loss", min=1e-3)
     reset_sigma_trans: float = _f(1.0, "std (m) of the weak edge to a keyframe started after loss", min=1e-3)
+    local_constraints: int = _f(3, "each new keyframe is also aligned densely to this many earlier keyframes "
+                                   "before the previous one; the verified alignments join the pose graph as extra "
+                                   "constraints (Kerl et al., IROS 2013; 0 = off)", min=0)
+    local_max_residual: float = _f(0.07, "such an alignment is kept only when its odometry residual (robust "
+                                         "photometric scale) is at most this", min=0.0)
+    local_min_entropy_ratio: float = _f(0.9, "... and when the entropy of its estimate, relative to that of the new "
+                                             "keyframe's own edge (log-determinant ratio of the informations), is at "
+                                             "least this (IROS 2013 Sec. IV-B)", min=0.0)
 
 
 @dataclass

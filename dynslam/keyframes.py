@@ -70,6 +70,35 @@ class KeyframePolicy:
             return f"{frames_since_keyframe} frames >= keyframes.max_frames {cfg.max_frames}"
         return ""
 
+    def reject_local(self, estimate: OdometryEstimate, edge_information: np.ndarray) -> str:
+        """Why a dense alignment of a new keyframe to an earlier one is NOT a usable constraint ('' = use it).
+
+        Kerl et al., IROS 2013 Sec. IV-B/D: a constraint is kept when the estimate is healthy and
+        its entropy is close to that of the keyframe's own odometry edge, the best-conditioned
+        estimate available at that keyframe. The entropy of a Gaussian is
+        H = const - 1/2 log det(information), so with the constants dropped (as the paper does)
+        the entropy ratio is log det(information) / log det(edge information); a poorly
+        overlapping or blurred pair has a flatter cost and a lower ratio.
+        """
+        cfg = self.cfg
+        if not estimate.ok:
+            return estimate.reason or "odometry not ok"
+        if not estimate.converged:
+            return "did not converge"
+        if estimate.residual > cfg.local_max_residual:
+            return f"residual {estimate.residual:.3f} > keyframes.local_max_residual {cfg.local_max_residual}"
+        if estimate.valid_fraction < cfg.min_valid_fraction:
+            return f"overlap {estimate.valid_fraction:.2f} < keyframes.min_valid_fraction {cfg.min_valid_fraction}"
+        sign_e, logdet_edge = np.linalg.slogdet(np.asarray(edge_information, dtype=np.float64))
+        sign_l, logdet = np.linalg.slogdet(np.asarray(estimate.information, dtype=np.float64))
+        if sign_l <= 0:
+            return "information not positive definite"
+        if sign_e > 0 and logdet_edge > 0:
+            ratio = logdet / logdet_edge
+            if ratio < cfg.local_min_entropy_ratio:
+                return f"entropy ratio {ratio:.3f} < keyframes.local_min_entropy_ratio {cfg.local_min_entropy_ratio}"
+        return ""
+
     def reset_information(self) -> np.ndarray:
         """The weak information of an edge created after tracking was lost."""
         cfg = self.cfg

@@ -26,12 +26,12 @@ import numpy as np
 
 from dynslam.config import DynSlamConfig
 from dynslam.errors import TrackingError
-from dynslam.geometry import inverse, se3_exp, se3_log
+from dynslam.geometry import inverse, rotation_angle, se3_exp, se3_log
 from dynslam.keyframes import KeyframeEdge, KeyframePolicy
 from dynslam.odometry import Prepared, _rigid, make_odometry
-from dynslam.types import CameraIntrinsics, Keyframe, OdometryEstimate, RGBDFrame
+from dynslam.types import CameraIntrinsics, Keyframe, LoopConstraint, OdometryEstimate, RGBDFrame
 
-__all__ = ["Tracker", "TrackStep"]
+__all__ = ["Tracker", "TrackStep", "LocalConstraints"]
 
 STATE_VERSION = 1
 
@@ -46,6 +46,10 @@ class TrackStep:
     new_keyframe: the keyframe this frame became, or None; edge: its constraint to the
         previous keyframe (None for the first keyframe).
     lost: tracking failed on this frame; estimate: the odometry used (or the failed one).
+    local_refs: for a new keyframe, the earlier keyframes (before the edge's previous one) it
+        should also be aligned to, as (keyframe id, timestamp, Prepared, T_ref_new initial
+        guess) tuples, newest first; prepared: the new keyframe's own preparation. Pass the step
+        to ``Tracker.local_constraints`` (keyframes.local_constraints; empty after tracking loss).
     """
 
     frame_index: int
@@ -57,6 +61,16 @@ class TrackStep:
     edge: KeyframeEdge | None
     lost: bool
     estimate: OdometryEstimate
+    local_refs: tuple = ()
+    prepared: Prepared | None = None
+
+
+@dataclass(frozen=True)
+class LocalConstraints:
+    """What ``Tracker.local_constraints`` found: the accepted constraints and a log of every try."""
+
+    accepted: list
+    log: list
 
 
 @dataclass
@@ -88,6 +102,7 @@ class Tracker:
         self._kf_frames: dict[int, tuple[int, float]] = {}  # id -> (frame_index, timestamp)
         self._current: _KeyframeSlot | None = None
         self._previous: _KeyframeSlot | None = None
+        self._recent: list[_KeyframeSlot] = []          # keyframes before the current one, newest first
         self._T_prev_cur_kf: np.ndarray | None = None   # current keyframe in the previous one
         self._T_kf_last = np.eye(4)                     # last committed frame in the keyframe
         self._velocity = np.eye(4)                      # T_{last-1}_{last}: motion of one frame
@@ -240,6 +255,7 @@ class Tracker:
         kf_mask = None if mask is None else np.array(mask, dtype=bool)
         slot = _KeyframeSlot(new_id, frame, kf_mask, prepared)
         kf_edge = None
+        local_refs = ()
         if edge is not None:
             T_prev_new, info, reliable = edge
             kf_edge = KeyframeEdge(self._current.id, new_id, np.asarray(T_prev_new, dtype=np.float64).copy(),
@@ -247,6 +263,16 @@ class Tracker:
             # Fall back to the previous keyframe only across a reliable edge.
             self._previous = self._current if reliable else None
             self._T_prev_cur_kf = kf_edge.T_prev_new.copy() if reliable else None
+            n_local = self.cfg.keyframes.local_constraints
+            if reliable and n_local > 0:
+                # Earlier keyframes to align the new one to, with the chained odometry as the guess.
+                T_world_new = np.asarray(T_world, dtype=np.float64)
+                local_refs = tuple((s.id, float(s.frame.timestamp), s.prepared,
+                                    inverse(self._kf_poses[s.id]) @ T_world_new) for s in self._recent[:n_local])
+                self._recent = ([self._current] + self._recent)[:n_local]
+            else:
+                # Across a weak edge the relative poses to the older keyframes are unknown.
+                self._recent = []
         self._current = slot
         self._kf_poses[new_id] = np.asarray(T_world, dtype=np.float64).copy()
         self._kf_frames[new_id] = (frame.index, frame.timestamp)
@@ -256,7 +282,38 @@ class Tracker:
         self._lost_count = 0
         keyframe = Keyframe(new_id, frame.index, frame.timestamp, frame, self._kf_poses[new_id].copy(), kf_mask)
         return TrackStep(frame.index, frame.timestamp, self._kf_poses[new_id].copy(), np.eye(4), new_id,
-                         keyframe, kf_edge, False, estimate)
+                         keyframe, kf_edge, False, estimate, local_refs, prepared)
+
+    def local_constraints(self, step: TrackStep) -> LocalConstraints:
+        """Dense alignments of a new keyframe to the earlier keyframes in ``step.local_refs``.
+
+        Kerl, Sturm, Cremers, "Dense Visual SLAM for RGB-D Cameras" (IROS 2013) Sec. IV-D: each
+        new keyframe is also registered to nearby earlier keyframes, and every alignment that
+        passes the health and entropy-ratio tests (``KeyframePolicy.reject_local``) becomes a
+        pose-graph constraint: the frame-to-keyframe chain alone lets one bad edge (motion blur)
+        shift everything after it, while a constraint that skips that edge pulls it back.
+        Returns LoopConstraint(i = earlier keyframe, j = the new one, T_i_j) for the accepted
+        ones. Reads only what the step holds, so the keyframe thread may call it while the
+        main thread goes on tracking.
+        """
+        accepted, log = [], []
+        if not step.local_refs or step.prepared is None or step.edge is None:
+            return LocalConstraints(accepted, log)
+        new_id = step.new_keyframe.id
+        for ref_id, ref_ts, ref_prepared, T_guess in step.local_refs:
+            est = self.odometry.track(ref_prepared, step.prepared, T_guess)
+            why = self.policy.reject_local(est, step.edge.information)
+            moved = inverse(T_guess) @ est.T_ref_cur
+            entry = {"i": int(ref_id), "j": int(new_id), "accepted": not why, "reason": why,
+                     "residual": float(est.residual), "valid_fraction": float(est.valid_fraction),
+                     "correction_m": float(np.linalg.norm(moved[:3, 3])),
+                     "correction_deg": float(np.degrees(rotation_angle(moved[:3, :3])))}
+            log.append(entry)
+            if not why:
+                accepted.append(LoopConstraint(int(ref_id), int(new_id), _rigid(est.T_ref_cur),
+                                               est.information.copy(), 0, float(ref_ts),
+                                               float(step.new_keyframe.timestamp)))
+        return LocalConstraints(accepted, log)
 
     # ---- checkpoints ----------------------------------------------------------------------
 
@@ -281,7 +338,10 @@ class Tracker:
             "last_timestamp": float(self._last_timestamp),
             "frame_dt": float(self._frame_dt),
         }
-        for name, slot in (("current", self._current), ("previous", self._previous)):
+        state["recent_count"] = len(self._recent)
+        named = [("current", self._current), ("previous", self._previous)]
+        named += [(f"recent{k}", slot) for k, slot in enumerate(self._recent)]
+        for name, slot in named:
             state[f"{name}_id"] = slot.id if slot is not None else -1
             if slot is not None:
                 f = slot.frame
@@ -323,7 +383,8 @@ class Tracker:
             self._last_timestamp = float(state["last_timestamp"])
             self._frame_dt = float(state["frame_dt"])
             slots = {}
-            for name in ("current", "previous"):
+            recent = [f"recent{k}" for k in range(int(state.get("recent_count", 0)))]
+            for name in ["current", "previous"] + recent:
                 kf_id = int(state[f"{name}_id"])
                 if kf_id < 0:
                     slots[name] = None
@@ -339,6 +400,7 @@ class Tracker:
                 T_cd = T_cd.reshape(4, 4) if T_cd.size == 16 else None
                 slots[name] = _KeyframeSlot(kf_id, frame, mask, self.odometry.prepare(frame, mask, T_cd))
             self._current, self._previous = slots["current"], slots["previous"]
+            self._recent = [slots[name] for name in recent]
         except KeyError as exc:
             raise TrackingError(f"tracker checkpoint is missing {exc.args[0]!r}") from None
         self._pending = None

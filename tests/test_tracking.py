@@ -191,3 +191,86 @@ def test_real_fr1_rpy_beats_open3d_on_the_same_frames(shared):
     theirs, theirs_rpe = ate(gt, peer).rmse, rpe(gt, peer).trans_rmse
     assert ours < 0.035 and ours < 0.85 * theirs, (ours, theirs)
     assert ours_rpe < 0.007 and ours_rpe < theirs_rpe, (ours_rpe, theirs_rpe)
+
+
+def test_local_constraints_align_a_new_keyframe_to_earlier_ones(sequence):
+    """Kerl et al. IROS 2013 local constraints: every new keyframe is aligned to the keyframes
+    before its previous one; on exact rendered frames each accepted constraint is the true
+    relative pose, and a checkpointed tracker offers the same earlier keyframes."""
+    frames, poses = sequence
+    tracker = Tracker(_cfg(local_constraints=2), CAM)
+    steps = _track(tracker, frames)
+    kfs = [s for s in steps if s.new_keyframe is not None]
+    kf_frame = {s.new_keyframe.id: s.frame_index for s in kfs}
+    assert len(kfs) >= 4
+    seen = 0
+    for s in kfs:
+        kid = s.new_keyframe.id
+        assert [r[0] for r in s.local_refs] == list(range(kid - 2, max(kid - 4, -1), -1))
+        found = tracker.local_constraints(s)
+        assert len(found.log) == len(s.local_refs)
+        assert len(found.accepted) == len(s.local_refs), found.log  # exact frames: all pass
+        for c in found.accepted:
+            assert (c.j, c.i < c.j - 1) == (kid, True)
+            true = inverse(poses[kf_frame[c.i]]) @ poses[kf_frame[c.j]]
+            dt, dr = _err(c.T_i_j, true)
+            assert dt < 3e-3 and dr < 1.5e-3, (c.i, c.j, dt, dr)
+            assert np.linalg.eigvalsh(c.information)[0] > 0
+            seen += 1
+    assert seen >= 3
+
+    # a resumed tracker keeps the earlier keyframes it would align the next one to
+    first = Tracker(_cfg(local_constraints=2), CAM)
+    _track(first, frames[:9])
+    resumed = Tracker(_cfg(local_constraints=2), CAM)
+    resumed.load_state_dict(first.state_dict())
+    a, b = _track(first, frames[9:]), _track(resumed, frames[9:])
+    for x, y in zip(a, b):
+        assert [r[0] for r in x.local_refs] == [r[0] for r in y.local_refs]
+        for r, q in zip(x.local_refs, y.local_refs):
+            np.testing.assert_array_equal(r[3], q[3])
+        if x.local_refs:
+            ca, cb = first.local_constraints(x).accepted, resumed.local_constraints(y).accepted
+            assert len(ca) == len(cb)
+            for u, v in zip(ca, cb):
+                np.testing.assert_array_equal(u.T_i_j, v.T_i_j)
+
+
+def test_local_constraints_are_off_after_loss_and_when_disabled(sequence):
+    frames, _ = sequence
+    steps = _track(Tracker(_cfg(local_constraints=0), CAM), frames)
+    assert all(s.local_refs == () for s in steps)
+    tracker = Tracker(_cfg(reset_after_lost=2, local_constraints=3), CAM)
+    _track(tracker, frames[:9])
+    rng = np.random.default_rng(5)
+    h, w = frames[9].depth.shape
+    for k in (9, 10):  # untrackable noise with depth: the second one restarts a keyframe
+        noise = RGBDFrame(k, k / 30, rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+                          rng.uniform(0.5, 4.0, (h, w)).astype(np.float32))
+        step = tracker.commit(noise, None, tracker.estimate(noise, None))
+    assert step.new_keyframe is not None and not step.edge.reliable
+    assert step.local_refs == () and tracker.local_constraints(step).accepted == []
+
+
+def test_local_constraint_acceptance_tests():
+    """keyframes.reject_local: health, residual, overlap and the entropy ratio (log det ratio)."""
+    from dynslam.keyframes import KeyframePolicy
+    from dynslam.types import OdometryEstimate
+
+    cfg = DynSlamConfig().keyframes
+    policy = KeyframePolicy(cfg)
+    edge = np.diag([1e6, 1e6, 1e6, 1e5, 1e5, 1e5])  # log det = 6 * ln(1e6) - 3 * ln(10) = 75.98
+
+    def est(info, **kw):
+        return OdometryEstimate(np.eye(4), info, ok=kw.pop("ok", True), residual=kw.pop("residual", 0.03),
+                                valid_fraction=kw.pop("valid_fraction", 0.7), **kw)
+
+    assert policy.reject_local(est(edge), edge) == ""
+    # 0.5 x the information in every direction: ratio (75.98 - 6 ln 2) / 75.98 = 0.945 >= 0.9
+    assert policy.reject_local(est(0.5 * edge), edge) == ""
+    # 0.1 x: ratio (75.98 - 6 ln 10) / 75.98 = 0.818 < 0.9
+    assert "entropy ratio 0.818" in policy.reject_local(est(0.1 * edge), edge)
+    assert "residual" in policy.reject_local(est(edge, residual=cfg.local_max_residual + 0.01), edge)
+    assert "overlap" in policy.reject_local(est(edge, valid_fraction=cfg.min_valid_fraction - 0.01), edge)
+    assert policy.reject_local(est(edge, ok=False, reason="too few"), edge) == "too few"
+    assert policy.reject_local(est(edge, converged=False), edge) == "did not converge"

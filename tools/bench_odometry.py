@@ -38,7 +38,9 @@ def _parse(argv):
 
 
 def _run(method: str, mode: str, cfg, frames, intrinsics):
-    """Poses (N, 4, 4), odometry ms per frame (excluding the first), keyframes, lost frames."""
+    """Poses (N, 4, 4), odometry wall and CPU ms per frame (excluding the first), keyframes, lost
+    frames, iterations per frame. CPU = this thread's CPU time (time.thread_time), which other
+    jobs on the shared cores inflate far less than the wall time."""
     import copy
 
     import numpy as np
@@ -48,13 +50,16 @@ def _run(method: str, mode: str, cfg, frames, intrinsics):
 
     cfg = copy.deepcopy(cfg)
     cfg.odometry.method = method
-    poses, times, nkf, nlost = [], [], 0, 0
+    poses, times, cpu, nkf, nlost, iters = [], [], [], 0, 0, 0
     if mode == "tracker":
         tracker = Tracker(cfg, intrinsics)
         for f in frames:
-            t0 = time.perf_counter()
-            step = tracker.commit(f, None, tracker.estimate(f, None))
+            t0, c0 = time.perf_counter(), time.thread_time()
+            est = tracker.estimate(f, None)
+            step = tracker.commit(f, None, est)
             times.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
+            iters += est.iterations
             poses.append(step.T_world_cam)
             nkf += step.new_keyframe is not None
             nlost += step.lost
@@ -62,18 +67,21 @@ def _run(method: str, mode: str, cfg, frames, intrinsics):
         odo = make_odometry(cfg.odometry, intrinsics, (cfg.input.min_depth, cfg.input.max_depth))
         prev, T, vel = None, np.eye(4), np.eye(4)
         for f in frames:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             cur = odo.prepare(f, None)
             if prev is not None:
                 est = odo.track(prev, cur, vel if method == "dvo" else None)
                 nlost += not est.ok
+                iters += est.iterations
                 vel = est.T_ref_cur
                 T = T @ est.T_ref_cur
             times.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
             poses.append(T.copy())
             prev = cur
     ms = 1e3 * float(np.mean(times[1:])) if len(times) > 1 else float("nan")
-    return np.array(poses), ms, nkf, nlost
+    cpu_ms = 1e3 * float(np.mean(cpu[1:])) if len(cpu) > 1 else float("nan")
+    return np.array(poses), ms, cpu_ms, nkf, nlost, iters / max(len(frames) - 1, 1)
 
 
 def main(argv=None) -> int:
@@ -85,11 +93,12 @@ def main(argv=None) -> int:
     cv2.setNumThreads(args.threads)
     from dynslam.config import load_config
     from dynslam.evaluation import ate, rpe
-    from dynslam.io.tum import TumSequence, read_trajectory
+    from dynslam.io.tum import read_trajectory
+    from dynslam.pipeline import open_sequence
     from dynslam.types import Trajectory
 
     cfg = load_config(args.config, args.set)
-    seq = TumSequence(args.sequence)
+    seq = open_sequence(args.sequence, cfg)  # input.camera / depth_factor / max_difference as `dynslam run`
     n = len(seq) if args.max_frames <= 0 else min(args.max_frames, len(seq))
     frames = [seq.frame(i) for i in range(n)]
     gt = read_trajectory(os.path.join(args.sequence, "groundtruth.txt"))
@@ -100,29 +109,32 @@ def main(argv=None) -> int:
     rows = []
     for method in [m.strip() for m in args.methods.split(",") if m.strip()]:
         for mode in [m.strip() for m in args.modes.split(",") if m.strip()]:
-            poses, ms, nkf, nlost = _run(method, mode, cfg, frames, seq.intrinsics)
+            poses, ms, cpu_ms, nkf, nlost, it = _run(method, mode, cfg, frames, seq.intrinsics)
             est = Trajectory(stamps, poses, f"{method}-{mode}")
             a = ate(gt, est, align="se3")
             r = rpe(gt, est, delta=1, delta_unit="frames")
-            rows.append((method, mode, a.rmse, r.trans_rmse, r.rot_rmse_deg, ms, nkf, nlost))
-            print(f"# {method:17s} {mode:7s} ATE {a.rmse:.4f} m  RPE {r.trans_rmse:.4f} m  {ms:.1f} ms/frame",
-                  file=sys.stderr, flush=True)
+            rows.append((method, mode, a.rmse, r.trans_rmse, r.rot_rmse_deg, ms, cpu_ms, nkf, nlost, it))
+            print(f"# {method:17s} {mode:7s} ATE {a.rmse:.4f} m  RPE {r.trans_rmse:.4f} m {r.rot_rmse_deg:.3f} deg  "
+                  f"{ms:.1f} ms/frame (CPU {cpu_ms:.1f})  kf {nkf}  iterations/frame {it:.1f}  "
+                  f"load {os.getloadavg()[0]:.1f}", file=sys.stderr, flush=True)
 
-    o3d_ms = [r[5] for r in rows if r[0].startswith("open3d")]
+    o3d_ms = [r[6] for r in rows if r[0].startswith("open3d")]
     ref_ms = float(np.median(o3d_ms)) if o3d_ms else float("nan")
     print(f"Sequence `{os.path.basename(os.path.normpath(args.sequence))}`, {n} frames, "
           f"OMP/OpenCV threads {args.threads}; overrides: {' '.join(args.set) or 'none'}")
     print()
-    print("| method | mode | ATE RMSE (m) | RPE 1-frame (m) | RPE (deg) | odometry ms/frame | x Open3D speed | "
-          "keyframes | lost |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for method, mode, a, r, rd, ms, nkf, nlost in rows:
-        ratio = ref_ms / ms if ms == ms and ref_ms == ref_ms else float("nan")
-        print(f"| {method} | {mode} | {a:.4f} | {r:.4f} | {rd:.3f} | {ms:.1f} | {ratio:.2f} | "
+    print("| method | mode | ATE RMSE (m) | RPE 1-frame (m) | RPE (deg) | odometry wall ms/frame | CPU ms/frame | "
+          "x Open3D speed (CPU) | iterations/frame | keyframes | lost |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for method, mode, a, r, rd, ms, cpu_ms, nkf, nlost, it in rows:
+        ratio = ref_ms / cpu_ms if cpu_ms == cpu_ms and ref_ms == ref_ms else float("nan")
+        its = f"{it:.1f}" if method == "dvo" else "-"
+        print(f"| {method} | {mode} | {a:.4f} | {r:.4f} | {rd:.3f} | {ms:.1f} | {cpu_ms:.1f} | {ratio:.2f} | {its} | "
               f"{nkf if mode == 'tracker' else '-'} | {nlost} |")
     print()
-    print(f"x Open3D speed = median Open3D ms/frame in this run ({ref_ms:.1f} ms) / this row's ms/frame "
-          "(> 1 is faster). The machine is shared: absolute timings are pessimistic.")
+    print(f"x Open3D speed = median Open3D CPU ms/frame in this run ({ref_ms:.1f} ms) / this row's CPU ms/frame "
+          f"(> 1 is faster). Load average at the end: {', '.join(f'{x:.1f}' for x in os.getloadavg())} "
+          "(2 shared cores: wall times are pessimistic).")
     return 0
 
 
