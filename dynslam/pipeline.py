@@ -129,6 +129,7 @@ class Pipeline:
         self._job_failed = False
         self._checkpoints = CheckpointStore(os.path.join(self.out, "checkpoint"))
         self._refine_cache = BoundedCache(6)  # keyframe id -> prepared images, for loop refinement
+        self._handed, self._handed_rows = np.zeros((0, 4, 4)), {}  # poses last handed on (_changed_poses)
         self._gt = None
         self.ate_result = None
         configure_threads(cfg.run.threads)
@@ -355,7 +356,8 @@ class Pipeline:
         if self._kf_executor is None:
             self._apply_poses(self._keyframe_job(step))
             return
-        self._sync_keyframe_work(keep=self.cfg.run.keyframe_queue - 1)
+        with _Clock(self.timer, "keyframe_wait"):  # tracking waiting for the keyframe thread
+            self._sync_keyframe_work(keep=self.cfg.run.keyframe_queue - 1)
         self._kf_jobs.append(self._kf_executor.submit(self._keyframe_job, step))
 
     def _sync_keyframe_work(self, keep: int = 0) -> None:
@@ -406,7 +408,7 @@ class Pipeline:
                 self.loop_log["accepted"].extend(result.accepted_dicts())
                 self.loop_log["rejected"].extend(result.rejected_dicts())
             with _Clock(self.timer, "backend"):
-                poses = self.graph.update()
+                poses = self._changed_poses(self.graph.update())
             if self.loops is not None:
                 self.loops.update_poses(poses)
         if self.map is not None:
@@ -415,6 +417,27 @@ class Pipeline:
                 if self.graph is not None:
                     self.map.update_poses(poses)
         return poses
+
+    def _changed_poses(self, poses: dict) -> dict:
+        """The poses of ``poses`` that differ from the last ones handed on (or are new).
+
+        The back end returns every keyframe's pose after each update, but iSAM2 changes only some
+        (Kaess et al., IJRR 2012: partial relinearisation and back-substitution). Handing on only
+        the changed ones gives the stages the same state at a cost that does not grow with the
+        number of keyframes (the tracker, the loop detector and the map each check every pose
+        they are given). Runs in the keyframe thread.
+        """
+        if not poses:
+            return poses
+        ids = list(poses)
+        new = np.stack([np.asarray(poses[k], np.float64) for k in ids])
+        rows = np.array([self._handed_rows.get(k, -1) for k in ids])
+        known = rows >= 0
+        changed = ~known
+        if known.any():
+            changed[known] = np.any(new[known] != self._handed[rows[known]], axis=(1, 2))
+        self._handed, self._handed_rows = new, {k: r for r, k in enumerate(ids)}
+        return {k: poses[k] for k, c in zip(ids, changed) if c}
 
     def _relocalise(self, kf) -> None:
         from dynslam.types import LoopConstraint

@@ -291,3 +291,20 @@ def test_keyframe_results_reach_tracking_at_fixed_points(room, tmp_path, monkeyp
     during = [(kf, known) for kf, known in applied if kf < n - queue]
     assert [kf for kf, _ in during] == list(range(n - queue))  # each job once, in order
     assert all(known == kf + queue + 1 for kf, known in during)
+
+
+def test_only_changed_keyframe_poses_are_handed_on(rng):
+    """_changed_poses passes on new and moved poses only (the stages already hold the others)."""
+    from types import SimpleNamespace
+
+    holder = SimpleNamespace(_handed=np.zeros((0, 4, 4)), _handed_rows={})
+    change = lambda poses: Pipeline._changed_poses(holder, poses)  # noqa: E731
+    poses = {k: np.eye(4) + 0.01 * rng.normal(size=(4, 4)) for k in range(5)}
+    assert sorted(change(poses)) == [0, 1, 2, 3, 4]
+    again = {k: T.copy() for k, T in poses.items()}
+    assert change(again) == {}
+    again[2] = again[2].copy()
+    again[2][0, 3] += 1e-12  # any change at all is handed on: results stay bit-identical
+    again[5] = np.eye(4)
+    out = change(again)
+    assert sorted(out) == [2, 5] and out[2] is again[2]
