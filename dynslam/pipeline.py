@@ -394,6 +394,14 @@ class Pipeline:
                 else:
                     self.graph.add_keyframe(kf.id, kf.T_world_cam, prev_id=edge.prev_id,
                                             T_prev_cur=edge.T_prev_new, information=edge.information)
+            if step.local_refs:
+                # Kerl et al. (IROS 2013): the new keyframe is also aligned densely to a few earlier
+                # keyframes; the verified alignments join the graph like loops (robust kernel).
+                with _Clock(self.timer, "local_constraints"):
+                    local = self.tracker.local_constraints(step)
+                for constraint in local.accepted:
+                    self.graph.add_loop(constraint)
+                self.loop_log.setdefault("local", []).extend(local.log)
             if self.loops is not None and edge is not None and not edge.reliable:
                 # Started after tracking was lost: its edge says only "somewhere near". Look it up
                 # among ALL earlier keyframes (loop detection skips the recent ones, which are the
