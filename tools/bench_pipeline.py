@@ -46,20 +46,45 @@ def semantic_overrides(root: str) -> list[str]:
     return [f"detection.model={model}"]
 
 
-def stage_shares(stages: dict, frames: int) -> list[tuple[str, float, float, int, float]]:
-    """(stage, mean ms, ms per frame, count, share of frame_total) sorted by ms per frame.
+# Which thread runs each stage (dynslam.pipeline): the rest run on the main thread, inside frame_total.
+READER_STAGES = ("read", "detect+semantic_mask")
+KEYFRAME_STAGES = ("backend", "loops", "mapping", "relocalise", "local_constraints")
+
+
+def stage_shares(stages: dict, frames: int) -> list[tuple[str, float, float, int, float, float]]:
+    """(stage, mean ms, ms per frame, count, share of frame_total, CPU ms per frame) by ms per frame.
 
     ms per frame = mean * count / frames (a stage run per keyframe costs its mean times the
     keyframe rate). 'read' and 'detect+semantic_mask' run in the reader thread, beside the loop;
     frame_total is the main thread's per-frame work; the share is relative to it (with
     run.async_keyframes, backend/loops/mapping run in a keyframe thread too, beside the loop).
+    CPU ms per frame: the same with the CPU time of the thread that ran the stage (nan if the
+    stage has none).
     """
     total = stages.get("frame_total", {}).get("mean_ms", float("nan"))
     rows = []
     for name, st in stages.items():
         per_frame = st["mean_ms"] * st["count"] / max(frames, 1)
-        rows.append((name, st["mean_ms"], per_frame, st["count"], per_frame / total if total else float("nan")))
+        cpu = st.get("cpu_mean_ms", float("nan")) * st["count"] / max(frames, 1)
+        rows.append((name, st["mean_ms"], per_frame, st["count"], per_frame / total if total else float("nan"), cpu))
     return sorted(rows, key=lambda r: -r[2])
+
+
+def thread_cpu(stages: dict, frames: int) -> dict:
+    """CPU ms per frame of each pipeline thread, from the stages' own CPU times.
+
+    main = frame_total (the per-frame loop, keyframe_wait included: waiting costs no CPU);
+    reader = read + detection; keyframes = back end, loops, map (per keyframe, amortised);
+    end = the once-per-run finish (final back-end settle, map extraction, report), amortised.
+    """
+    def cpu(names):
+        return sum(stages[n].get("cpu_mean_ms", 0.0) * stages[n]["count"] for n in names if n in stages) / max(frames, 1)
+
+    main = cpu(("frame_total",))
+    if "checkpoint" in stages:
+        main += cpu(("checkpoint",))
+    return {"main": main, "reader": cpu(READER_STAGES), "keyframes": cpu(KEYFRAME_STAGES),
+            "end": cpu(("mapping_finalize",))}
 
 
 def run_dynslam(seq: str, out_dir: str, cfg, max_frames: int | None) -> dict:
@@ -176,10 +201,18 @@ def markdown_tables(rows, stage_tables, peer_method: str = "point2plane") -> str
         out += ["", f"dynslam stages, seed {seed} ({n} frames, {d['summary']['keyframes']} keyframes, "
                     f"{d['summary']['loops']} loops; read and detect+semantic_mask run in the reader thread, and "
                     "with run.async_keyframes backend, loops and mapping in the keyframe thread):", "",
-                "| stage | mean ms | ms per frame | count | share of main-thread frame_total |",
-                "|---|---:|---:|---:|---:|"]
-        for name, mean, per_frame, count, share in stage_shares(d["stages"], n):
-            out.append(f"| {name} | {mean:.1f} | {per_frame:.1f} | {count} | {share:.0%} |")
+                "| stage | mean ms (wall) | ms per frame (wall) | CPU ms per frame | count | "
+                "share of main-thread frame_total (wall) |",
+                "|---|---:|---:|---:|---:|---:|"]
+        for name, mean, per_frame, count, share, cpu in stage_shares(d["stages"], n):
+            out.append(f"| {name} | {mean:.1f} | {per_frame:.1f} | {cpu:.1f} | {count} | {share:.0%} |")
+        t = thread_cpu(d["stages"], n)
+        busiest = max(("main", "reader", "keyframes"), key=lambda k: t[k])
+        total = t["main"] + t["reader"] + t["keyframes"]
+        out += ["", f"CPU ms per frame by thread, seed {seed}: main {t['main']:.1f}, reader {t['reader']:.1f}, "
+                    f"keyframes {t['keyframes']:.1f} (sum {total:.1f}; once-per-run finish {t['end']:.1f} amortised). "
+                    f"On two idle cores: <= {1000.0 / max(t[busiest], 1e-9):.1f} frames/s by the busiest thread "
+                    f"({busiest}), <= {2000.0 / max(total, 1e-9):.1f} by the sum."]
     return "\n".join(out)
 
 

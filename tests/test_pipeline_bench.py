@@ -1,0 +1,36 @@
+"""The pipeline benchmark's bookkeeping (tools/bench_pipeline.py): CPU per thread from stage timings."""
+
+from __future__ import annotations
+
+import importlib.util
+import pathlib
+import sys
+
+import pytest
+
+TOOLS = pathlib.Path(__file__).resolve().parents[1] / "tools"
+
+
+def _bench_pipeline():
+    if "bench_pipeline" not in sys.modules:
+        spec = importlib.util.spec_from_file_location("bench_pipeline", TOOLS / "bench_pipeline.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["bench_pipeline"] = module
+        spec.loader.exec_module(module)
+    return sys.modules["bench_pipeline"]
+
+
+def test_thread_cpu_sums_each_threads_stages_per_frame():
+    bp = _bench_pipeline()
+    st = lambda mean, cpu, count: {"mean_ms": mean, "cpu_mean_ms": cpu, "count": count}  # noqa: E731
+    stages = {"frame_total": st(60.0, 30.0, 100), "odometry": st(40.0, 20.0, 100),  # odometry is inside frame_total
+              "read": st(20.0, 12.0, 100), "detect+semantic_mask": st(15.0, 9.0, 100),
+              "loops": st(200.0, 50.0, 20), "mapping": st(30.0, 10.0, 20), "backend": st(2.0, 1.0, 40),
+              "checkpoint": st(100.0, 40.0, 1), "mapping_finalize": st(900.0, 500.0, 1)}
+    t = bp.thread_cpu(stages, 100)
+    assert t["main"] == pytest.approx(30.0 + 0.4)
+    assert t["reader"] == pytest.approx(21.0)
+    assert t["keyframes"] == pytest.approx(10.0 + 2.0 + 0.4)
+    assert t["end"] == pytest.approx(5.0)
+    rows = {r[0]: r for r in bp.stage_shares(stages, 100)}
+    assert rows["loops"][5] == pytest.approx(10.0) and rows["loops"][2] == pytest.approx(40.0)
