@@ -66,7 +66,7 @@ import numpy as np
 
 from dynslam.config import OdometryConfig
 from dynslam.errors import ConfigError, InputError
-from dynslam.geometry import adjoint, inverse, orthonormalize, rotation_angle, se3_exp, se3_log
+from dynslam.geometry import adjoint, inverse, orthonormalize, rotation_angle
 from dynslam.types import CameraIntrinsics, OdometryEstimate, RGBDFrame
 
 __all__ = ["make_odometry", "Odometry", "Prepared", "DvoOdometry", "Open3DOdometry", "METHODS"]
@@ -324,7 +324,7 @@ class DvoOdometry(Odometry):
         cfg = self.cfg
         T_ref_cur0 = np.eye(4) if T_init is None else _rigid(T_init)
         T = inverse(T_ref_cur0)  # T_cur_ref, the variable of the warp
-        T_prior = T.copy()
+        T_prior_inv = inverse(T)  # constant-velocity prior (ICRA Sec. IV-C): e = log(T T_prior^-1)
         use_prior = T_init is not None and np.any(self._prior_info > 0)
         Sigma = None
         total_iters = 0
@@ -339,69 +339,23 @@ class DvoOdometry(Odometry):
             clevel = cur.levels[lvl]
             if n_sel < 6:
                 continue
-            converged = False
-            prev_cost = np.inf
-            Sigma = None  # the residual scale differs between levels: re-estimate from scratch
-            T_best, H_best, n_best, S_best = T, None, 0, None
-            for _ in range(cfg.iterations):
-                res = self._linearize(T, pts, intens, clevel, Sigma, cur.T_depth_color)
-                total_iters += 1
-                if res is None:
-                    break
-                Hl, g, cost_before, cost, n, Sigma_new = res
-                if cost_before > prev_cost * (1.0 + 1e-9):
-                    # The robust cost went up: keep the previous estimate (ICRA Sec. IV-D).
-                    T = T_best
-                    converged = True
-                    break
-                prev_cost = cost
-                T_best, H_best, n_best, S_best = T, Hl, n, Sigma_new
-                Sigma = Sigma_new
-                A = Hl.copy()
-                b = g.copy()
-                if use_prior:
-                    # Constant-velocity prior (ICRA Sec. IV-C): e = log(T T_prior^-1) ~ delta.
-                    e = se3_log(T @ inverse(T_prior))
-                    A += self._prior_info
-                    b += self._prior_info @ e
-                try:
-                    delta = -np.linalg.solve(A, b)
-                except np.linalg.LinAlgError:
-                    break
-                if not np.all(np.isfinite(delta)):
-                    break
-                T = se3_exp(delta) @ T
-                if float(np.linalg.norm(delta)) < cfg.epsilon:
-                    converged = True
-                    break
-            if H_best is not None:
-                H, n_valid = H_best, n_best
-                Sigma = S_best
+            # Gauss-Newton on this level, compiled (see _dvo_level); the residual scale differs
+            # between levels, so each level re-estimates it from scratch.
+            cam = clevel.cam
+            h, w = clevel.gray.shape
+            T_dc = cur.T_depth_color
+            moved = T_dc is not None
+            T_dc = T_dc if moved else np.eye(4)
+            T, H_l, n_l, S_l, got, iters, converged = _level_kernel()(
+                np.ascontiguousarray(T), T_prior_inv, self._prior_info, bool(use_prior), int(cfg.iterations),
+                float(cfg.epsilon), pts, intens, cam.fx, cam.fy, cam.cx, cam.cy, w, h, clevel.stack, float(cfg.dof),
+                int(cfg.scale_iterations), bool(cfg.use_depth), cfg.brightness == "affine", moved,
+                T_dc[:3, :3].copy(), T_dc[:3, 3].copy(), cfg.depth_noise == "quadratic")
+            total_iters += int(iters)
+            if got:
+                H, n_valid, Sigma = H_l, int(n_l), S_l
         T_ref_cur = inverse(T)
         return self._verdict(T_ref_cur, T_ref_cur0, H, n_valid, n_sel, Sigma, converged, total_iters, ref, cur)
-
-    def _linearize(self, T: np.ndarray, pts: np.ndarray, intens: np.ndarray, level: _Level, Sigma,
-                   depth_from_color: np.ndarray | None = None):
-        """Residuals, weights and normal equations at T_cur_ref for one level.
-
-        Returns (H 6x6, g 6, cost under the given Sigma, cost under the re-estimated Sigma,
-        number of valid pixels, re-estimated Sigma 2x2) or None when too few pixels are valid.
-        The first cost compares this T with the previous one on the same scale.
-        """
-        cfg = self.cfg
-        cam = level.cam
-        h, w = level.gray.shape
-        have = Sigma is not None
-        S0 = np.asarray(Sigma, dtype=np.float64) if have else np.eye(2)
-        T_dc = depth_from_color if depth_from_color is not None else np.eye(4)
-        out = _kernels()(pts, intens, T[:3, :3].copy(), T[:3, 3].copy(), cam.fx, cam.fy, cam.cx, cam.cy, w, h,
-                         level.stack, S0, have, float(cfg.dof), int(cfg.scale_iterations), bool(cfg.use_depth),
-                         cfg.brightness == "affine", depth_from_color is not None, T_dc[:3, :3].copy(),
-                         T_dc[:3, 3].copy(), cfg.depth_noise == "quadratic")
-        H, g, cost_before, cost, n, Sigma_new = out
-        if n < 6:
-            return None
-        return H, g, (cost_before if have else np.inf), cost, int(n), Sigma_new
 
     def _verdict(self, T_ref_cur, T_init, H, n_valid, n_sel, Sigma, converged, iters, ref, cur) -> OdometryEstimate:
         cfg = self.cfg
@@ -752,7 +706,179 @@ def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, h
     return H, g, cost_before, acc / n, n, Sigma
 
 
+# ---- one pyramid level of Gauss-Newton, compiled (no Python between iterations) ---------------
+# The SE(3) helpers below are dynslam.geometry's se3_exp / se3_log written out for
+# numba (same formulas and small-angle branches); the tests compare them.
+
+def _nb_hat_sq(w0, w1, w2):
+    """W and W @ W of the skew matrix of w, as 3x3 arrays."""
+    W = np.zeros((3, 3))
+    W[0, 1] = -w2
+    W[0, 2] = w1
+    W[1, 0] = w2
+    W[1, 2] = -w0
+    W[2, 0] = -w1
+    W[2, 1] = w0
+    return W, W @ W
+
+
+def _nb_se3_exp(xi):
+    w0, w1, w2 = xi[0], xi[1], xi[2]
+    theta = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    W, W2 = _nb_hat_sq(w0, w1, w2)
+    T = np.eye(4)
+    if theta < 1e-8:
+        R = np.eye(3) + W + 0.5 * W2
+    else:
+        R = np.eye(3) + math.sin(theta) / theta * W + (1.0 - math.cos(theta)) / theta ** 2 * W2
+    if theta < 1e-4:
+        t2 = theta * theta
+        Jl = np.eye(3) + (0.5 - t2 / 24.0) * W + (1.0 / 6.0 - t2 / 120.0) * W2
+    else:
+        Jl = np.eye(3) + (1.0 - math.cos(theta)) / theta ** 2 * W + (theta - math.sin(theta)) / theta ** 3 * W2
+    T[:3, :3] = R
+    T[:3, 3] = Jl @ xi[3:].copy()
+    return T
+
+
+def _nb_so3_log(R):
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    sin_theta = 0.5 * math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    cos_theta = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    theta = math.atan2(sin_theta, cos_theta)
+    if theta < 1e-6:
+        return 0.5 * (1.0 + theta * theta / 6.0) * v
+    if cos_theta > -0.99:
+        return theta / (2.0 * sin_theta) * v
+    M = (0.5 * (R + R.T) - cos_theta * np.eye(3)) / (1.0 - cos_theta)
+    k = 0
+    for i in range(1, 3):
+        if M[i, i] > M[k, k]:
+            k = i
+    axis = M[k].copy() / math.sqrt(max(M[k, k], 1e-300))
+    axis /= math.sqrt(axis[0] ** 2 + axis[1] ** 2 + axis[2] ** 2)
+    if axis[0] * v[0] + axis[1] * v[1] + axis[2] * v[2] < 0:
+        axis = -axis
+    return axis * theta
+
+
+def _nb_solve(A, b):
+    """A x = b for a small dense A by Gaussian elimination with partial pivoting (as LAPACK's
+    gesv); ok is False for an exactly singular A."""
+    n = b.shape[0]
+    M = A.copy()
+    x = b.copy()
+    for c in range(n):
+        p = c
+        for r in range(c + 1, n):
+            if abs(M[r, c]) > abs(M[p, c]):
+                p = r
+        if M[p, c] == 0.0:
+            return x, False
+        if p != c:
+            for k in range(n):
+                M[c, k], M[p, k] = M[p, k], M[c, k]
+            x[c], x[p] = x[p], x[c]
+        for r in range(c + 1, n):
+            f = M[r, c] / M[c, c]
+            for k in range(c, n):
+                M[r, k] -= f * M[c, k]
+            x[r] -= f * x[c]
+    for c in range(n - 1, -1, -1):
+        acc = x[c]
+        for k in range(c + 1, n):
+            acc -= M[c, k] * x[k]
+        x[c] = acc / M[c, c]
+    return x, True
+
+
+def _nb_se3_log(T):
+    w = _nb_so3_log(T[:3, :3].copy())
+    theta = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    W, W2 = _nb_hat_sq(w[0], w[1], w[2])
+    if theta < 1e-4:
+        t2 = theta * theta
+        Jl = np.eye(3) + (0.5 - t2 / 24.0) * W + (1.0 / 6.0 - t2 / 120.0) * W2
+    else:
+        Jl = np.eye(3) + (1.0 - math.cos(theta)) / theta ** 2 * W + (theta - math.sin(theta)) / theta ** 3 * W2
+    v, _ = _nb_solve(Jl, T[:3, 3].copy())
+    out = np.empty(6)
+    out[:3] = w
+    out[3:] = v
+    return out
+
+
+def _dvo_level(T, T_prior_inv, prior_info, use_prior, iterations, eps, pts, intens, fx, fy, cx, cy, w, h, stack,
+               nu, scale_iters, use_depth, affine, depth_moved, R_dc, t_dc, depth_noise):
+    """Gauss-Newton / IRLS iterations on one pyramid level, as DvoOdometry.track describes them.
+
+    T: T_cur_ref to start from; T_prior_inv: inverse of the motion prior's T_cur_ref. Each
+    iteration linearises at T (``_dvo_linearize``), undoes the last step and stops when the
+    robust cost under the previous scale went up (ICRA 2013 Sec. IV-D), adds the
+    constant-velocity prior (e = log(T T_prior^-1), Sec. IV-C), solves for the increment and
+    applies T <- exp(delta) T; the level has converged when |delta| < eps.
+    Returns (T, H of the last accepted iterate, its valid count, its Sigma, whether there was
+    one, iterations run, converged).
+    """
+    Sigma = np.eye(2)
+    have = False
+    prev_cost = np.inf
+    T_best = T.copy()
+    H_best = np.zeros((6, 6))
+    n_best = 0
+    S_best = np.eye(2)
+    got = False
+    iters = 0
+    converged = False
+    for _ in range(iterations):
+        H, g, cost_before, cost, n, Sigma_new = _dvo_linearize_nb(
+            pts, intens, T[:3, :3].copy(), T[:3, 3].copy(), fx, fy, cx, cy, w, h, stack, Sigma, have, nu,
+            scale_iters, use_depth, affine, depth_moved, R_dc, t_dc, depth_noise)
+        iters += 1
+        if n < 6:
+            break
+        if not have:
+            cost_before = np.inf
+        if cost_before > prev_cost * (1.0 + 1e-9):
+            T = T_best
+            converged = True
+            break
+        prev_cost = cost
+        T_best = T
+        H_best = H
+        n_best = n
+        S_best = Sigma_new
+        got = True
+        Sigma = Sigma_new
+        have = True
+        A = H.copy()
+        b = g.copy()
+        if use_prior:
+            e = _nb_se3_log(T @ T_prior_inv)
+            A += prior_info
+            b += prior_info @ e
+        delta, ok = _nb_solve(A, b)
+        if not ok:
+            break
+        delta = -delta
+        finite = True
+        for i in range(6):
+            if not np.isfinite(delta[i]):
+                finite = False
+        if not finite:
+            break
+        T = _nb_se3_exp(delta) @ T
+        if math.sqrt(np.sum(delta * delta)) < eps:
+            converged = True
+            break
+    return T, H_best, n_best, S_best, got, iters, converged
+
+
+# The level loop calls the kernel under this name: the plain-Python kernel until
+# _level_kernel() rebinds it to the compiled one (then the loop itself is compiled).
+_dvo_linearize_nb = _dvo_linearize
 _KERNEL = None
+_LEVEL = None
 
 
 def _kernels():
@@ -767,3 +893,21 @@ def _kernels():
         _sample = numba.njit(cache=True, nogil=True)(_sample)
         _KERNEL = numba.njit(cache=True, fastmath=False, nogil=True)(_dvo_linearize)
     return _KERNEL
+
+
+def _level_kernel():
+    """The compiled per-level loop (``_dvo_level``) with its compiled helpers."""
+    global _LEVEL
+    if _LEVEL is None:
+        import numba
+
+        _kernels()
+        g = globals()
+        jit = numba.njit(cache=True, fastmath=False, nogil=True)
+        # the helpers are rebound to their compiled versions, which the compiled loop calls
+        for name in ("_nb_hat_sq", "_nb_se3_exp", "_nb_so3_log", "_nb_solve", "_nb_se3_log"):
+            if not isinstance(g[name], numba.core.dispatcher.Dispatcher):
+                g[name] = jit(g[name])
+        g["_dvo_linearize_nb"] = _KERNEL
+        _LEVEL = jit(_dvo_level)
+    return _LEVEL

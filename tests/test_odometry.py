@@ -284,3 +284,27 @@ def test_open3d_baseline_recovers_motion_and_uses_the_mask():
     assert np.allclose(info, info.T) and np.linalg.eigvalsh(info)[0] > 0
     empty = RGBDFrame(1, 0.1, cur.rgb, np.zeros_like(cur.depth))
     assert not odo.track(odo.prepare(ref), odo.prepare(empty)).ok
+
+
+def test_compiled_level_loop_helpers_match_geometry():
+    """The compiled Gauss-Newton loop's SE(3) exp/log and linear solve equal dynslam.geometry's
+    and numpy's, including the small-angle and near-pi branches."""
+    from dynslam import odometry as O
+    from dynslam.geometry import se3_log
+
+    O._level_kernel()
+    rng = np.random.default_rng(3)
+    for scale in (1e-9, 1e-5, 1e-2, 0.5, 3.1):
+        for _ in range(5):
+            xi = rng.normal(size=6)
+            xi[:3] *= scale / np.linalg.norm(xi[:3])
+            np.testing.assert_allclose(O._nb_se3_exp(xi), se3_exp(xi), rtol=1e-12, atol=1e-14)
+            T = se3_exp(xi)
+            np.testing.assert_allclose(O._nb_se3_log(T), se3_log(T), rtol=1e-9, atol=1e-12)
+    A = rng.normal(size=(6, 6))
+    A = A @ A.T + np.eye(6)
+    b = rng.normal(size=6)
+    x, ok = O._nb_solve(A, b)
+    assert ok
+    np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-10)
+    assert not O._nb_solve(np.zeros((6, 6)), b)[1]
