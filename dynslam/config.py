@@ -271,7 +271,7 @@ class RunConfig:
     checkpoint_every: int = _f(200, "frames between resume checkpoints", min=1)
     async_keyframes: bool = _f(True, "do keyframe work (loops, pose graph, map) in a background thread, one "
                                      "keyframe behind tracking (results do not depend on timing)")
-    keyframe_queue: int = _f(1, "with async_keyframes: keyframe jobs that may be pending before tracking waits for "
+    keyframe_queue: int = _f(3, "with async_keyframes: keyframe jobs that may be pending before tracking waits for "
                                 "the oldest; each job's optimised poses reach tracking when the keyframe this many "
                                 "keyframes later arrives (a fixed point: results still do not depend on timing)",
                              min=1)
