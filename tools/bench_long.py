@@ -334,9 +334,10 @@ def markdown(result: dict, window: int, args) -> str:
     ]
     out = ["| quantity | value | target |", "|---|---:|---|"]
     out += [f"| {a} | {b} | {c} |" for a, b, c in rows]
-    out += ["", "| stage | mean ms | median ms | max ms | count |", "|---|---:|---:|---:|---:|"]
+    out += ["", "| stage | mean ms (wall) | CPU mean ms | median ms | max ms | count |", "|---|---:|---:|---:|---:|---:|"]
     for name, st in sorted(result["stages"].items(), key=lambda kv: -kv[1]["mean_ms"] * kv[1]["count"]):
-        out.append(f"| {name} | {st['mean_ms']:.1f} | {st['median_ms']:.1f} | {st['max_ms']:.1f} | {st['count']} |")
+        cpu = f"{st['cpu_mean_ms']:.1f}" if "cpu_mean_ms" in st else "-"
+        out.append(f"| {name} | {st['mean_ms']:.1f} | {cpu} | {st['median_ms']:.1f} | {st['max_ms']:.1f} | {st['count']} |")
     return "\n".join(out)
 
 
