@@ -81,14 +81,29 @@ class MaskingConfig:
     motion_static_intensity: float = _f(0.04, "a compared pixel whose depth agrees and whose intensity differs "
                                               "less than this (0..1) is static: moving regions do not grow over it",
                                         min=0.0, max=1.0)
+    motion_static_close: int = _f(2, "gaps in the verified-static pixels up to this radius (pixels at motion_scale) "
+                                     "are closed, so moving regions cannot leak through them", min=0)
+    motion_colour_bins: int = _f(8, "tracked moving regions keep only pixels coloured like the movers (histogram "
+                                    "with this many bins per RGB channel, a power of 2; 0 = no colour test)", min=0)
+    motion_colour_strong: float = _f(3.0, "a pixel this many times likelier under the movers' colours than the static "
+                                          "scene's joins a moving region even where it matches the earlier views "
+                                          "(a mover overlapping its own old place)", min=1.0)
+    motion_colour_memory: float = _f(0.8, "weight of the earlier frames in the movers' colour histogram",
+                                     min=0.0, max=1.0)
     motion_min_area: float = _f(0.0005, "moving regions smaller than this fraction of the image are noise",
                                 min=0.0, max=1.0)
+    motion_history: list[int] = _f([5, 15, 40], "besides the keyframe, the motion check compares against the frames "
+                                                "this many frames back (a mover that overlaps its place in the keyframe "
+                                                "has often left it in an older frame); [] = keyframe only")
+    motion_refine_tolerance: float = _f(0.1, "a boundary pixel of a moving region belongs to it when its full-resolution "
+                                             "depth is within this (m) of the region's local depth", min=0.0)
     motion_grow_max: float = _f(20.0, "a moving seed grown over its depth region may grow at most this many "
                                       "times its area", min=1.0)
     motion_confirm: bool = _f(True, "a moving region that touches neither the semantic mask nor an earlier "
                                     "region joins the final mask only when seen again in the next frame")
-    carry_frames: int = _f(5, "a region not observed again is carried (warped) for at most this many frames",
-                           min=0)
+    carry_frames: int = _f(5, "a tracked region with no new evidence (motion or a detection) lives at most this "
+                              "many frames (and a region is carried, warped, at most this long on frames the "
+                              "motion check does not see)", min=0)
     carry_overlap: float = _f(0.3, "a carried region counts as observed again when this fraction of it is "
                                    "covered by the new observations", min=0.0, max=1.0)
     carry_dilate_px: int = _f(2, "carried regions grow by this many pixels per frame since last seen", min=0)

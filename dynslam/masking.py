@@ -8,9 +8,9 @@ The pipeline calls one ``Masker`` built from the whole config::
     # 2. first pose with the semantic mask, then the motion check against the keyframe
     est = tracker.track(frame, mask=sem.mask)
     moving = masker.motion(kf.frame, kf.mask, frame, est.T_ref_cur, known_mask=sem.mask)
-    if moving.any():                                    # 3. re-estimate without the new movers
+    if moving.any():                                    # 3. re-estimate without the movers
         est = tracker.track(frame, mask=sem.mask | moving)
-    # 4. temporal carry (stateful, frame order): masks survive short detector misses
+    # 4. final mask (stateful, frame order): motion's confirmed regions, or the temporal carry
     mask = masker.combine(frame.index, sem.mask, moving, T_world_cam, depth=frame.depth)
     ... masker.state_dict() / masker.load_state_dict(d) for checkpoints
 
@@ -34,25 +34,42 @@ frame raises precision (it drops surfaces the person touches at the same depth, 
 box) but loses recall (dark clothes on a dark floor, a white shirt on a white wall) and costs
 ~3 ms more per frame, so by default it runs on every 10th frame only.
 
-Motion check (``motion``). A static point seen in the current frame and inside the reference view
-is seen by the reference camera too, or hidden behind something nearer. So a current pixel whose
-back-projected point, moved by T_ref_cur, lies clearly IN FRONT of the reference depth at its
+Motion check (``motion``). A static point seen in the current frame and inside an earlier view
+is seen by that camera too, or hidden behind something nearer. So a current pixel whose
+back-projected point, moved into the view, lies clearly IN FRONT of the view's depth at its
 projection cannot be static: something moved there (the depth residual test of e.g. Sun et al.,
 "Improving RGB-D SLAM in dynamic environments", RAS 2017, and Palazzolo et al., ReFusion, IROS
 2019). The threshold grows with depth as the Kinect noise does (Nguyen et al., 3DIMPVT 2012:
-sigma ~ z^2). Where the depth residual is only half as large, a large intensity residual also
-counts. Flags are computed at ``motion_scale``, opened (removes the thin bands that pose error
-leaves at depth edges), split into connected components, and components smaller than
-``motion_min_area`` of the image or without a consistent depth are dropped. The residual only
-marks the part of a mover that left its old place; each kept component is therefore grown at full
-resolution over the depth-band region it belongs to.
+sigma ~ z^2), and with the frame's robust residual scale. Where the depth residual is only half
+as large, a large intensity residual also counts. A near person walking 2 cm per frame overlaps
+its own place in the keyframe almost everywhere, so the residual alone finds only the edge that
+left it; four things give the whole mover (all at ``motion_scale``):
 
-Temporal carry (``combine``). Every observed region (semantic or motion) becomes a track holding
-its 3-D points (from the frame's depth) and the camera pose. When a later frame's observations do
-not cover a track's region warped into the current camera, the detector missed it: the warped
-region is added for up to ``carry_frames`` frames, dilated more each frame as the object may move,
-and only where the current depth is not clearly behind it (if the wall behind is visible now, the
-object has left that place).
+1. several views: the keyframe and the frames ``motion_history`` frames back (placed by the poses
+   ``combine`` recorded); a mover that overlaps its place in the keyframe has often left it in
+   an older frame. A pixel that agrees in depth and intensity with a view that saw its place
+   unmasked, and is flagged by none, is verified static (gaps closed, ``motion_static_close``).
+2. seeds: flagged components (sized, clearly above threshold, depth-consistent), the last frame's
+   regions warped by the camera motion (the tracks), and the semantic mask, minus static pixels.
+3. growth: each seed grows over connected pixels of its depth band that cross no depth edge, are
+   coloured like the movers and are not verified static unless clearly mover-coloured. The
+   movers' colour histogram (``motion_colour_bins``) is learnt from the pixels with evidence
+   (flagged or detected) against the static pixels no track claims, a cheap form of GrabCut's
+   colour models: it stops a person's region at the desk they stand at, at the same depth.
+4. life: a region with evidence this frame is young; a track without evidence ages and dies after
+   ``carry_frames``; a moving region that touches neither a detection nor a track is confirmed
+   only when seen again next frame (``motion_confirm``; the residue of one bad pose does not
+   persist). Regions come back to full resolution with their boundary re-fitted to the
+   full-resolution depth (``motion_refine_tolerance``).
+
+Temporal carry (``combine``). After ``motion`` the confirmed regions are the final mask, and the
+frame is remembered as a view and for tracking. On frames the motion check did not see (the first
+frame, a failed pose, ``semantic`` mode) every observed region (semantic or motion) becomes a
+track holding its 3-D points (from the frame's depth) and the camera pose: when a later frame's
+observations do not cover a track's region warped into the current camera, the detector missed
+it, and the warped region is added for up to ``carry_frames`` frames, dilated more each frame as
+the object may move, and only where the current depth is not clearly behind it (if the wall
+behind is visible now, the object has left that place).
 """
 
 from __future__ import annotations
@@ -67,6 +84,8 @@ from dynslam.errors import ConfigError, InputError
 from dynslam.types import CameraIntrinsics, Detection, RGBDFrame
 
 MODES = ("none", "semantic", "motion", "semantic+motion")
+_POSES_KEPT = 1000  # camera poses remembered (to place the keyframe in the motion check)
+_PENDING = 255  # age of a moving region not yet confirmed (seen once, supported by nothing else)
 
 
 @dataclass(frozen=True)
@@ -101,6 +120,20 @@ def _fill_holes(mask: np.ndarray) -> np.ndarray:
     flood = m.copy()
     cv2.floodFill(flood, None, (0, 0), 1)
     return (m | (1 - flood))[1:-1, 1:-1].astype(bool)
+
+
+def _fill_small_holes(mask: np.ndarray, max_area: int) -> np.ndarray:
+    """Fill the holes of ``mask`` (not touching the border) of at most ``max_area`` pixels; a large
+    hole (a dark monitor without depth seen between two people) is not part of the object."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((~mask).view(np.uint8), connectivity=4)
+    if n <= 1:
+        return mask
+    h, w = mask.shape
+    x, y = stats[:, cv2.CC_STAT_LEFT], stats[:, cv2.CC_STAT_TOP]
+    inner = (x > 0) & (y > 0) & (x + stats[:, cv2.CC_STAT_WIDTH] < w) & (y + stats[:, cv2.CC_STAT_HEIGHT] < h)
+    fill = inner & (stats[:, cv2.CC_STAT_AREA] <= max_area)
+    fill[0] = False
+    return mask | (fill[labels] & ~mask)
 
 
 def depth_edges(depth: np.ndarray, d_obj: float) -> np.ndarray:
@@ -172,6 +205,14 @@ class Masker:
         self._rays_small = np.stack([(u - c.cx) / c.fx, (v - c.cy) / c.fy], axis=-1)
         self._tracks: list[dict] = []
         self._last_index: int | None = None
+        # Motion-check state (frame order, see combine): earlier frames at the motion resolution
+        # (index -> depth, gray, final mask, T_world_cam), camera poses by frame index, the last
+        # frame's regions (the tracks) and what motion() found for the frame being processed.
+        self._history: dict[int, dict] = {}
+        self._poses: dict[int, np.ndarray] = {}
+        self._last: dict | None = None
+        self._stash: dict | None = None
+        self._colour: np.ndarray | None = None  # the movers' colour histogram (see _colour_gate)
 
     # ---- 1. semantic masks -----------------------------------------------------------------
 
@@ -295,9 +336,10 @@ class Masker:
         """How far each source pixel's point lies in FRONT of the destination view's surface.
 
         z, z_dst: depth of the source and destination frames at the motion resolution. Returns
-        (residual, threshold, valid, u, v): residual = destination depth - the point's depth there
-        (positive = in front), the per-pixel threshold, which pixels could be compared, and where
-        they land in the destination image.
+        (residual, threshold, valid, masked, u, v): residual = destination depth - the point's depth
+        there (positive = in front), the per-pixel threshold, which pixels could be compared, which
+        of those land on ``exclude_dst`` (the view's own mask), and where they land in the
+        destination image. The robust scale comes from the unmasked comparisons only.
         """
         cfg = self.cfg
         c = self._small_cam
@@ -325,26 +367,76 @@ class Masker:
         u = np.where(valid, u, 0)
         v = np.where(valid, v, 0)
         d_meas = z_near[v, u]
-        valid &= np.isfinite(d_meas)
-        if exclude_dst is not None:
-            valid &= ~exclude_dst[v, u]
+        # No destination depth anywhere in the window: nothing to compare (OpenCV's erode turns the
+        # inf placeholder into FLT_MAX, which would read as a huge 'in front' residual).
+        valid &= d_meas < 1e30
+        masked = valid & exclude_dst[v, u] if exclude_dst is not None else np.zeros((h, w), bool)
         r = np.where(valid, np.where(valid, d_meas, 0.0) - Zr, 0.0)
         thr = cfg.motion_depth_threshold + cfg.motion_depth_quadratic * Zr * Zr
-        if cfg.motion_mad_factor > 0 and np.count_nonzero(valid) > 100:
+        free = valid & ~masked
+        if cfg.motion_mad_factor > 0 and np.count_nonzero(free) > 100:
             # Residuals must stay large RELATIVE to the frame's: when the first pose estimate is
             # off, static pixels have large residuals too, and the threshold rises with them
             # (robust scale: 1.4826 x the median absolute residual, Hampel 1974).
-            rv = r[valid]
+            rv = r[free]
             scale = 1.4826 * float(np.median(np.abs(rv - np.median(rv))))
             thr = np.maximum(thr, cfg.motion_mad_factor * scale)
-        return r, thr, valid, u, v
+        return r, thr, valid, masked, u, v
+
+    def _gray_small(self, rgb: np.ndarray) -> np.ndarray:
+        # Area-averaged colour, then BT.601 luma like RGBDFrame.gray, 0..1.
+        return cv2.cvtColor(self._small(rgb, nearest=False), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+
+    def _views(self, ref_frame: RGBDFrame, ref_mask: np.ndarray | None, cur_index: int,
+               T_ref_cur: np.ndarray) -> tuple[list, np.ndarray | None]:
+        """The earlier views the current frame is compared against: the keyframe, then (when the
+        keyframe's pose is known from ``combine``) the frames ``motion_history`` frames back.
+
+        Each view is (depth, gray, mask, T_view_cur) at the motion resolution. A mover that overlaps
+        its own place in the keyframe has often left that place in an older frame, so comparing
+        against several views finds far more of it than the keyframe alone.
+        """
+        h, w = self._small_shape
+        mask = np.zeros((h, w), bool) if ref_mask is None else self._small(ref_mask.view(np.uint8), True).astype(bool)
+        views = [(self._small(ref_frame.depth, nearest=True), self._gray_small(ref_frame.rgb), mask,
+                  np.asarray(T_ref_cur, np.float64))]
+        T_world_ref = self._poses.get(int(ref_frame.index))
+        if T_world_ref is None:
+            return views, None
+        T_world_cur = T_world_ref @ np.asarray(T_ref_cur, np.float64)
+        used = {int(ref_frame.index)}
+        for gap in self.cfg.motion_history:
+            e = self._history_at(int(cur_index) - int(gap))
+            if e is None or e["index"] in used:
+                continue
+            used.add(e["index"])
+            views.append((e["z"], e["gray"], e["mask"], np.linalg.inv(e["T_world_cam"]) @ T_world_cur))
+        return views, T_world_cur
+
+    def _history_at(self, index: int) -> dict | None:
+        """The stored frame nearest to ``index`` at or before it (within a few frames)."""
+        for k in range(index, index - 4, -1):
+            if k in self._history:
+                return self._history[k]
+        return None
 
     def motion(self, ref_frame: RGBDFrame, ref_mask: np.ndarray | None, cur_frame: RGBDFrame,
                T_ref_cur: np.ndarray, known_mask: np.ndarray | None = None) -> np.ndarray:
-        """New moving pixels of ``cur_frame`` (HxW bool), given its first pose in ``ref_frame``.
+        """Moving pixels of ``cur_frame`` (HxW bool), given its first pose in ``ref_frame``.
 
         ref_mask: the reference frame's dynamic mask (its pixels are not compared against).
-        known_mask: pixels already masked in the current frame; they are not returned again.
+        known_mask: pixels already masked in the current frame (the semantic mask); they seed the
+        regions too, but are not returned again.
+
+        Steps (all at ``motion_scale``): 1. compare against the keyframe and earlier frames: a
+        pixel in FRONT of an earlier view's surface moved there (flag), one that agrees in depth
+        and intensity with an earlier view is verified static; 2. seeds = flagged components
+        (sized, clearly above threshold, depth-consistent) + the last frame's final mask warped by
+        the camera motion (the track) + the semantic mask, each without verified-static pixels;
+        3. every seed grows over the depth-continuous, not-static pixels of its depth band, so a
+        whole person, not only the edge that left its old place, becomes the region; 4. regions
+        back at full resolution, the boundary re-fitted to the full-resolution depth.
+        ``combine`` then takes the confirmed regions as the frame's final mask.
         """
         H, W = self._shape
         if not self.use_motion:
@@ -354,79 +446,245 @@ class Masker:
         cfg = self.cfg
         h, w = self._small_shape
         z = self._small(cur_frame.depth, nearest=True)
-        z_ref = self._small(ref_frame.depth, nearest=True)
-        ref_excl = np.zeros((h, w), bool)
-        if ref_mask is not None:
-            ref_excl |= self._small(ref_mask.view(np.uint8), nearest=True).astype(bool)
-        known = None
-        if known_mask is not None:
-            known = self._small(known_mask.view(np.uint8), nearest=True).astype(bool)
-        r, thr, valid, u, v = self._front_residual(z, z_ref, T_ref_cur, known, ref_excl)
-        flags = r > thr
-        # Intensity at the motion resolution (area-averaged colour, then BT.601 luma like RGBDFrame.gray).
-        g = cv2.cvtColor(self._small(cur_frame.rgb, nearest=False), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
-        g_ref = cv2.cvtColor(self._small(ref_frame.rgb, nearest=False), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
-        dI = np.abs(g - g_ref[v, u])
-        if cfg.motion_intensity_threshold > 0:
-            flags |= (r > 0.5 * thr) & (dI > cfg.motion_intensity_threshold) & valid
-        # Verified static: compared, depth AND colour agree with the reference. A mover's region
-        # never grows over these (a person's feet touch the floor at the same depth, but the
-        # floor matches the reference view); it grows over pixels that could not be compared (the
-        # reference's mask, missing depth), over flags the opening removed, and over the part of
-        # the mover that overlaps its own old place (same depth there, but its texture moved).
-        static = valid & (np.abs(r) < 0.5 * thr) & (dI < cfg.motion_static_intensity)
-        flags = cv2.morphologyEx(flags.view(np.uint8), cv2.MORPH_OPEN, _disk(1))
+        g = self._gray_small(cur_frame.rgb)
+        views, T_world_cur = self._views(ref_frame, ref_mask, cur_frame.index, T_ref_cur)
+        # 1. flags and verified-static pixels over all views
+        flagged = np.zeros((h, w), bool)
+        agree = np.zeros((h, w), bool)
+        score = np.zeros((h, w), np.float32)  # residual / threshold, the largest over the views
+        for z_v, g_v, mask_v, T_v_cur in views:
+            r, thr, valid, masked, u, v = self._front_residual(z, z_v, T_v_cur, None, mask_v)
+            free = valid & ~masked
+            dI = np.abs(g - g_v[v, u]) if g_v is not None else np.full((h, w), np.inf, np.float32)
+            hit = r > thr
+            if cfg.motion_intensity_threshold > 0 and g_v is not None:
+                hit |= (r > 0.5 * thr) & (dI > cfg.motion_intensity_threshold)
+            flagged |= hit & free
+            ratio = np.divide(r, thr, out=np.zeros((h, w), np.float32), where=free)
+            score = np.maximum(score, ratio)
+            # Verified static: depth AND colour agree with an earlier view that saw this place
+            # unmasked. A region does not grow over these (a person's feet touch the floor at the
+            # same depth, but the floor matches the earlier views). Agreeing with a masked place
+            # proves nothing: a mover overlapping its own old place agrees with itself.
+            agree |= free & (np.abs(r) < 0.5 * thr) & (dI < cfg.motion_static_intensity)
+        static = agree & ~flagged
+        # Close the small gaps (blurred texture, depth noise) in the static surfaces: a region
+        # grows over connected pixels, so it would leak through any gap into the desk behind.
+        static = cv2.morphologyEx(static.view(np.uint8), cv2.MORPH_CLOSE, _disk(cfg.motion_static_close)).astype(bool) & ~flagged
+        # 2. seeds
+        flags = cv2.morphologyEx(flagged.view(np.uint8), cv2.MORPH_OPEN, _disk(1))
         n, labels, stats, _ = cv2.connectedComponentsWithStats(flags, connectivity=8)
-        out = np.zeros((H, W), bool)
+        motion_seed = np.zeros((h, w), bool)
         min_area = cfg.motion_min_area * h * w
-        scale = W / w
         for k in range(1, n):
-            if stats[k, cv2.CC_STAT_AREA] < min_area:
+            area = stats[k, cv2.CC_STAT_AREA]
+            if area < min_area:
                 continue
-            bw_k, bh_k = stats[k, cv2.CC_STAT_WIDTH], stats[k, cv2.CC_STAT_HEIGHT]
-            if stats[k, cv2.CC_STAT_AREA] < 0.2 * bw_k * bh_k:
+            if area < 0.2 * stats[k, cv2.CC_STAT_WIDTH] * stats[k, cv2.CC_STAT_HEIGHT]:
                 continue  # a thin diagonal band: the trace of a pose error along a depth edge
-            seed = labels == k
-            # float64: residuals of unmatched pixels are huge and their float32 mean overflows
-            if np.median(r[seed].astype(np.float64)) < 1.5 * np.median(thr[seed] if np.ndim(thr) else thr):
+            sel = labels == k
+            if np.median(score[sel]) < 1.5:
                 continue  # barely above the threshold: noise or a small pose error
-            zs = z[seed]
-            d_med = float(np.median(zs))
-            # Depth-consistent: one object, not a smear across depth edges.
-            if np.mean(np.abs(zs - d_med) < cfg.depth_band) < 0.6:
-                continue
-            out |= self._grow(cur_frame.depth, seed, stats[k], d_med, scale, static)
+            zs = z[sel]
+            if np.mean(np.abs(zs - np.median(zs)) < cfg.depth_band) < 0.6:
+                continue  # not one object: a smear across depth edges
+            motion_seed |= sel
+        free = (z > 0) & ~static
+        sem_seed = np.zeros((h, w), bool)
+        if known_mask is not None:
+            sem_seed = self._small(known_mask.view(np.uint8), nearest=True).astype(bool) & free
+        track_seed, track_age = self._track_prior(z, T_world_cur)
+        track_prior_all = track_seed.copy()
+        track_seed &= free
+        # Colour: a track follows only pixels coloured like the movers, not like the static scene.
+        # The static scene's colours from static pixels no track claims: a mover's part that still
+        # overlaps its old place looks static, and would teach the static model the mover's colours.
+        colour = self._colour_gate(self._small(cur_frame.rgb, nearest=False), motion_seed | sem_seed,
+                                   static & ~_dilate(track_prior_all, 2))
+        track_seed &= colour >= 1.0
+        # 3. regions
+        region, age, confirmed = self._regions(z, static, colour, motion_seed, sem_seed, track_seed, track_age)
+        # 4. full resolution
+        full = self._to_full(region, z, cur_frame.depth)
+        conf_full = full & cv2.resize(confirmed.view(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
+        # For combine (the final mask, the frame as a later view, the tracks); static, flagged and
+        # track are kept too so a benchmark can show what the check saw.
+        self._stash = {"index": int(cur_frame.index), "z": z, "gray": g, "region": region, "age": age,
+                       "confirmed": confirmed, "final": _dilate(conf_full, cfg.margin_px),
+                       "static": static, "flagged": motion_seed, "track": track_seed}
+        out = _dilate(full, cfg.margin_px)
         if known_mask is not None:
             out &= ~known_mask
-        return _dilate(out, cfg.margin_px)
-
-    def _grow(self, depth: np.ndarray, seed_small: np.ndarray, stat, d_med: float, scale: float,
-              static: np.ndarray) -> np.ndarray:
-        """The full-resolution depth-band region around a motion seed component (``seed_small`` and
-        ``static`` at the motion resolution)."""
-        H, W = self._shape
-        band = self.cfg.depth_band
-        x, y, bw, bh = (int(stat[i]) for i in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH,
-                                                 cv2.CC_STAT_HEIGHT))
-        # Window: the seed's box grown by half its size on each side, and at least by a third of
-        # its length across (a mover's old and new places overlap, so the seed is often only the
-        # thin leading edge of it).
-        h, w = seed_small.shape
-        gx, gy = max(bw // 2, bh // 3) + 2, max(bh // 2, bw // 3) + 2
-        x0, y0, x1, y1 = max(0, x - gx), max(0, y - gy), min(w, x + bw + gx), min(h, y + bh + gy)
-        X0, Y0 = int(round(x0 * scale)), int(round(y0 * scale))
-        X1, Y1 = min(W, int(round(x1 * scale))), min(H, int(round(y1 * scale)))
-        d = depth[Y0:Y1, X0:X1]
-        seed = cv2.resize(seed_small[y0:y1, x0:x1].view(np.uint8), (X1 - X0, Y1 - Y0),
-                          interpolation=cv2.INTER_NEAREST) > 0
-        static_win = cv2.resize(static[y0:y1, x0:x1].view(np.uint8), (X1 - X0, Y1 - Y0),
-                                interpolation=cv2.INTER_NEAREST) > 0
-        region = depth_region(d, seed, d_med, band, allowed=~static_win)
-        if region.sum() > self.cfg.motion_grow_max * max(int(seed.sum()), 1):
-            region = seed  # grew into a floor or a wall at the same depth: trust the seed only
-        out = np.zeros((H, W), bool)
-        out[Y0:Y1, X0:X1] = region
         return out
+
+    def _colour_gate(self, rgb_small: np.ndarray, evidence: np.ndarray, static: np.ndarray) -> np.ndarray:
+        """How much likelier each pixel's colour is under the movers' colour histogram than under the
+        static scene's (HxW float32 at the motion resolution; all 1 when off or not yet learnt).
+
+        A cheap stand-in for GrabCut's colour models (Rother et al. 2004): the movers' histogram
+        (``motion_colour_bins`` per RGB channel) is learnt from the pixels with evidence (moving
+        now, or detected), kept over frames with exponential forgetting, the static one from
+        this frame's verified-static pixels. It stops a track from following a static surface
+        that touches the mover at the same depth (a person standing at a desk)."""
+        b = int(self.cfg.motion_colour_bins)
+        if b <= 0:
+            return np.ones(static.shape, np.float32)
+        q = (rgb_small.astype(np.int32) * b) >> 8
+        idx = (q[..., 0] * b + q[..., 1]) * b + q[..., 2]
+        n_ev = int(np.count_nonzero(evidence))
+        if n_ev >= 50:
+            h_new = np.bincount(idx[evidence], minlength=b ** 3) / n_ev
+            keep = self.cfg.motion_colour_memory
+            self._colour = h_new if self._colour is None or self._colour.size != h_new.size else (
+                keep * self._colour + (1.0 - keep) * h_new)
+        n_bg = int(np.count_nonzero(static))
+        if self._colour is None or n_bg < 50:
+            return np.ones(static.shape, np.float32)
+        h_bg = np.bincount(idx[static], minlength=b ** 3) / n_bg
+        eps = 0.5 / max(n_bg, 1)  # half a sample: colours seen in neither stay at ratio ~1
+        return ((self._colour + eps) / (h_bg + eps)).astype(np.float32)[idx]
+
+    def _track_prior(self, z: np.ndarray, T_world_cur: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The last frame's regions warped into the current camera (the tracks), with their age
+        (frames since motion or a detection last supported them; ``_PENDING`` = not yet confirmed).
+        Only where the current depth is not clearly behind the warped region: where the wall
+        behind is visible now, the object has left."""
+        h, w = self._small_shape
+        seed = np.zeros((h, w), bool)
+        age = np.full((h, w), _PENDING, np.uint8)
+        last = self._last
+        if last is None or T_world_cur is None:
+            return seed, age
+        vs, us = np.nonzero(last["region"])
+        zs = last["z"][vs, us]
+        ok = zs > 0
+        vs, us, zs = vs[ok], us[ok], zs[ok]
+        if zs.size == 0:
+            return seed, age
+        c = self._small_cam
+        P = np.stack([(us - c.cx) / c.fx * zs, (vs - c.cy) / c.fy * zs, zs], axis=1)
+        T = np.linalg.inv(T_world_cur) @ last["T_world_cam"]  # T_cur_last
+        Q = P @ T[:3, :3].T + T[:3, 3]
+        good = Q[:, 2] > 0.05
+        Qz = np.where(good, Q[:, 2], 1.0)
+        u = np.rint(c.fx * Q[:, 0] / Qz + c.cx).astype(np.int64)
+        v = np.rint(c.fy * Q[:, 1] / Qz + c.cy).astype(np.int64)
+        good &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        u, v, zq, a = u[good], v[good], Q[good, 2].astype(np.float32), last["age"][vs[good], us[good]]
+        zbuf = np.full((h, w), np.inf, np.float32)
+        np.minimum.at(zbuf, (v, u), zq)
+        np.minimum.at(age, (v, u), a)
+        seed[v, u] = True
+        # Forward splatting leaves holes when the region comes nearer: close them.
+        closed = cv2.morphologyEx(seed.view(np.uint8), cv2.MORPH_CLOSE, _disk(1)).astype(bool)
+        fill = closed & ~seed
+        if fill.any():
+            zbuf[fill] = cv2.erode(np.where(seed, zbuf, np.inf).astype(np.float32), _disk(1))[fill]
+            age[fill] = cv2.erode(age, _disk(1))[fill]
+        seed = closed & (np.abs(z - zbuf) < self.cfg.depth_band)
+        return seed, age
+
+    def _grow(self, z: np.ndarray, seed: np.ndarray, d_obj: float, static: np.ndarray,
+              colour: np.ndarray) -> np.ndarray:
+        """The object around ``seed`` at the motion resolution: connected to it over pixels within
+        ``depth_band`` of its depth, with no depth edge and coloured like the movers, and not
+        verified static unless clearly mover-coloured; then small gaps the colour test left
+        (folds, shadows) and small holes of missing depth closed, never over static pixels or
+        the room behind.
+
+        Why mover colour may override 'static': a mover's part that still overlaps its own place
+        in every earlier view (a person 70 cm wide walking 2 cm per frame) agrees with those views
+        in depth, and in intensity too where its clothes have little texture; it is still the
+        mover, connected to its moving part at the same depth and of the same colour."""
+        band = self.cfg.depth_band
+        near = np.abs(z - d_obj) < band
+        passable = (colour >= 1.0) & (~static | (colour >= self.cfg.motion_colour_strong))
+        cand = (near & ~depth_edges(z, d_obj) & passable) | seed
+        n, labels = cv2.connectedComponents(cand.view(np.uint8), connectivity=8)
+        hit = np.unique(labels[seed])
+        region = np.isin(labels, hit[hit > 0])
+        region = cv2.morphologyEx(region.view(np.uint8), cv2.MORPH_CLOSE, _disk(2)).astype(bool)
+        region = (region & (near | (z <= 0)) & (passable | (z <= 0))) | seed
+        x, y, bw, bh = cv2.boundingRect(region.view(np.uint8))
+        sub = region[y:y + bh, x:x + bw]
+        region[y:y + bh, x:x + bw] = _fill_small_holes(sub, max(20, int(0.1 * np.count_nonzero(sub))))
+        return region & ~(z > d_obj + band)
+
+    def _regions(self, z, static, colour, motion_seed, sem_seed, track_seed, track_age):
+        """Grow every seed component over its depth band (module docstring); returns the region,
+        its age map and which of it is confirmed (HxW at the motion resolution)."""
+        cfg = self.cfg
+        h, w = z.shape
+        seeds = motion_seed | sem_seed | track_seed
+        region = np.zeros((h, w), bool)
+        age = np.full((h, w), _PENDING, np.uint8)
+        confirmed = np.zeros((h, w), bool)
+        if not seeds.any():
+            return region, age, confirmed
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(seeds.view(np.uint8), connectivity=8)
+        min_area = max(4, int(cfg.motion_min_area * h * w))
+        for k in np.argsort(-stats[:, cv2.CC_STAT_AREA]):
+            if k == 0 or stats[k, cv2.CC_STAT_AREA] < min_area:
+                continue  # the background, or a crumb a tracked region left (not worth a flood)
+            seed = labels == k
+            if region[seed].all():
+                continue  # already inside a grown region
+            d_med = float(np.median(z[seed]))
+            grown = self._grow(z, seed, d_med, static, colour)
+            if grown.sum() > cfg.motion_grow_max * max(int(seed.sum()), 1):
+                grown = seed  # grew into a floor or a wall at the same depth: trust the seed only
+            # Support: moving now or detected now -> age 0; else a track one frame older.
+            evidence = (motion_seed & seed).any() or (sem_seed & seed).any()
+            prior = track_age[seed & track_seed]
+            prior_age = int(prior.min()) if prior.size else _PENDING
+            if evidence:
+                a = 0
+            elif prior_age == _PENDING:
+                continue  # a warped pending region not seen again
+            else:
+                a = prior_age + 1
+                if a > cfg.carry_frames:
+                    continue  # no evidence for too long: the track dies
+            # Confirmed: detected, continuing a confirmed track, or a moving region seen twice.
+            ok = (sem_seed & seed).any() or prior_age < _PENDING
+            if not ok and (motion_seed & seed).any():
+                ok = (not cfg.motion_confirm) or (track_seed & seed).any()
+            new = grown & ~region
+            region |= grown
+            age[new] = a if ok else _PENDING
+            confirmed |= new if ok else np.zeros_like(new)
+        return region, age, confirmed
+
+    def _to_full(self, region: np.ndarray, z: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """A motion-resolution region at full resolution: upsampled, then its boundary band re-fitted
+        to the full-resolution depth (a boundary pixel belongs to the region when its depth is
+        within ``motion_refine_tolerance`` of the region's local depth)."""
+        H, W = self._shape
+        full = np.zeros((H, W), bool)
+        if not region.any():
+            return full
+        h, w = region.shape
+        s = W / w
+        ys, xs = np.nonzero(region)
+        m = 2
+        y0, y1 = max(0, ys.min() - m), min(h, ys.max() + 1 + m)
+        x0, x1 = max(0, xs.min() - m), min(w, xs.max() + 1 + m)
+        Y0, Y1, X0, X1 = int(y0 * s), min(H, int(round(y1 * s))), int(x0 * s), min(W, int(round(x1 * s)))
+        sub = cv2.resize(region[y0:y1, x0:x1].view(np.uint8), (X1 - X0, Y1 - Y0),
+                         interpolation=cv2.INTER_NEAREST)
+        # The region's local depth: normalised convolution of its valid depth (3x3 at small scale).
+        wgt = (region[y0:y1, x0:x1] & (z[y0:y1, x0:x1] > 0)).astype(np.float32)
+        num = cv2.blur(z[y0:y1, x0:x1] * wgt, (3, 3))
+        den = cv2.blur(wgt, (3, 3))
+        zloc = np.where(den > 1e-3, num / np.maximum(den, 1e-3), 0.0).astype(np.float32)
+        zloc = cv2.resize(zloc, (X1 - X0, Y1 - Y0), interpolation=cv2.INTER_LINEAR)
+        r = int(np.ceil(s))
+        ring = cv2.dilate(sub, _disk(r)).astype(bool) & ~cv2.erode(sub, _disk(r)).astype(bool)
+        d = depth[Y0:Y1, X0:X1]
+        fits = (d > 0) & (zloc > 0) & (np.abs(d - zloc) < self.cfg.motion_refine_tolerance)
+        out = np.where(ring, fits | ((d <= 0) & sub.astype(bool)), sub.astype(bool))
+        full[Y0:Y1, X0:X1] = out
+        return full
 
     # ---- 3. temporal carry ------------------------------------------------------------------
 
@@ -453,9 +711,41 @@ class Masker:
         gap = 1 if self._last_index is None else max(1, int(frame_index) - self._last_index)
         self._last_index = int(frame_index)
         T_world_cam = np.asarray(T_world_cam, dtype=np.float64)
+        z_small = self._small(depth, nearest=True) if depth is not None else None
+        stash, self._stash = self._stash, None
+        if stash is not None and stash["index"] == int(frame_index):
+            # motion() ran on this frame: its confirmed regions (semantic seeds, tracks, moving
+            # regions, all re-fitted to this frame's depth) are the final mask.
+            final = stash["final"]
+            self._remember(int(frame_index), stash["z"], stash["gray"], stash["region"], stash["age"], T_world_cam)
+            self._tracks = self._new_tracks(stash["confirmed"], stash["z"], T_world_cam, True)
+            return final
+        out = self._carry(sem, mot, gap, T_world_cam, z_small)
+        if z_small is not None:
+            region = self._small(out.view(np.uint8), nearest=True).astype(bool)
+            self._remember(int(frame_index), z_small, None, region, np.zeros(region.shape, np.uint8), T_world_cam)
+        return out
+
+    def _remember(self, index: int, z: np.ndarray, gray: np.ndarray | None, region: np.ndarray, age: np.ndarray,
+                  T_world_cam: np.ndarray) -> None:
+        """Keep a processed frame for later motion checks (as a view) and for tracking."""
+        keep = max([int(g) for g in self.cfg.motion_history] or [0]) + 4
+        self._history[index] = {"index": index, "z": z, "gray": gray, "mask": region, "T_world_cam": T_world_cam}
+        for k in [k for k in self._history if k < index - keep]:
+            del self._history[k]
+        self._poses[index] = T_world_cam
+        if len(self._poses) > _POSES_KEPT:
+            for k in sorted(self._poses)[:len(self._poses) - _POSES_KEPT]:
+                del self._poses[k]
+        self._last = {"region": region, "age": age, "z": z, "T_world_cam": T_world_cam}
+
+    def _carry(self, sem: np.ndarray, mot: np.ndarray, gap: int, T_world_cam: np.ndarray,
+               z_small: np.ndarray | None) -> np.ndarray:
+        """Observations plus earlier regions carried over misses (frames motion() did not see)."""
+        cfg = self.cfg
+        H, W = self._shape
         sem_small = self._small(sem.view(np.uint8), nearest=True).astype(bool)
         mot_small = self._small(mot.view(np.uint8), nearest=True).astype(bool)
-        z_small = self._small(depth, nearest=True) if depth is not None else None
         # 1. the earlier regions, warped into this camera
         warped_tracks = []
         for tr in self._tracks:
@@ -559,6 +849,11 @@ class Masker:
             "last_index": -1 if self._last_index is None else int(self._last_index),
             "tracks": [{"uv": t["uv"].copy(), "z": t["z"].copy(), "T_world_cam": t["T_world_cam"].copy(),
                         "age": int(t["age"]), "confirmed": bool(t["confirmed"])} for t in self._tracks],
+            "history": [{k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in e.items()}
+                        for e in self._history.values()],
+            "poses": {int(k): v.copy() for k, v in self._poses.items()},
+            "last": None if self._last is None else {k: v.copy() for k, v in self._last.items()},
+            "colour": None if self._colour is None else self._colour.copy(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -567,7 +862,21 @@ class Masker:
             tracks = [{"uv": np.asarray(t["uv"], np.int16).reshape(-1, 2), "z": np.asarray(t["z"], np.float32),
                        "T_world_cam": np.asarray(t["T_world_cam"], np.float64).reshape(4, 4),
                        "age": int(t["age"]), "confirmed": bool(t["confirmed"])} for t in state["tracks"]]
+            history = {}
+            for e in state.get("history", []):
+                history[int(e["index"])] = {
+                    "index": int(e["index"]), "z": np.asarray(e["z"], np.float32),
+                    "gray": None if e["gray"] is None else np.asarray(e["gray"], np.float32),
+                    "mask": np.asarray(e["mask"], bool), "T_world_cam": np.asarray(e["T_world_cam"], np.float64)}
+            poses = {int(k): np.asarray(v, np.float64).reshape(4, 4) for k, v in state.get("poses", {}).items()}
+            lt = state.get("last")
+            last_regions = None if lt is None else {
+                "region": np.asarray(lt["region"], bool), "age": np.asarray(lt["age"], np.uint8),
+                "z": np.asarray(lt["z"], np.float32), "T_world_cam": np.asarray(lt["T_world_cam"], np.float64)}
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError("masker state", f"not a Masker.state_dict() ({exc})") from None
         self._last_index = None if last < 0 else last
         self._tracks = tracks
+        self._history, self._poses, self._last, self._stash = history, poses, last_regions, None
+        colour = state.get("colour")
+        self._colour = None if colour is None else np.asarray(colour, np.float64)

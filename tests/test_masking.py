@@ -260,3 +260,118 @@ def test_semantic_config_file_builds_a_masker(data, monkeypatch):
     if (SHARED_DATA / "models").resolve() == (REPO.parent / "shared" / "data" / "models").resolve():
         monkeypatch.chdir(REPO)
         assert Masker(load_config(str(REPO / "configs" / "semantic.yaml")), seq.intrinsics).detector is not None
+
+
+# ---- a rendered mover: tracking and region growing (no shared data) ---------------------------
+
+CAM = dict(fx=525.0, fy=525.0, cx=319.5, cy=239.5, width=640, height=480)
+
+
+def render_box_scene(t: int, texture: np.ndarray, box_x0: float = -0.4, speed: float = 0.02,
+                     cam_speed: float = 0.005):
+    """Frame t of a static textured wall (z = 2 m) with a textured box (0.4 m x 0.7 m, z = 1.2 m)
+    moving right at ``speed`` m per frame, seen by a camera translating right at ``cam_speed``.
+
+    Exact ray-plane intersection per pixel, so colour, depth and the true mask agree. Returns
+    (RGBDFrame, true mask, T_world_cam).
+    """
+    from dynslam.types import CameraIntrinsics
+
+    cam = CameraIntrinsics(**CAM)
+    v, u = np.mgrid[0:cam.height, 0:cam.width].astype(np.float64)
+    dx, dy = (u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy
+    tx = cam_speed * t
+    # Wall: X = tx + 2 dx, Y = 2 dy; box plane: X = tx + 1.2 dx, Y = 1.2 dy.
+    bx0 = box_x0 + speed * t
+    X, Y = tx + 1.2 * dx, 1.2 * dy
+    box = (X >= bx0) & (X < bx0 + 0.4) & (Y >= -0.3) & (Y < 0.4)
+
+    def tex(Xw, Yw, offset):
+        iy = np.clip(((Yw + 2.0) * 100).astype(int), 0, texture.shape[0] - 1)
+        ix = np.clip(((Xw + 2.0) * 100).astype(int) + offset, 0, texture.shape[1] - 1)
+        return texture[iy, ix]
+
+    wall = tex(tx + 2 * dx, 2 * dy, 0)
+    skin = tex(X - bx0, Y, 500)  # the box's own texture moves with it
+    grey = np.where(box, skin, wall)
+    rgb = np.stack([grey, grey, grey], axis=-1)
+    # The box is reddish, the wall neutral (colour is what the movers' histogram learns).
+    rgb[..., 0] = np.where(box, np.minimum(grey + 90, 255), grey)
+    rgb[..., 2] = np.where(box, grey // 2, grey)
+    depth = np.where(box, 1.2, 2.0).astype(np.float32)
+    T = np.eye(4)
+    T[0, 3] = tx
+    return RGBDFrame(t, t / 30.0, rgb.astype(np.uint8), depth), box, T, cam
+
+
+@pytest.fixture(scope="module")
+def box_texture():
+    import cv2
+
+    rng = np.random.default_rng(7)
+    noise = rng.uniform(40, 200, (400, 1200)).astype(np.float32)
+    return cv2.GaussianBlur(noise, (0, 0), 2.0).astype(np.int32)
+
+
+def run_masker(masker, frames, keyframe_every=8, semantic=None):
+    """The pipeline's recipe with exact poses: motion against the keyframe, then combine."""
+    out = []
+    kf = None
+    for i, (frame, _, T, _) in enumerate(frames):
+        sem = semantic(i, frame) if semantic is not None else None
+        moving = None
+        if kf is not None:
+            moving = masker.motion(kf[0], kf[1], frame, inverse(kf[2]) @ T, known_mask=sem)
+        final = masker.combine(frame.index, sem, moving, T, depth=frame.depth)
+        if kf is None or i % keyframe_every == 0:
+            kf = (frame, final, T)
+        out.append(final)
+    return out
+
+
+def test_moving_box_is_tracked_as_a_whole(box_texture):
+    # The box moves 2 cm per frame but is 40 cm wide: against the keyframe only its leading edge
+    # (<= 16 cm) has left its old place. Region growing over its depth and the
+    # track must still give the whole box, and nothing of the wall behind it.
+    frames = [render_box_scene(t, box_texture) for t in range(24)]
+    cam = frames[0][3]
+    cfg = DynSlamConfig()
+    cfg.masking.mode = "motion"
+    masker = Masker(cfg, cam)
+    out = run_masker(masker, frames)
+    recalls, precisions = zip(*[recall_precision(out[i], frames[i][1]) for i in range(6, 24)])
+    # Misses: the 4-pixel boundary quantisation of the motion resolution re-fitted to depth, and the
+    # margin; the box covers ~12 % of the image, its boundary ~1000 pixels.
+    assert min(recalls) > 0.95, recalls
+    assert min(precisions) > 0.9, precisions
+
+
+def test_track_survives_detector_miss_and_dies_when_the_box_leaves(box_texture):
+    # The detector sees the box in the first 4 frames only; the track keeps it through the rest.
+    frames = [render_box_scene(t, box_texture, speed=0.03) for t in range(40)]
+    cam = frames[0][3]
+    cfg = DynSlamConfig()
+    cfg.masking.mode = "motion"
+    masker = Masker(cfg, cam)
+    out = run_masker(masker, frames, semantic=lambda i, f: frames[i][1] if i < 4 else None)
+    for i in range(4, 40):
+        true = frames[i][1]
+        if true.mean() < 0.02:
+            break
+        r, p = recall_precision(out[i], true)
+        assert r > 0.9 and p > 0.85, (i, r, p)
+
+
+def test_static_surface_a_detection_swallowed_is_released(box_texture):
+    # One bad detection marks a large piece of the wall as dynamic; the wall matches the earlier
+    # views, so the mask lets it go at once and never tracks it.
+    frames = [render_box_scene(t, box_texture, box_x0=-3.0, speed=0.0) for t in range(12)]  # no box in view
+    cam = frames[0][3]
+    cfg = DynSlamConfig()
+    cfg.masking.mode = "motion"
+    masker = Masker(cfg, cam)
+    bad = np.zeros((480, 640), bool)
+    bad[100:300, 200:400] = True
+    assert not any(f[1].any() for f in frames)
+    out = run_masker(masker, frames, semantic=lambda i, f: bad if i == 6 else None)
+    assert all(o.mean() < 0.01 for o in out[7:]), [o.mean() for o in out]
