@@ -1,8 +1,10 @@
 #!/usr/bin/env python
 """Benchmark of the masking stage (issue 5): mask quality, time per frame, and ATE per masking.mode.
 
-Sequences: either given (``--sequence DIR``, e.g. made by ``dynslam synth people``; they need
-masks/ with the true dynamic masks) or made here (``--seeds``): real people cut-outs
+Sequences (all need masks/ with the true dynamic masks): by default the issue's benchmark,
+``dynslam synth people SRC WORK/synth_sN --people 2 --seed N`` for ``--synth-seeds`` (real-size
+people standing on the floor of freiburg1_rpy, often near and cut by the border); or given
+(``--sequence DIR``); or the older billboards made here (``--billboard-seeds``): real people cut-outs
 (shared people/person_01.png) pasted into freiburg1_rpy as billboards that walk in the WORLD
 (back and forth along a random horizontal line), projected with the ground-truth camera poses,
 drawn only where they are in front of the scene, with their depth; masks/ holds the true masks.
@@ -19,8 +21,11 @@ Masking time = semantic (detection + box masks) + motion check + combine, per fr
 the same run: the detector alone, and full-resolution GrabCut (5 iterations) from the true box on
 every 20th frame (the naive way to turn boxes into masks).
 
+With ``--oracle`` the pipeline also runs with the TRUE masks (read from masks/, dilated by
+masking.margin_px, given as the semantic mask): the ATE floor that perfect masks reach.
+
 Example (the figures in BENCHMARKS.md):
-  OMP_NUM_THREADS=1 python tools/bench_masking.py --engine pipeline --seeds 1 2 3 --max-frames 100
+  OMP_NUM_THREADS=1 python tools/bench_masking.py --synth-seeds 1 2 3 --oracle
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 SHARED = os.environ.get("DYNSLAM_SHARED_DATA", os.path.join(HERE, "..", "..", "shared", "data"))
 MODES = ("none", "semantic", "motion", "semantic+motion")
+ORACLE = "true masks"
 
 
 # ---- sequence with world-moving pasted people ---------------------------------------------------
@@ -251,6 +257,8 @@ def peer_timings(seq_dir: str, model: str, every: int = 20):
                 continue
             ys, xs = np.nonzero(true)
             rect = (int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1))
+            if rect[2] * rect[3] > 0.9 * true.size:
+                continue  # GrabCut needs background outside the box (a person cut by both borders)
             gc = np.zeros(true.shape, np.uint8)
             bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
             t = time.perf_counter()
@@ -301,6 +309,8 @@ def run_pipeline(seq_dir: str, mode: str, model: str, out: str, max_frames: int 
 
     cmd = [sys.executable, "-m", "dynslam", "run", seq_dir, "--out", out, "--overwrite", "--quiet", "--save-masks",
            "--set", f"masking.mode={mode}"]
+    if mode == ORACLE:
+        cmd = [sys.executable, os.path.abspath(__file__), "--oracle-run", seq_dir, out]
     if mode in ("semantic", "semantic+motion"):
         cmd += ["--set", f"detection.model={model}"]
     for o in overrides:
@@ -323,16 +333,56 @@ def run_pipeline(seq_dir: str, mode: str, model: str, out: str, max_frames: int 
                 continue
             score_mask(st, read_mask(path), seq.true_mask(k), None if source is None else source[k])
 
-    def ms(name):
+    def ms(name, key="mean_ms"):
         e = stages.get(name)
-        return e["mean_ms"] * e["count"] if e else 0.0
+        return e.get(key, float("nan")) * e["count"] if e else 0.0
 
     frames = stages["frame_total"]["count"]
     st["sem_ms"] = ms("detect+semantic_mask") / frames
     st["mot_ms"] = ms("motion_check") / frames
     st["comb_ms"] = ms("mask_combine") / frames
     st["odo_ms"] = (ms("odometry") + ms("odometry_refine")) / frames
+    # Thread CPU time of the masking stages (the detector runs in the reader thread): under load
+    # this is what the stage costs, wall time is mostly waiting for a core.
+    st["cpu_ms"] = sum(ms(k, "cpu_mean_ms") for k in ("detect+semantic_mask", "motion_check", "mask_combine")) / frames
     return ate_rmse, st
+
+
+def oracle_run(seq_dir: str, out: str, max_frames: int | None) -> int:
+    """The pipeline with the TRUE masks as its semantic masks (masking.mode semantic, so they are
+    carried like detections). An oracle for the table, not a product feature."""
+    from dynslam import masking
+    from dynslam.config import load_config
+    from dynslam.io.tum import read_mask
+    from dynslam.pipeline import run_sequence
+
+    cfg = load_config(None, ["masking.mode=semantic", "detection.model=unused-by-the-oracle"])
+
+    class TrueMasks:  # stands in for the detector; semantic() below never calls it
+        pass
+
+    def semantic(self, frame):
+        path = os.path.join(seq_dir, "masks", frame.name + ".png")
+        mask = read_mask(path) if os.path.isfile(path) else np.zeros(frame.depth.shape, bool)
+        return masking.SemanticResult(masking._dilate(mask, self.cfg.margin_px), (), 0.0)
+
+    original = masking.Masker.__init__
+
+    def init(self, cfg_, intrinsics, detector=None):
+        original(self, cfg_, intrinsics, detector=TrueMasks())
+
+    masking.Masker.__init__ = init
+    masking.Masker.semantic = semantic
+    run_sequence(seq_dir, out, cfg, max_frames=max_frames, save_masks=True, overwrite=True)
+    return 0
+
+
+def make_synth_people(src: str, out: str, seed: int, people: int) -> str:
+    import subprocess
+
+    subprocess.run([sys.executable, "-m", "dynslam", "synth", "people", src, out, "--people", str(people),
+                    "--seed", str(seed)], check=True)
+    return out
 
 
 def semantic_variants(sequences, model, variants, overrides) -> int:
@@ -371,13 +421,18 @@ def main(argv=None) -> int:
                    help="person-free TUM sequence the people are pasted into (default: shared fr1_rpy)")
     p.add_argument("--sequence", action="append", default=[], metavar="DIR",
                    help="use this dynamic sequence (with masks/) instead of making one (repeatable)")
-    p.add_argument("--seeds", type=int, nargs="*", default=[1, 2, 3], help="seeds of the sequences made here")
+    p.add_argument("--synth-seeds", type=int, nargs="*", default=[1, 2, 3],
+                   help="seeds of the 'dynslam synth people' sequences (the issue's benchmark; made in WORK)")
+    p.add_argument("--billboard-seeds", type=int, nargs="*", default=[],
+                   help="instead: seeds of the pasted-billboard sequences made by this script")
     p.add_argument("--people", type=int, default=2, help="people per made sequence")
-    p.add_argument("--work", default="/tmp/bench_masking2", help="folder for made sequences and runs (not the repo)")
+    p.add_argument("--oracle", action="store_true", help="also run the pipeline with the true masks (ATE floor)")
+    p.add_argument("--oracle-run", nargs=2, metavar=("SEQ", "OUT"), help=argparse.SUPPRESS)
+    p.add_argument("--work", default="/tmp/bench_masking", help="folder for made sequences and runs (not the repo)")
     p.add_argument("--model", default=os.path.join(SHARED, "models", "yolo_fastestv2_onnx", "yolo-fastestv2_352.onnx"),
                    help="YOLO ONNX model for the semantic modes")
     p.add_argument("--modes", nargs="*", default=list(MODES), choices=MODES)
-    p.add_argument("--engine", choices=("loop", "pipeline"), default="loop",
+    p.add_argument("--engine", choices=("loop", "pipeline"), default="pipeline",
                    help="loop: the masked Open3D odometry loop here; pipeline: 'dynslam run' (its tracker, "
                         "keyframes, back end) with --save-masks")
     p.add_argument("--motion-gap", type=int, default=5, help="loop engine: frames between the motion check's "
@@ -392,17 +447,23 @@ def main(argv=None) -> int:
                         "masking.grabcut_every=0 masking.grabcut_every=1")
     args = p.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if args.oracle_run:
+        return oracle_run(args.oracle_run[0], args.oracle_run[1], args.max_frames)
     import cv2
 
     cv2.setNumThreads(1)
     from dynslam.evaluation import ate
 
     sequences = list(args.sequence)
-    for seed in ([] if args.sequence else args.seeds):
-        out = os.path.join(args.work, f"people_s{seed}")
+    billboards = bool(args.billboard_seeds) and not args.sequence
+    for seed in ([] if args.sequence else (args.billboard_seeds or args.synth_seeds)):
+        out = os.path.join(args.work, f"people_s{seed}" if billboards else f"synth_s{seed}")
         if not os.path.isfile(os.path.join(out, "rgb.txt")):
             print(f"making {out} ...", file=sys.stderr)
-            make_people_sequence(args.src, out, seed, args.people)
+            if billboards:
+                make_people_sequence(args.src, out, seed, args.people)
+            else:
+                make_synth_people(args.src, out, seed, args.people)
         sequences.append(out)
 
     if args.semantic_variants is not None:
@@ -410,7 +471,7 @@ def main(argv=None) -> int:
 
     def one(seq_dir, mode, tag):
         source = None
-        if mode != "none" and seq_dir != args.src and not args.sequence:
+        if mode not in ("none", ORACLE) and seq_dir != args.src and billboards:
             source = source_masks(args.src, args.model, args.max_frames or 10**9, args.overrides)
         if args.engine == "pipeline":
             out = os.path.join(args.work, "runs", f"{tag}_{mode.replace('+', '_')}")
@@ -428,17 +489,19 @@ def main(argv=None) -> int:
     print(f"reference: the person-free sequence {args.src}, mode none ({args.engine})", file=sys.stderr)
     ate_free, _ = one(args.src, "none", "person_free")
 
+    modes = list(args.modes) + ([ORACLE] if args.oracle and args.engine == "pipeline" else [])
     rows, timing = [], []
     for seq_dir in sequences:
-        for mode in args.modes:
+        for mode in modes:
             print(f"{os.path.basename(seq_dir)} {mode} ...", file=sys.stderr)
-            a, st = one(seq_dir, mode, os.path.basename(seq_dir))
+            a, st = one(seq_dir, mode, os.path.basename(seq_dir).replace(" ", "_"))
             tp, fp, fn = st["tp"], st["fp"], st["fn"]
             recall = tp / max(tp + fn, 1)
             precision = tp / max(tp + fp, 1) if mode != "none" else float("nan")
             precision_new = tp / max(tp + st["fp_new"], 1) if "fp_new" in st else float("nan")
             wall = st["sem_ms"] + st["mot_ms"] + st["comb_ms"]
             rows.append(dict(seq=os.path.basename(seq_dir), mode=mode, ate=a, ratio=a / ate_free, recall=recall,
+                             tp=tp, fp=fp, fn=fn,
                              precision=precision, precision_new=precision_new, wall=wall, cpu=st.get("cpu_ms", float("nan")),
                              sem=st["sem_ms"], mot=st["mot_ms"], comb=st["comb_ms"], odo=st["odo_ms"]))
         timing.append(peer_timings(seq_dir, args.model))
@@ -452,15 +515,20 @@ def main(argv=None) -> int:
         print(f"| {r['seq']} | {r['mode']} | {r['ate']:.4f} | {r['ratio']:.2f} | {r['recall']:.3f} | "
               f"{r['precision']:.3f} | {r['precision_new']:.3f} | {r['wall']:.1f} | {r['cpu']:.1f} | {r['sem']:.1f} | {r['mot']:.1f} | "
               f"{r['comb']:.1f} | {r['odo']:.1f} |")
-    print("\nMean over sequences:\n")
-    print("| mode | ATE / person-free | recall | precision | precision outside source masks "
+    print("\nMean over sequences (share of the harm removed = (none - mode) / (none - 1) on the mean ATE ratio;"
+          " recall and precision pooled over all frames' pixels):\n")
+    print("| mode | ATE / person-free | share of the harm removed | recall | precision | precision outside source masks "
           "| masking ms/frame (wall) | masking CPU ms/frame |")
-    print("|---|---|---|---|---|---|---|")
-    for mode in args.modes:
+    print("|---|---|---|---|---|---|---|---|")
+    none_ratio = np.mean([r["ratio"] for r in rows if r["mode"] == "none"]) if "none" in modes else float("nan")
+    for mode in modes:
         sel = [r for r in rows if r["mode"] == mode]
-        print(f"| {mode} | {np.mean([r['ratio'] for r in sel]):.2f} | {np.mean([r['recall'] for r in sel]):.3f} "
-              f"| {np.mean([r['precision'] for r in sel]):.3f} | {np.mean([r['precision_new'] for r in sel]):.3f} | {np.mean([r['wall'] for r in sel]):.1f} "
-              f"| {np.mean([r['cpu'] for r in sel]):.1f} |")
+        ratio = np.mean([r["ratio"] for r in sel])
+        harm = 100.0 * (none_ratio - ratio) / (none_ratio - 1.0) if none_ratio > 1.0 else float("nan")
+        tp, fp, fn = (sum(r[k] for r in sel) for k in ("tp", "fp", "fn"))
+        print(f"| {mode} | {ratio:.2f} | {harm:.0f} % | {tp / max(tp + fn, 1):.3f} "
+              f"| {tp / max(tp + fp, 1) if mode != 'none' else float('nan'):.3f} | {np.mean([r['precision_new'] for r in sel]):.3f} "
+              f"| {np.mean([r['wall'] for r in sel]):.1f} | {np.mean([r['cpu'] for r in sel]):.1f} |")
     det_ms = 1e3 * np.mean([t[0] for t in timing])
     gc_ms = 1e3 * np.nanmean([t[1] for t in timing])
     sm = [r["wall"] for r in rows if r["mode"] == "semantic+motion"]
