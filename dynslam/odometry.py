@@ -60,6 +60,7 @@ RGB-D odometry as baselines, with the mask applied by zeroing masked depth.
 from __future__ import annotations
 
 import math
+import threading
 
 import cv2
 import numpy as np
@@ -879,11 +880,18 @@ def _dvo_level(T, T_prior_inv, prior_info, use_prior, iterations, eps, pts, inte
 _dvo_linearize_nb = _dvo_linearize
 _KERNEL = None
 _LEVEL = None
+# The keyframe thread (local constraints, loop refinement) tracks too: compile only once.
+_COMPILE_LOCK = threading.Lock()
 
 
 def _kernels():
     """The compiled kernel; numba is imported and the kernel compiled (or loaded from the
     on-disk cache) on first use, so importing dynslam stays fast."""
+    with _COMPILE_LOCK:
+        return _compile_linearize()
+
+
+def _compile_linearize():
     global _KERNEL
     if _KERNEL is None:
         import numba
@@ -897,11 +905,18 @@ def _kernels():
 
 def _level_kernel():
     """The compiled per-level loop (``_dvo_level``) with its compiled helpers."""
+    if _LEVEL is not None:
+        return _LEVEL
+    with _COMPILE_LOCK:
+        return _compile_level()
+
+
+def _compile_level():
     global _LEVEL
     if _LEVEL is None:
         import numba
 
-        _kernels()
+        _compile_linearize()
         g = globals()
         jit = numba.njit(cache=True, fastmath=False, nogil=True)
         # the helpers are rebound to their compiled versions, which the compiled loop calls
