@@ -96,6 +96,7 @@ class PoseGraph:
         self._estimate_array = np.zeros((0, 4, 4))
         self._ids_sorted: list[int] = []  # gtsam orders Values by key: X(i) sorts as i does
         self._loop_indices: list[int] = []
+        self._active = _ActiveLoops()  # loops in iSAM2 and not removed, as arrays for the outlier check
         self.last_update: dict = {}
 
     @property
@@ -328,6 +329,8 @@ class PoseGraph:
     def _add(self, graph, values, indices: list[int], remove: list[int] | None = None) -> None:
         result = self._isam.update(graph, values, remove or [])
         for n, slot in zip(indices, result.getNewFactorsIndices()):
+            if n not in self._slot and self._factors[n]["kind"] == "loop":
+                self._active.add(n, self._factors[n])
             self._slot[n] = int(slot)
 
     def _predicted_chi2(self, n: int, values) -> float:
@@ -388,18 +391,16 @@ class PoseGraph:
         if gate <= 0.0:
             return []
         self._read_estimate()
-        active = self._active_loops()
-        chi2 = self._loop_chi2_batch(active)
-        slots, removed = [], []
-        for n, c in zip(active, chi2.tolist()):
-            if c > gate:
-                slots.append(self._slot[n])
-                removed.append(n)
-        if slots:
+        if len(self._active) == 0:
+            return []
+        chi2 = self._active.chi2(self._estimate_array, np.asarray(self._ids_sorted))
+        removed = [int(n) for n in self._active.n[chi2 > gate]]
+        if removed:
             import gtsam
 
-            self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), slots)
+            self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [self._slot[n] for n in removed])
             self._removed.update(removed)
+            self._active.remove(removed)
         return removed
 
     def _active_loops(self) -> list[int]:
@@ -422,19 +423,10 @@ class PoseGraph:
 
     def _loop_chi2_batch(self, indices: list[int]) -> np.ndarray:
         """``loop_chi2`` of the factors ``indices`` at the current estimate, all at once."""
-        if not indices:
-            return np.zeros(0)
-        fs = [self._factors[n] for n in indices]
-        for f in fs:
-            if "info" not in f:
-                f["info"] = np.linalg.inv(f["cov"])  # the covariance never changes once added
-        Ti = np.stack([self._estimate[f["i"]] for f in fs])
-        Tj = np.stack([self._estimate[f["j"]] for f in fs])
-        M = np.stack([f["T"] for f in fs])
-        E = _inverse_batch(M) @ _inverse_batch(Ti) @ Tj
-        e = _se3_log_batch(E)
-        info = np.stack([f["info"] for f in fs])
-        return np.einsum("ni,nij,nj->n", e, info, e)
+        loops = _ActiveLoops()
+        for n in indices:
+            loops.add(n, self._factors[n])
+        return loops.chi2(self._estimate_array, np.asarray(self._ids_sorted))
 
     def _read_estimate(self) -> None:
         """Current iSAM2 estimate into self._estimate (id -> 4x4 view of one (N, 4, 4) array)."""
@@ -673,6 +665,73 @@ def _replay_raw(graph: PoseGraph, entry) -> None:
         _, i, j, T, cov, inliers = entry
         graph._log.append(entry)
         graph._push({"kind": "loop", "i": i, "j": j, "T": T.copy(), "cov": cov.copy(), "inliers": inliers})
+
+
+class _ActiveLoops:
+    """The loops the outlier check looks at, kept as arrays (growing by doubling).
+
+    Every loop update checks every active loop, and with the tracker's local constraints (a few
+    per keyframe) there are thousands at 1,000 keyframes: stacking their matrices from python
+    lists each time cost more than the iSAM2 update itself.
+    """
+
+    def __init__(self):
+        self._size = 0
+        self.n = np.zeros(0, np.int64)  # factor indices (views of the first _size rows below)
+        self._buf = {"n": np.zeros(0, np.int64), "i": np.zeros(0, np.int64), "j": np.zeros(0, np.int64),
+                     "Minv": np.zeros((0, 4, 4)), "info": np.zeros((0, 6, 6)), "chi2": np.zeros(0),
+                     "fresh": np.zeros(0, bool)}
+        self._last_poses = np.zeros((0, 4, 4))  # the poses of the last check ...
+        self._last_ids = np.zeros(0, np.int64)  # ... and their keyframe ids
+
+    def __len__(self) -> int:
+        return self._size
+
+    def add(self, n: int, f: dict) -> None:
+        if self._size == self._buf["n"].shape[0]:
+            cap = max(64, 2 * self._size)
+            for k, a in self._buf.items():
+                grown = np.zeros((cap,) + a.shape[1:], a.dtype)
+                grown[: self._size] = a[: self._size]
+                self._buf[k] = grown
+        k = self._size
+        self._buf["n"][k], self._buf["i"][k], self._buf["j"][k] = n, f["i"], f["j"]
+        self._buf["Minv"][k] = inverse(f["T"])
+        self._buf["info"][k] = np.linalg.inv(f["cov"])
+        self._buf["fresh"][k] = False
+        self._size += 1
+        self.n = self._buf["n"][: self._size]
+
+    def remove(self, ns) -> None:
+        keep = ~np.isin(self.n, np.asarray(list(ns), np.int64))
+        m = int(keep.sum())
+        for k, a in self._buf.items():
+            a[:m] = a[: self._size][keep]
+        self._size = m
+        self.n = self._buf["n"][: self._size]
+
+    def chi2(self, poses: np.ndarray, ids_sorted: np.ndarray) -> np.ndarray:
+        """Squared whitened residual of every loop; poses (N, 4, 4) are T_world_kf of ids_sorted.
+
+        A loop's residual depends on its two poses only, and iSAM2 leaves the poses outside the
+        cliques an update touched exactly as they were (and below the wildfire threshold it does not
+        propagate tiny changes), so only the loops with a pose that changed since the last check
+        are recomputed; the others keep their value, which is then exactly what it would be.
+        """
+        m = self._size
+        ri = np.searchsorted(ids_sorted, self._buf["i"][:m])
+        rj = np.searchsorted(ids_sorted, self._buf["j"][:m])
+        k = self._last_ids.shape[0]
+        moved = np.ones(poses.shape[0], bool)
+        if k <= ids_sorted.shape[0] and np.array_equal(ids_sorted[:k], self._last_ids):
+            moved[:k] = np.any(poses[:k] != self._last_poses, axis=(1, 2))
+        todo = ~self._buf["fresh"][:m] | moved[ri] | moved[rj]
+        if todo.any():
+            e = _se3_log_batch(self._buf["Minv"][:m][todo] @ _inverse_batch(poses[ri[todo]]) @ poses[rj[todo]])
+            self._buf["chi2"][:m][todo] = np.einsum("ni,nij,nj->n", e, self._buf["info"][:m][todo], e)
+            self._buf["fresh"][:m] = True
+        self._last_poses, self._last_ids = poses.copy(), ids_sorted.copy()
+        return self._buf["chi2"][:m].copy()
 
 
 def _inverse_batch(T: np.ndarray) -> np.ndarray:

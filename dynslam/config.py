@@ -248,8 +248,9 @@ class BackendConfig:
     segment_prior_sigma: float = _f(10.0, "sigma (rad and m) of the weak prior on a keyframe added without an "
                                     "odometry constraint (a new segment after tracking loss)", min=1e-9)
     relinearize_threshold: float = _f(0.001, "iSAM2 relinearises a variable whose update exceeds this", min=0.0)
-    relinearize_skip: int = _f(10, "iSAM2 checks for relinearisation every this many updates (loop batches and "
-                              "finish() always relinearise)", min=1)
+    relinearize_skip: int = _f(50, "iSAM2 checks for relinearisation every this many updates (loop batches and "
+                              "finish() always relinearise; between them odometry barely moves old keyframes)",
+                               min=1)
     loop_iterations: int = _f(10, "extra iSAM2 iterations after a batch with loops, until the estimate moves "
                               "less than converge_tolerance", min=0)
     converge_tolerance: float = _f(1e-9, "stop the extra iterations when no pose moves more than this (rad/m)",

@@ -204,3 +204,8 @@ def test_batched_loop_residuals_equal_scalar(scene, rng):
     active = graph._active_loops()
     assert len(active) > 5
     assert np.allclose(graph._loop_chi2_batch(active), [graph.loop_chi2(n) for n in active], rtol=1e-9, atol=1e-12)
+    # The outlier check's own arrays, recomputed only where a pose moved, hold the same values.
+    assert sorted(graph._active.n.tolist()) == sorted(active)
+    cached = graph._active.chi2(graph._estimate_array, np.asarray(graph._ids_sorted))
+    order = {int(n): k for k, n in enumerate(graph._active.n)}
+    assert np.allclose([cached[order[n]] for n in active], [graph.loop_chi2(n) for n in active], rtol=1e-9, atol=1e-12)

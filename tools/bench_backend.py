@@ -7,12 +7,17 @@ Parts (--part, default all):
   speed   back-end update time per keyframe and loop query time at --keyframes keyframes
           (synthetic keyframe descriptors drawn from a fixed pool of "scene" words, so that
           retrieval faces a realistic number of shared words), vs. a brute-force matcher.
-  synth   `dynslam synth room --loop` sequences when the synth generator exists: ATE of
-          `dynslam run` with and without loops, and accepted loops on `--texture repeated`.
+  synth   rendered `dynslam synth room --loop` sequences, loop detection on the images but
+          simulated drifting odometry between keyframes (isolates the back end and loops).
+  run     the whole pipeline (`dynslam run`, map off) on rendered sequences with loops on and
+          off: ATE ratio, loops accepted, false loops (> 0.2 m or 10 deg from the ground-truth
+          relative pose), loops/backend stage cost. Each run is a subprocess of this python, so
+          PYTHONPATH may point at a snapshot of the code (e.g. `git archive HEAD`).
 
 Prints markdown tables. Timings on the shared 2-core machine are pessimistic.
 
   OMP_NUM_THREADS=1 python tools/bench_backend.py --part graph --seeds 0 1 2
+  OMP_NUM_THREADS=1 python tools/bench_backend.py --part run --sequences /tmp/backend/loop_s0 /tmp/backend/rep_s0
 """
 
 from __future__ import annotations
@@ -87,6 +92,19 @@ def simulate_loops(gt: np.ndarray, rng, min_gap: int = 40, max_dist: float = 0.2
         noise = np.concatenate([rng.normal(0, rot_sigma, 3), rng.normal(0, trans_sigma, 3)])
         loops.append(LoopConstraint(i, j, inverse(gt[i]) @ gt[j] @ se3_exp(noise), info, 100))
     return loops
+
+
+def simulate_local(gt: np.ndarray, rng, count: int = 3, rot_sigma: float = 0.002,
+                   trans_sigma: float = 0.004) -> list[LoopConstraint]:
+    """Local constraints as the pipeline adds them (keyframes.local_constraints): keyframe j
+    aligned densely to keyframes j-2 .. j-1-count, measured with odometry-like noise."""
+    out = []
+    info = np.diag([1 / rot_sigma**2] * 3 + [1 / trans_sigma**2] * 3)
+    for j in range(2, len(gt)):
+        for i in range(max(0, j - 1 - count), j - 1):
+            noise = np.concatenate([rng.normal(0, rot_sigma, 3), rng.normal(0, trans_sigma, 3)])
+            out.append(LoopConstraint(i, j, inverse(gt[i]) @ gt[j] @ se3_exp(noise), info, 0))
+    return out
 
 
 def false_loops(gt: np.ndarray, rng, count: int = 1, min_error: float = 1.0) -> list[LoopConstraint]:
@@ -219,22 +237,29 @@ def part_speed(args) -> None:
     gt = revisiting_trajectory(n, laps=3.0)
     meas, info = simulate_odometry(gt, rng)
     loops = simulate_loops(gt, rng, every=5)
-    times: list[float] = []
-    cpu: list[float] = []
-    graph, _ = build_graph(BackendConfig(), gt, meas, info, loops, times=times, cpu_times=cpu)
-    # Peer: a batch Levenberg-Marquardt solve of the same graph (what re-solving from scratch
-    # per keyframe would cost at the end).
-    t0, c0 = time.perf_counter(), time.process_time()
-    graph.batch_solve()
-    lm_wall, lm_cpu = (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
-    print(f"\nBack end at {n} keyframes ({len(loops)} loops, 3 laps): per-keyframe update()\n")
-    print("| measure | wall ms | CPU ms (this process) |")
-    print("|---|---|---|")
-    for name, sel in (("mean over all keyframes", slice(None)), ("mean over the last 100 keyframes", slice(-100, None))):
-        print(f"| {name} | {1e3 * np.mean(times[sel]):.2f} | {1e3 * np.mean(cpu[sel]):.2f} |")
-    for name, fn in (("median", np.median), ("95th percentile", lambda a: np.percentile(a, 95)), ("max", np.max)):
-        print(f"| {name} | {1e3 * fn(times):.2f} | {1e3 * fn(cpu):.2f} |")
-    print(f"| peer: one batch LM solve of the final graph | {lm_wall:.1f} | {lm_cpu:.1f} |")
+    local = simulate_local(gt, rng, args.local)
+    print(f"\nBack end at {n} keyframes (3 laps, {len(loops)} loops, + {len(local)} local constraints in the "
+          f"second column: {args.local} per keyframe, as keyframes.local_constraints adds them): per-keyframe "
+          "update()\n")
+    cols = []
+    for extra in ([], local):
+        times: list[float] = []
+        cpu: list[float] = []
+        graph, _ = build_graph(BackendConfig(), gt, meas, info, loops + extra, times=times, cpu_times=cpu)
+        # Peer: a batch Levenberg-Marquardt solve of the same graph (what re-solving from scratch
+        # per keyframe would cost at the end).
+        t0, c0 = time.perf_counter(), time.process_time()
+        graph.batch_solve()
+        cols.append((times, cpu, (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3))
+    print("| measure | loops only: wall ms | CPU ms | loops + local constraints: wall ms | CPU ms |")
+    print("|---|---|---|---|---|")
+    rows = [("mean over all keyframes", lambda a: np.mean(a)), ("mean over the last 100 keyframes", lambda a: np.mean(a[-100:])),
+            ("median", np.median), ("95th percentile", lambda a: np.percentile(a, 95)), ("max", np.max)]
+    for name, fn in rows:
+        print(f"| {name} | " + " | ".join(f"{1e3 * fn(np.array(t)):.2f} | {1e3 * fn(np.array(c)):.2f}"
+                                          for t, c, _, _ in cols) + " |")
+    print("| peer: one batch LM solve of the final graph | " + " | ".join(f"{w:.1f} | {c:.1f}" for _, _, w, c in cols)
+          + " |")
 
     poses, feats = synthetic_place_features(n, rng)
     cam = CameraIntrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
@@ -389,14 +414,85 @@ def part_synth(args) -> None:
                   f"{np.mean(ms):.1f} |", flush=True)
 
 
+def _run_pipeline(seq: str, out: str, sets: list[str]) -> dict:
+    """`dynslam run SEQ --out OUT --quiet --overwrite --set mapping.enabled=false --set ...` in a
+    subprocess; returns the run's metrics, loops.json and timings.json."""
+    import json
+    import subprocess
+
+    cmd = [sys.executable, "-c", "import sys; from dynslam.cli import main; sys.exit(main(sys.argv[1:]))", "run", seq,
+           "--out", out, "--quiet", "--overwrite", "--set", "mapping.enabled=false"]
+    for x in sets:
+        cmd += ["--set", x]
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"dynslam run {seq} failed: {r.stderr.strip().splitlines()[-1:]}")
+    out_d = {}
+    for name in ("metrics", "loops", "timings"):
+        with open(os.path.join(out, name + ".json"), encoding="utf-8") as fh:
+            out_d[name] = json.load(fh)
+    out_d["wall_s"] = time.perf_counter() - t0
+    return out_d
+
+
+def _false_loops(seq_path: str, loops: list[dict], max_t: float = 0.2, max_r_deg: float = 10.0) -> int:
+    """Accepted loops farther than max_t / max_r_deg from the ground-truth relative pose."""
+    from dynslam.geometry import quat_xyzw_to_matrix, rotation_angle
+    from dynslam.io.tum import TumSequence
+
+    seq = TumSequence(seq_path)
+    gt, _ = seq.groundtruth_at()
+    ts = np.asarray(seq.timestamps, float)
+    bad = 0
+    for a in loops:
+        i, j = int(np.argmin(np.abs(ts - a["timestamp_i"]))), int(np.argmin(np.abs(ts - a["timestamp_j"])))
+        T = np.eye(4)
+        T[:3, :3] = quat_xyzw_to_matrix(np.array(a["q_i_j_xyzw"]))
+        T[:3, 3] = a["t_i_j"]
+        e = inverse(inverse(gt[i]) @ gt[j]) @ T
+        bad += int(np.linalg.norm(e[:3, 3]) > max_t or np.degrees(rotation_angle(e[:3, :3])) > max_r_deg)
+    return bad
+
+
+def part_run(args) -> None:
+    """ATE of the whole pipeline with loops on / off on rendered sequences (see the module doc)."""
+    import tempfile
+
+    work = args.work or tempfile.mkdtemp(prefix="bench_backend_")
+    print(f"\n`dynslam run` (map off) with loops on and off; runs in {work}; load average at start "
+          f"{os.getloadavg()[0]:.1f}\n")
+    print("| sequence | ATE loops on (m) | ATE loops off (m) | on / off | loops accepted | false loops | "
+          "local constraints | loops ms per keyframe (wall) | backend ms per keyframe (wall) | keyframes |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for seq in args.sequences:
+        name = os.path.basename(os.path.normpath(seq))
+        on = _run_pipeline(seq, os.path.join(work, name + "_on"), list(args.set))
+        off = _run_pipeline(seq, os.path.join(work, name + "_off"), list(args.set) + ["loops.enabled=false"])
+        a_on, a_off = on["metrics"]["ate"]["rmse"], off["metrics"]["ate"]["rmse"]
+        acc = on["loops"]["accepted"]
+        local = on["loops"].get("local", [])
+        n_local = sum(1 for x in local if isinstance(x, dict) and x.get("accepted"))
+        st = on["timings"]["stages"]
+        kf = st.get("loops", {}).get("count", 0)
+        print(f"| {name} | {a_on:.4f} | {a_off:.4f} | {a_on / a_off:.2f} | {len(acc)} | {_false_loops(seq, acc)} | "
+              f"{n_local} | {st.get('loops', {}).get('mean_ms', float('nan')):.1f} | "
+              f"{st.get('backend', {}).get('mean_ms', float('nan')):.1f} | {kf} |", flush=True)
+    print(f"\nload average at end {os.getloadavg()[0]:.1f}")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--part", choices=("all", "graph", "speed", "synth"), default="all")
+    parser.add_argument("--part", choices=("all", "graph", "speed", "synth", "run"), default="all")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--keyframes-graph", type=int, default=250, help="keyframes of the simulated graphs")
     parser.add_argument("--false-loops", type=int, default=3, help="false loops injected per run")
     parser.add_argument("--keyframes", type=int, default=1000, help="keyframes of the speed part")
-    parser.add_argument("--sequences", nargs="*", default=[], help="synth room folders for --part synth")
+    parser.add_argument("--local", type=int, default=3, help="speed part: local constraints per keyframe")
+    parser.add_argument("--sequences", nargs="*", default=[], help="synth room folders for --part synth / run")
+    parser.add_argument("--work", default=None, help="run part: folder for the run folders (default: a temp folder)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="run part: config override for both runs (repeatable)")
     parser.add_argument("--every", type=int, default=10, help="synth part: every Nth frame is a keyframe")
     parser.add_argument("--bias", type=float, default=0.003,
                         help="synth part: yaw bias of the simulated odometry per keyframe (rad)")
@@ -407,6 +503,8 @@ def main(argv=None) -> int:
         part_speed(args)
     if args.part in ("all", "synth") and args.sequences:
         part_synth(args)
+    if args.part == "run":
+        part_run(args)
     return 0
 
 
