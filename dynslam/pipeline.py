@@ -202,10 +202,10 @@ class Pipeline:
         from dataclasses import replace
 
         d = frame.depth
-        bad = (d < self.cfg.input.min_depth) | (d > self.cfg.input.max_depth) | ~np.isfinite(d)
+        # NaN and +-inf fail both comparisons, so they count as out of range too (one pass less).
+        bad = ~((d >= self.cfg.input.min_depth) & (d <= self.cfg.input.max_depth))
         if bad.any():
-            d = np.where(bad, np.float32(0.0), d).astype(np.float32)
-            frame = replace(frame, depth=d)
+            frame = replace(frame, depth=np.where(bad, np.float32(0.0), d.astype(np.float32, copy=False)))
         return frame
 
     # ---- the loop -----------------------------------------------------------------------------

@@ -308,3 +308,18 @@ def test_only_changed_keyframe_poses_are_handed_on(rng):
     again[5] = np.eye(4)
     out = change(again)
     assert sorted(out) == [2, 5] and out[2] is again[2]
+
+
+def test_depth_outside_the_input_range_is_cleared():
+    from types import SimpleNamespace
+
+    from dynslam.types import RGBDFrame
+
+    cfg = load_config(None, ["input.min_depth=0.2", "input.max_depth=5.0"])
+    depth = np.array([[0.0, 0.1, 0.2, 3.0], [5.0, 5.5, np.nan, np.inf], [-np.inf, -1.0, 4.99, 0.21]], np.float32)
+    frame = RGBDFrame(0, 0.0, np.zeros((3, 4, 3), np.uint8), depth.copy())
+    out = Pipeline._clip_depth(SimpleNamespace(cfg=cfg), frame)
+    expected = np.array([[0, 0, 0.2, 3.0], [5.0, 0, 0, 0], [0, 0, 4.99, 0.21]], np.float32)
+    assert out.depth.dtype == np.float32
+    np.testing.assert_array_equal(out.depth, expected)
+    np.testing.assert_array_equal(frame.depth, depth)  # the input frame is not modified (NaN == NaN here)
