@@ -6,6 +6,8 @@ keyframes.min_valid_fraction of the keyframe's selected pixels still match (over
 fit is poor (odometry residual above keyframes.max_residual), or when keyframes.max_frames frames
 were tracked against it. Each new keyframe comes with a
 KeyframeEdge to the previous one: the odometry constraint of the back end's pose graph.
+``reject_local`` decides which dense alignments of a new keyframe to earlier keyframes become
+extra (local) constraints (Kerl et al., IROS 2013; the Tracker runs them).
 """
 
 from __future__ import annotations

@@ -26,7 +26,9 @@ Sigma = 1/n sum_i w_i r_i r_i^T (for one residual this is ICRA's sigma^2 update 
 T_cur_ref <- exp(delta) T_cur_ref, coarse to fine over image pyramids. A step that raises the
 robust cost is undone and ends the level. Lambda is the information of the constant-velocity
 motion prior around T_init (``odometry.prior_sigma_*``). The per-pixel work runs in one numba
-kernel (``_dvo_linearize``; the plain-Python function is the reference the tests compare with).
+kernel (``_dvo_linearize``; the plain-Python function is the reference the tests compare with),
+and each level's iterations in a compiled loop around it (``_dvo_level``), so no Python runs
+between iterations.
 
 Options beyond the papers (off by default, see OdometryConfig): an affine brightness model
 (``odometry.brightness``), depth noise growing with Z^2 (``odometry.depth_noise``), and a depth
