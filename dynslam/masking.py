@@ -331,11 +331,23 @@ class Masker:
         h, w = self._small_shape
         return cv2.resize(img, (w, h), interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
 
-    def _front_residual(self, z: np.ndarray, z_dst: np.ndarray, T_dst_src: np.ndarray,
-                        exclude_src: np.ndarray | None, exclude_dst: np.ndarray | None):
+    def _near_depth(self, z: np.ndarray) -> np.ndarray:
+        """A view's depth as compared against: the NEAREST depth within ``motion_search_px`` (so a
+        pose error of a few pixels cannot make a thin static structure, a pole or a chair leg,
+        look like it moved); inf where there is none."""
+        z_near = np.where(z > 0, z, np.inf).astype(np.float32)
+        if self.cfg.motion_search_px > 0:
+            z_near = cv2.erode(z_near, _disk(self.cfg.motion_search_px))
+        # OpenCV's erode turns the inf placeholder into FLT_MAX: no depth in the window.
+        z_near[z_near > 1e30] = np.inf
+        return z_near
+
+    def _front_residual(self, z: np.ndarray, z_near: np.ndarray, T_dst_src: np.ndarray,
+                        exclude_dst: np.ndarray | None, xy: tuple[np.ndarray, np.ndarray] | None = None):
         """How far each source pixel's point lies in FRONT of the destination view's surface.
 
-        z, z_dst: depth of the source and destination frames at the motion resolution. Returns
+        z: source depth, z_near: the destination's ``_near_depth``, both at the motion resolution;
+        xy: the source points' X and Y (``_rays_small`` * z) when already computed. Returns
         (residual, threshold, valid, masked, u, v): residual = destination depth - the point's depth
         there (positive = in front), the per-pixel threshold, which pixels could be compared, which
         of those land on ``exclude_dst`` (the view's own mask), and where they land in the
@@ -344,18 +356,10 @@ class Masker:
         cfg = self.cfg
         c = self._small_cam
         h, w = self._small_shape
-        # Compare against the NEAREST destination depth in a small window: a pose error of a few
-        # pixels then cannot make a thin static structure (a pole, a chair leg) look like it moved.
-        z_near = np.where(z_dst > 0, z_dst, np.inf).astype(np.float32)
-        if cfg.motion_search_px > 0:
-            z_near = cv2.erode(z_near, _disk(cfg.motion_search_px))
         valid = z > 0
-        if exclude_src is not None:
-            valid &= ~exclude_src
         # Back-project, move into the destination camera, project (pinhole, K of this resolution).
         T = np.asarray(T_dst_src, dtype=np.float32)
-        X = self._rays_small[..., 0] * z
-        Y = self._rays_small[..., 1] * z
+        X, Y = xy if xy is not None else (self._rays_small[..., 0] * z, self._rays_small[..., 1] * z)
         Xr = T[0, 0] * X + T[0, 1] * Y + T[0, 2] * z + T[0, 3]
         Yr = T[1, 0] * X + T[1, 1] * Y + T[1, 2] * z + T[1, 3]
         Zr = T[2, 0] * X + T[2, 1] * Y + T[2, 2] * z + T[2, 3]
@@ -367,9 +371,7 @@ class Masker:
         u = np.where(valid, u, 0)
         v = np.where(valid, v, 0)
         d_meas = z_near[v, u]
-        # No destination depth anywhere in the window: nothing to compare (OpenCV's erode turns the
-        # inf placeholder into FLT_MAX, which would read as a huge 'in front' residual).
-        valid &= d_meas < 1e30
+        valid &= np.isfinite(d_meas)  # no destination depth near there: nothing to compare
         masked = valid & exclude_dst[v, u] if exclude_dst is not None else np.zeros((h, w), bool)
         r = np.where(valid, np.where(valid, d_meas, 0.0) - Zr, 0.0)
         thr = cfg.motion_depth_threshold + cfg.motion_depth_quadratic * Zr * Zr
@@ -377,15 +379,19 @@ class Masker:
         if cfg.motion_mad_factor > 0 and np.count_nonzero(free) > 100:
             # Residuals must stay large RELATIVE to the frame's: when the first pose estimate is
             # off, static pixels have large residuals too, and the threshold rises with them
-            # (robust scale: 1.4826 x the median absolute residual, Hampel 1974).
-            rv = r[free]
-            scale = 1.4826 * float(np.median(np.abs(rv - np.median(rv))))
-            thr = np.maximum(thr, cfg.motion_mad_factor * scale)
+            # (robust scale: 1.4826 x the median absolute residual, Hampel 1974; from every
+            # other row and column, which is plenty for a median and 4x cheaper).
+            rv = r[::2, ::2][free[::2, ::2]]
+            if rv.size > 25:
+                scale = 1.4826 * float(np.median(np.abs(rv - np.median(rv))))
+                thr = np.maximum(thr, cfg.motion_mad_factor * scale)
         return r, thr, valid, masked, u, v
 
-    def _gray_small(self, rgb: np.ndarray) -> np.ndarray:
-        # Area-averaged colour, then BT.601 luma like RGBDFrame.gray, 0..1.
-        return cv2.cvtColor(self._small(rgb, nearest=False), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+    def _gray_small(self, rgb: np.ndarray, small: bool = False) -> np.ndarray:
+        # Area-averaged colour, then BT.601 luma like RGBDFrame.gray, 0..1 (rgb already at the
+        # motion resolution when ``small``).
+        rgb_s = rgb if small else self._small(rgb, nearest=False)
+        return cv2.cvtColor(rgb_s, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
 
     def _views(self, ref_frame: RGBDFrame, ref_mask: np.ndarray | None, cur_index: int,
                T_ref_cur: np.ndarray) -> tuple[list, np.ndarray | None]:
@@ -398,8 +404,12 @@ class Masker:
         """
         h, w = self._small_shape
         mask = np.zeros((h, w), bool) if ref_mask is None else self._small(ref_mask.view(np.uint8), True).astype(bool)
-        views = [(self._small(ref_frame.depth, nearest=True), self._gray_small(ref_frame.rgb), mask,
-                  np.asarray(T_ref_cur, np.float64))]
+        e = self._history.get(int(ref_frame.index))
+        if e is not None and e["gray"] is not None:
+            z_near, gray = e["z_near"], e["gray"]  # the keyframe was remembered when it was processed
+        else:
+            z_near, gray = self._near_depth(self._small(ref_frame.depth, nearest=True)), self._gray_small(ref_frame.rgb)
+        views = [(z_near, gray, mask, np.asarray(T_ref_cur, np.float64))]
         T_world_ref = self._poses.get(int(ref_frame.index))
         if T_world_ref is None:
             return views, None
@@ -410,7 +420,7 @@ class Masker:
             if e is None or e["index"] in used:
                 continue
             used.add(e["index"])
-            views.append((e["z"], e["gray"], e["mask"], np.linalg.inv(e["T_world_cam"]) @ T_world_cur))
+            views.append((e["z_near"], e["gray"], e["mask"], np.linalg.inv(e["T_world_cam"]) @ T_world_cur))
         return views, T_world_cur
 
     def _history_at(self, index: int) -> dict | None:
@@ -446,14 +456,16 @@ class Masker:
         cfg = self.cfg
         h, w = self._small_shape
         z = self._small(cur_frame.depth, nearest=True)
-        g = self._gray_small(cur_frame.rgb)
+        rgb_s = self._small(cur_frame.rgb, nearest=False)
+        g = self._gray_small(rgb_s, small=True)
         views, T_world_cur = self._views(ref_frame, ref_mask, cur_frame.index, T_ref_cur)
         # 1. flags and verified-static pixels over all views
         flagged = np.zeros((h, w), bool)
         agree = np.zeros((h, w), bool)
         score = np.zeros((h, w), np.float32)  # residual / threshold, the largest over the views
+        xy = (self._rays_small[..., 0] * z, self._rays_small[..., 1] * z)
         for z_v, g_v, mask_v, T_v_cur in views:
-            r, thr, valid, masked, u, v = self._front_residual(z, z_v, T_v_cur, None, mask_v)
+            r, thr, valid, masked, u, v = self._front_residual(z, z_v, T_v_cur, mask_v, xy)
             free = valid & ~masked
             dI = np.abs(g - g_v[v, u]) if g_v is not None else np.full((h, w), np.inf, np.float32)
             hit = r > thr
@@ -494,25 +506,24 @@ class Masker:
         if known_mask is not None:
             sem_seed = self._small(known_mask.view(np.uint8), nearest=True).astype(bool) & free
         track_seed, track_age = self._track_prior(z, T_world_cur)
-        track_prior_all = track_seed.copy()
         track_seed &= free
         # Colour: a track follows only pixels coloured like the movers, not like the static scene.
-        # The static scene's colours from static pixels no track claims: a mover's part that still
-        # overlaps its old place looks static, and would teach the static model the mover's colours.
-        colour = self._colour_gate(self._small(cur_frame.rgb, nearest=False), motion_seed | sem_seed,
-                                   static & ~_dilate(track_prior_all, 2))
+        colour = self._colour_gate(rgb_s, motion_seed | sem_seed, static)
         track_seed &= colour >= 1.0
         # 3. regions
         region, age, confirmed = self._regions(z, static, colour, motion_seed, sem_seed, track_seed, track_age)
         # 4. full resolution
-        full = self._to_full(region, z, cur_frame.depth)
-        conf_full = full & cv2.resize(confirmed.view(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
+        full = _dilate(self._to_full(region, z, cur_frame.depth), cfg.margin_px)
+        final = full
+        if (region & ~confirmed).any():  # pending regions help this frame's pose, not its final mask
+            final = full & _dilate(cv2.resize(confirmed.view(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST)
+                                   .astype(bool), cfg.margin_px)
         # For combine (the final mask, the frame as a later view, the tracks); static, flagged and
         # track are kept too so a benchmark can show what the check saw.
         self._stash = {"index": int(cur_frame.index), "z": z, "gray": g, "region": region, "age": age,
-                       "confirmed": confirmed, "final": _dilate(conf_full, cfg.margin_px),
+                       "confirmed": confirmed, "final": final,
                        "static": static, "flagged": motion_seed, "track": track_seed}
-        out = _dilate(full, cfg.margin_px)
+        out = full.copy()
         if known_mask is not None:
             out &= ~known_mask
         return out
@@ -585,7 +596,7 @@ class Masker:
         return seed, age
 
     def _grow(self, z: np.ndarray, seed: np.ndarray, d_obj: float, static: np.ndarray,
-              colour: np.ndarray) -> np.ndarray:
+              colour: np.ndarray, edges: np.ndarray) -> np.ndarray:
         """The object around ``seed`` at the motion resolution: connected to it over pixels within
         ``depth_band`` of its depth, with no depth edge and coloured like the movers, and not
         verified static unless clearly mover-coloured; then small gaps the colour test left
@@ -599,7 +610,7 @@ class Masker:
         band = self.cfg.depth_band
         near = np.abs(z - d_obj) < band
         passable = (colour >= 1.0) & (~static | (colour >= self.cfg.motion_colour_strong))
-        cand = (near & ~depth_edges(z, d_obj) & passable) | seed
+        cand = (near & ~edges & passable) | seed
         n, labels = cv2.connectedComponents(cand.view(np.uint8), connectivity=8)
         hit = np.unique(labels[seed])
         region = np.isin(labels, hit[hit > 0])
@@ -623,6 +634,7 @@ class Masker:
             return region, age, confirmed
         n, labels, stats, _ = cv2.connectedComponentsWithStats(seeds.view(np.uint8), connectivity=8)
         min_area = max(4, int(cfg.motion_min_area * h * w))
+        edges = depth_edges(z, z)  # the jump threshold at each pixel's own depth, once for all seeds
         for k in np.argsort(-stats[:, cv2.CC_STAT_AREA]):
             if k == 0 or stats[k, cv2.CC_STAT_AREA] < min_area:
                 continue  # the background, or a crumb a tracked region left (not worth a flood)
@@ -630,7 +642,7 @@ class Masker:
             if region[seed].all():
                 continue  # already inside a grown region
             d_med = float(np.median(z[seed]))
-            grown = self._grow(z, seed, d_med, static, colour)
+            grown = self._grow(z, seed, d_med, static, colour, edges)
             if grown.sum() > cfg.motion_grow_max * max(int(seed.sum()), 1):
                 grown = seed  # grew into a floor or a wall at the same depth: trust the seed only
             # Support: moving now or detected now -> age 0; else a track one frame older.
@@ -671,19 +683,25 @@ class Masker:
         x0, x1 = max(0, xs.min() - m), min(w, xs.max() + 1 + m)
         Y0, Y1, X0, X1 = int(y0 * s), min(H, int(round(y1 * s))), int(x0 * s), min(W, int(round(x1 * s)))
         sub = cv2.resize(region[y0:y1, x0:x1].view(np.uint8), (X1 - X0, Y1 - Y0),
-                         interpolation=cv2.INTER_NEAREST)
+                         interpolation=cv2.INTER_NEAREST).astype(bool)
         # The region's local depth: normalised convolution of its valid depth (3x3 at small scale).
         wgt = (region[y0:y1, x0:x1] & (z[y0:y1, x0:x1] > 0)).astype(np.float32)
         num = cv2.blur(z[y0:y1, x0:x1] * wgt, (3, 3))
         den = cv2.blur(wgt, (3, 3))
         zloc = np.where(den > 1e-3, num / np.maximum(den, 1e-3), 0.0).astype(np.float32)
-        zloc = cv2.resize(zloc, (X1 - X0, Y1 - Y0), interpolation=cv2.INTER_LINEAR)
-        r = int(np.ceil(s))
-        ring = cv2.dilate(sub, _disk(r)).astype(bool) & ~cv2.erode(sub, _disk(r)).astype(bool)
-        d = depth[Y0:Y1, X0:X1]
-        fits = (d > 0) & (zloc > 0) & (np.abs(d - zloc) < self.cfg.motion_refine_tolerance)
-        out = np.where(ring, fits | ((d <= 0) & sub.astype(bool)), sub.astype(bool))
-        full[Y0:Y1, X0:X1] = out
+        # The boundary band: one pixel either side of the boundary at the motion resolution,
+        # decided pixel by pixel from the full-resolution depth (only there: it is ~10 % of the box).
+        reg = region[y0:y1, x0:x1].view(np.uint8)
+        ring_s = cv2.dilate(reg, _disk(1)) & (1 - cv2.erode(reg, _disk(1)))
+        ring = cv2.resize(ring_s, (X1 - X0, Y1 - Y0), interpolation=cv2.INTER_NEAREST).astype(bool)
+        ys, xs = np.nonzero(ring)
+        d = depth[Y0 + ys, X0 + xs]
+        # The small pixel each full-resolution pixel came from (as INTER_NEAREST maps them).
+        zl = zloc[np.minimum((ys * (y1 - y0)) // (Y1 - Y0), y1 - y0 - 1),
+                  np.minimum((xs * (x1 - x0)) // (X1 - X0), x1 - x0 - 1)]
+        fits = (d > 0) & (zl > 0) & (np.abs(d - zl) < self.cfg.motion_refine_tolerance)
+        sub[ys, xs] = fits | ((d <= 0) & sub[ys, xs])
+        full[Y0:Y1, X0:X1] = sub
         return full
 
     # ---- 3. temporal carry ------------------------------------------------------------------
@@ -730,7 +748,8 @@ class Masker:
                   T_world_cam: np.ndarray) -> None:
         """Keep a processed frame for later motion checks (as a view) and for tracking."""
         keep = max([int(g) for g in self.cfg.motion_history] or [0]) + 4
-        self._history[index] = {"index": index, "z": z, "gray": gray, "mask": region, "T_world_cam": T_world_cam}
+        self._history[index] = {"index": index, "z_near": self._near_depth(z), "gray": gray, "mask": region,
+                                "T_world_cam": T_world_cam}
         for k in [k for k in self._history if k < index - keep]:
             del self._history[k]
         self._poses[index] = T_world_cam
@@ -865,7 +884,7 @@ class Masker:
             history = {}
             for e in state.get("history", []):
                 history[int(e["index"])] = {
-                    "index": int(e["index"]), "z": np.asarray(e["z"], np.float32),
+                    "index": int(e["index"]), "z_near": np.asarray(e["z_near"], np.float32),
                     "gray": None if e["gray"] is None else np.asarray(e["gray"], np.float32),
                     "mask": np.asarray(e["mask"], bool), "T_world_cam": np.asarray(e["T_world_cam"], np.float64)}
             poses = {int(k): np.asarray(v, np.float64).reshape(4, 4) for k, v in state.get("poses", {}).items()}
