@@ -61,12 +61,14 @@ class MaskingConfig:
                                 "segmentation (boxes are often tight)", min=0.0, max=1.0)
     depth_band: float = _f(0.3, "pixels within this depth (m) of an object's depth belong to it; further "
                                 "behind is background", min=0.01)
-    margin_px: int = _f(2, "masks are dilated by this many pixels (full resolution)", min=0)
+    margin_px: int = _f(1, "masks are dilated by this many pixels (full resolution)", min=0)
+    detect_every: int = _f(2, "run the detector on every Nth frame only (by frame index); the motion check's "
+                              "tracks and the temporal carry keep the movers masked in between", min=1)
     grabcut_every: int = _f(10, "refine box masks with GrabCut on every Nth frame (0 = never, 1 = always); "
                                 "other frames use depth segmentation", min=0)
     grabcut_scale: float = _f(0.3, "GrabCut runs on the box crop resized by this factor", min=0.05, max=1.0)
     grabcut_iterations: int = _f(2, "GrabCut iterations", min=1)
-    motion_scale: float = _f(0.25, "the motion check compares depths at this fraction of the resolution",
+    motion_scale: float = _f(0.2, "the motion check compares depths at this fraction of the resolution",
                              min=0.05, max=1.0)
     motion_depth_threshold: float = _f(0.04, "a current point this far (m) in front of the reference depth "
                                              "is moving (plus the quadratic term)", min=0.0)

@@ -233,6 +233,10 @@ class Masker:
         if not self.use_semantic:
             return SemanticResult(mask, (), 0.0)
         self._check_frame(frame)
+        every = int(self.cfg.detect_every)
+        if every > 1 and frame.index % every != 0:
+            # Not a detection frame (by index, so this stays pure): the tracks carry the movers.
+            return SemanticResult(mask, (), time.perf_counter() - t0)
         dets = tuple(self.detector.dynamic(self.detector.detect(frame.rgb)))
         every = int(self.cfg.grabcut_every)
         refine = every > 0 and frame.index % every == 0

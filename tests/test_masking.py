@@ -109,7 +109,7 @@ def test_grabcut_without_depth_still_finds_the_person(data):
 
 def test_semantic_finds_pasted_person(data):
     seq, _, person, model = data
-    masker = make_masker(seq, mode="semantic", model=model)
+    masker = make_masker(seq, mode="semantic", model=model, detect_every=1)
     hits = 0
     for k, x, y, h, d in PLACEMENTS:
         frame, true = paste(seq[k], person, x, y, h, d)
@@ -119,6 +119,13 @@ def test_semantic_finds_pasted_person(data):
         r, _ = recall_precision(result.mask, true)
         hits += r > 0.9
     assert hits >= 4  # the detector may miss one; the temporal carry covers that
+    # masking.detect_every: the detector runs on every Nth frame index only (the tracks bridge).
+    sparse = make_masker(seq, mode="semantic", model=model, detect_every=2)
+    k, x, y, h, d = PLACEMENTS[1]  # frame 57: odd
+    frame, true = paste(seq[k], person, x, y, h, d)
+    assert not sparse.semantic(frame).mask.any() and not sparse.semantic(frame).detections
+    even = RGBDFrame(k + 1, frame.timestamp, frame.rgb, frame.depth)
+    assert recall_precision(sparse.semantic(even).mask, true)[0] > 0.9
 
 
 def test_semantic_is_thread_safe(data):
