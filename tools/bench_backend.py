@@ -463,7 +463,7 @@ def part_run(args) -> None:
     print(f"\n`dynslam run` (map off) with loops on and off; runs in {work}; load average at start "
           f"{os.getloadavg()[0]:.1f}\n")
     print("| sequence | ATE loops on (m) | ATE loops off (m) | on / off | loops accepted | false loops | "
-          "local constraints | loops ms per keyframe (wall) | backend ms per keyframe (wall) | keyframes |")
+          "local constraints | loops ms per keyframe (wall) | backend ms per call (wall; ~2 calls per keyframe) | keyframes |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for seq in args.sequences:
         name = os.path.basename(os.path.normpath(seq))
