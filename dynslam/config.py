@@ -172,6 +172,10 @@ class KeyframeConfig:
     local_min_entropy_ratio: float = _f(0.9, "... and when the entropy of its estimate, relative to that of the new "
                                              "keyframe's own edge (log-determinant ratio of the informations), is at "
                                              "least this (IROS 2013 Sec. IV-B)", min=0.0)
+    first_mask_frames: int = _f(60, "the first keyframe (no earlier view for the motion check) takes the dynamic "
+                                    "masks of up to this many frames tracked against it, warped into it; 0 = off",
+                                min=0)
+    first_mask_dilate_px: int = _f(3, "... dilated by this many pixels (the mover's motion between the frames)", min=0)
 
 
 @dataclass

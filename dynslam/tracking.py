@@ -113,6 +113,7 @@ class Tracker:
         self._last_timestamp = float("nan")             # colour timestamp of the last committed frame
         self._frame_dt = 0.0                            # seconds spanned by self._velocity (0 = unknown)
         self._pending: tuple | None = None             # (frame index, mask, Prepared) from estimate()
+        self._kf_mask_open = False                      # current keyframe's mask still takes later masks
 
     # ---- public API -----------------------------------------------------------------------
 
@@ -202,6 +203,8 @@ class Tracker:
         if why:
             return self._start_keyframe(frame, mask, estimate, T_world=T_world_cur,
                                         edge=(T_kf_cur, estimate.information, True))
+        if self._kf_mask_open:
+            self._adopt_mask(frame, mask, T_kf_cur)
         self._T_kf_last = T_kf_cur.copy()
         self._T_world_last = T_world_cur
         self._frames_since_kf += 1
@@ -248,6 +251,54 @@ class Tracker:
                          prepared)
         return prepared
 
+    def _adopt_mask(self, frame: RGBDFrame, mask, T_kf_cur: np.ndarray) -> None:
+        """Carry a tracked frame's dynamic mask back into the first keyframe (keyframes.first_mask_frames).
+
+        The first keyframe's mask is made before there is any earlier view to compare against, so
+        a model-free motion check cannot find movers in it: a person in the first frame stays in
+        the reference, and its pixels pull every alignment against keyframe 0 (on synth room
+        --loop seed 0 the 0 -> 1 edge came out 11 cm / 1.5 deg off with chi2 ~5e4; with the true
+        mask 0.1 cm). Masked pixels with depth are warped into the keyframe with the frame's pose
+        (T_kf_cur) and joined to its mask, dilated by ``first_mask_dilate_px`` for the mover's
+        motion between the two frames and the splatting gaps; the keyframe is then prepared again.
+        Warped pixels that land where the mover no longer is only drop static reference pixels.
+        """
+        n_frames = self.cfg.keyframes.first_mask_frames
+        if self._frames_since_kf + 1 >= n_frames:
+            self._kf_mask_open = False
+        if mask is None:
+            return
+        mask = np.asarray(mask, dtype=bool)
+        if not mask.any():
+            return
+        import cv2
+
+        slot = self._current
+        H, W = mask.shape
+        v, u = np.nonzero(mask & (frame.depth > 0))
+        if u.size == 0:
+            return
+        z = frame.depth[v, u].astype(np.float64)
+        cam = self.intrinsics
+        X = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z])
+        Y = T_kf_cur[:3, :3] @ X + T_kf_cur[:3, 3:4]
+        front = Y[2] > 1e-6
+        uk = np.rint(cam.fx * Y[0, front] / Y[2, front] + cam.cx).astype(np.int64)
+        vk = np.rint(cam.fy * Y[1, front] / Y[2, front] + cam.cy).astype(np.int64)
+        inside = (uk >= 0) & (uk < W) & (vk >= 0) & (vk < H)
+        warped = np.zeros((H, W), np.uint8)
+        warped[vk[inside], uk[inside]] = 1
+        r = self.cfg.keyframes.first_mask_dilate_px
+        if r > 0:
+            warped = cv2.dilate(warped, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+        old = slot.mask if slot.mask is not None else np.zeros((H, W), bool)
+        new = old | warped.view(bool)
+        if np.count_nonzero(new) == np.count_nonzero(old):
+            return
+        # A new array (the Keyframe handed to the pipeline keeps the mask it was started with).
+        self._current = _KeyframeSlot(slot.id, slot.frame, new,
+                                      self.odometry.prepare(slot.frame, new, slot.prepared.T_color_depth))
+
     def _start_keyframe(self, frame, mask, estimate, edge, T_world) -> TrackStep:
         new_id = self._next_id
         self._next_id += 1
@@ -274,6 +325,8 @@ class Tracker:
                 # Across a weak edge the relative poses to the older keyframes are unknown.
                 self._recent = []
         self._current = slot
+        # Only the first keyframe has no earlier view for the motion check (see _adopt_mask).
+        self._kf_mask_open = edge is None and self.cfg.keyframes.first_mask_frames > 0
         self._kf_poses[new_id] = np.asarray(T_world, dtype=np.float64).copy()
         self._kf_frames[new_id] = (frame.index, frame.timestamp)
         self._T_kf_last = np.eye(4)
@@ -337,6 +390,7 @@ class Tracker:
             "next_id": int(self._next_id),
             "last_timestamp": float(self._last_timestamp),
             "frame_dt": float(self._frame_dt),
+            "kf_mask_open": bool(self._kf_mask_open),
         }
         state["recent_count"] = len(self._recent)
         named = [("current", self._current), ("previous", self._previous)]
@@ -382,6 +436,7 @@ class Tracker:
             self._next_id = int(state["next_id"])
             self._last_timestamp = float(state["last_timestamp"])
             self._frame_dt = float(state["frame_dt"])
+            self._kf_mask_open = bool(state.get("kf_mask_open", False))
             slots = {}
             recent = [f"recent{k}" for k in range(int(state.get("recent_count", 0)))]
             for name in ["current", "previous"] + recent:

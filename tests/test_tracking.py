@@ -274,3 +274,34 @@ def test_local_constraint_acceptance_tests():
     assert "overlap" in policy.reject_local(est(edge, valid_fraction=cfg.min_valid_fraction - 0.01), edge)
     assert policy.reject_local(est(edge, ok=False, reason="too few"), edge) == "too few"
     assert policy.reject_local(est(edge, converged=False), edge) == "did not converge"
+
+
+def _mover_sequence(n: int = 8):
+    """Camera moving by STEP per frame while a textured cube (26 % of the image) slides and turns."""
+    poses = [se3_exp(STEP * k) for k in range(n)]
+    frames, masks = [], []
+    for k, T in enumerate(poses):
+        box = (se3_exp(np.array([0.0, 0.03 * k, 0.0, 0.25 + 0.02 * k, 0.1 - 0.01 * k, 1.6])), 0.35, 5)
+        f, m = render_room(T, box=box, index=k)
+        frames.append(RGBDFrame(k, k / 30.0, f.rgb, f.depth))
+        masks.append(m)
+    return frames, masks, poses
+
+
+@pytest.mark.parametrize("first_mask_frames", [0, 60])
+def test_first_keyframe_takes_the_movers_mask_of_later_frames(first_mask_frames):
+    """The first frame has no mask (nothing to compare against, as in the pipeline's motion check);
+    later frames have the mover's true mask. Warped back into keyframe 0, it keeps the mover out of
+    the reference: the first keyframe edge then matches the ground truth (it is off by several
+    millimetres and far beyond its chi2 when keyframe 0 keeps the mover)."""
+    frames, masks, poses = _mover_sequence()
+    assert 0.15 < masks[0].mean() < 0.4
+    tracker = Tracker(_cfg(max_translation=0.08, first_mask_frames=first_mask_frames), CAM)
+    steps = [tracker.commit(frames[0], None, tracker.estimate(frames[0], None))]
+    for f, m in zip(frames[1:], masks[1:]):
+        steps.append(tracker.commit(f, m, tracker.estimate(f, m)))
+    dt, dr = _err(steps[-1].T_world_cam, poses[-1])
+    if first_mask_frames:
+        assert dt < 2e-3 and dr < 1e-3, (dt, dr)
+    else:
+        assert dt > 4e-3 or dr > 2e-3, (dt, dr)
