@@ -103,7 +103,7 @@ class MaskingConfig:
                                       "times its area", min=1.0)
     motion_confirm: bool = _f(True, "a moving region that touches neither the semantic mask nor an earlier "
                                     "region joins the final mask only when seen again in the next frame")
-    carry_frames: int = _f(5, "a tracked region with no new evidence (motion or a detection) lives at most this "
+    carry_frames: int = _f(10, "a tracked region with no new evidence (motion or a detection) lives at most this "
                               "many frames (and a region is carried, warped, at most this long on frames the "
                               "motion check does not see)", min=0)
     carry_overlap: float = _f(0.3, "a carried region counts as observed again when this fraction of it is "
