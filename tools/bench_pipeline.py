@@ -150,8 +150,11 @@ def main(argv=None) -> int:
                      if f.endswith(".png"))
     rows, stage_tables = [], []
     try:
+        # The target is real time WITH the detector on every frame: masking.detect_every=1 (its
+        # default runs it on every 2nd frame), unless --set says otherwise.
         cfg = load_config(args.config if os.path.isfile(args.config) else None,
-                          semantic_overrides(root) + ["masking.mode=semantic+motion"] + args.set)
+                          semantic_overrides(root) + ["masking.mode=semantic+motion", "masking.detect_every=1"]
+                          + args.set)
         for seed in args.seeds:
             seq = make_people(src, os.path.join(args.work, f"people{args.people}_s{seed}"), seed, args.people,
                               cutouts)
@@ -163,7 +166,7 @@ def main(argv=None) -> int:
     except DynSlamError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    print(f"dynslam config: {args.config} + {' '.join(semantic_overrides(root) + args.set)}\n")
+    print(f"dynslam config: {args.config} + {' '.join(semantic_overrides(root) + ['masking.detect_every=1'] + args.set)}\n")
     print(markdown_tables(rows, stage_tables, args.peer_method))
     return 0
 
