@@ -239,12 +239,16 @@ class BackendConfig:
                                 "at most this already agrees: it skips the gate and the warm start", min=0.0)
     loop_outlier_chi2: float = _f(40.0, "after optimising, a loop whose squared whitened residual is above this is "
                                   "removed from the graph (0 = keep every loop)", min=0.0)
-    odometry_information_scale: float = _f(0.05, "multiplies the information the odometry reports (dense "
-                                           "odometry is overconfident: its pixel errors are correlated)", min=0.0)
-    loop_information_scale: float = _f(0.05, "multiplies the information of loop constraints", min=0.0)
-    rotation_sigma_floor: float = _f(0.002, "rotation noise (rad, 1 sigma) added to every constraint's "
-                                     "covariance, so no constraint is trusted beyond it", min=0.0)
-    translation_sigma_floor: float = _f(0.005, "translation noise (m, 1 sigma) added to every constraint's "
+    odometry_information_scale: float = _f(0.001, "multiplies the information the odometry reports (dense "
+                                           "odometry is overconfident: its pixel errors are correlated); with the "
+                                           "floors, the maximum-likelihood fit of keyframe-edge errors against "
+                                           "ground truth on fr1_rpy (BENCHMARKS, issue 6)", min=0.0)
+    loop_information_scale: float = _f(0.001, "multiplies the information of loop and local constraints (dense "
+                                       "alignments too: the same noise model as odometry edges)", min=0.0)
+    rotation_sigma_floor: float = _f(0.008, "rotation noise (rad, 1 sigma) added to every constraint's "
+                                     "covariance, so no constraint is trusted beyond it (model error: blur, "
+                                     "rolling shutter, timing)", min=0.0)
+    translation_sigma_floor: float = _f(0.002, "translation noise (m, 1 sigma) added to every constraint's "
                                         "covariance", min=0.0)
     default_rotation_sigma: float = _f(0.01, "rotation sigma (rad) of a constraint given without information",
                                        min=1e-9)

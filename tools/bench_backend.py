@@ -31,7 +31,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from dynslam.geometry import inverse, se3_exp  # noqa: E402
+from dynslam.geometry import inverse, se3_exp, se3_log  # noqa: E402
 from dynslam.types import LoopConstraint  # noqa: E402
 
 
@@ -455,6 +455,51 @@ def _false_loops(seq_path: str, loops: list[dict], max_t: float = 0.2, max_r_deg
     return bad
 
 
+def _edge_chi2(run_dir: str, seq_path: str) -> dict:
+    """Squared Mahalanobis error of the run's pose-graph constraints against the ground truth.
+
+    Reads pose_graph.g2o (the covariances the back end used: scaled information plus floors) and
+    keyframes.txt (keyframe timestamps in id order), and returns the mean and median chi2 of the
+    odometry edges and of the local constraints (loop edges with 0 inliers). A covariance that
+    describes the real error gives chi2 ~ 6 (6 degrees of freedom) on average.
+    """
+    from dynslam.geometry import quat_xyzw_to_matrix
+    from dynslam.io.tum import TumSequence, read_trajectory
+
+    seq = TumSequence(seq_path)
+    gt, _ = seq.groundtruth_at()
+    ts = np.asarray(seq.timestamps, float)
+    kf_ts = read_trajectory(os.path.join(run_dir, "keyframes.txt")).timestamps
+    frame_of = [int(np.argmin(np.abs(ts - t))) for t in kf_ts]
+    P = np.r_[3:6, 0:3]  # g2o information is translation first
+    chi2 = {"odometry": [], "local": []}
+    kind = "odometry"
+    with open(os.path.join(run_dir, "pose_graph.g2o"), encoding="utf-8") as fh:
+        for line in fh:
+            parts = line.split()
+            if line.startswith("# dynslam loop"):
+                kind = "local" if "inliers=0" in line else "loop"
+                continue
+            if not parts or parts[0] != "EDGE_SE3:QUAT":
+                continue
+            i, j = int(parts[1]), int(parts[2])
+            vals = np.array(parts[3:], float)
+            T = np.eye(4)
+            T[:3, 3], T[:3, :3] = vals[:3], quat_xyzw_to_matrix(vals[3:7])
+            upper = vals[7:]
+            info_t = np.zeros((6, 6))
+            info_t[np.triu_indices(6)] = upper
+            info_t = info_t + np.triu(info_t, 1).T
+            info = np.empty((6, 6))
+            info[np.ix_(P, P)] = info_t
+            e = se3_log(inverse(inverse(gt[frame_of[i]]) @ gt[frame_of[j]]) @ T)
+            if kind in chi2:
+                chi2[kind].append(float(e @ info @ e))
+            kind = "odometry"
+    return {k: (float(np.mean(v)) if v else float("nan"), float(np.median(v)) if v else float("nan"))
+            for k, v in chi2.items()}
+
+
 def part_run(args) -> None:
     """ATE of the whole pipeline with loops on / off on rendered sequences (see the module doc)."""
     import tempfile
@@ -463,8 +508,9 @@ def part_run(args) -> None:
     print(f"\n`dynslam run` (map off) with loops on and off; runs in {work}; load average at start "
           f"{os.getloadavg()[0]:.1f}\n")
     print("| sequence | ATE loops on (m) | ATE loops off (m) | on / off | loops accepted | false loops | "
-          "local constraints | loops ms per keyframe (wall) | backend ms per call (wall; ~2 calls per keyframe) | keyframes |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "local constraints | loops ms per keyframe (wall) | backend ms per call (wall; ~2 calls per keyframe) | keyframes | "
+          "chi2 vs ground truth: odometry edges mean / median | local constraints mean / median |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for seq in args.sequences:
         name = os.path.basename(os.path.normpath(seq))
         on = _run_pipeline(seq, os.path.join(work, name + "_on"), list(args.set))
@@ -475,9 +521,11 @@ def part_run(args) -> None:
         n_local = sum(1 for x in local if isinstance(x, dict) and x.get("accepted"))
         st = on["timings"]["stages"]
         kf = st.get("loops", {}).get("count", 0)
+        c = _edge_chi2(os.path.join(work, name + "_off"), seq)
         print(f"| {name} | {a_on:.4f} | {a_off:.4f} | {a_on / a_off:.2f} | {len(acc)} | {_false_loops(seq, acc)} | "
               f"{n_local} | {st.get('loops', {}).get('mean_ms', float('nan')):.1f} | "
-              f"{st.get('backend', {}).get('mean_ms', float('nan')):.1f} | {kf} |", flush=True)
+              f"{st.get('backend', {}).get('mean_ms', float('nan')):.1f} | {kf} | "
+              f"{c['odometry'][0]:.1f} / {c['odometry'][1]:.1f} | {c['local'][0]:.1f} / {c['local'][1]:.1f} |", flush=True)
     print(f"\nload average at end {os.getloadavg()[0]:.1f}")
 
 
