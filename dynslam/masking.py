@@ -19,7 +19,8 @@ The pipeline calls one ``Masker`` built from the whole config::
 returns an empty mask when their part is off, so the recipe above does not change with the mode.
 
 Semantic masks (per dynamic box, ``_box_mask``). The detector costs ~5 ms per frame here and the
-stage budget is 12 ms, so GrabCut (Rother et al., "GrabCut", SIGGRAPH 2004; ~4 ms even on a
+stage budget is 12 ms, so it runs on every ``detect_every``-th frame only (by frame index, so
+``semantic`` stays pure; the motion check's tracks keep the movers masked in between), and GrabCut (Rother et al., "GrabCut", SIGGRAPH 2004; ~4 ms even on a
 quarter-resolution crop) cannot run on every box of every frame. Each box is segmented by depth
 instead: the object's depth is the mode of the depth histogram in the box centre, the object is
 the region within ``depth_band`` of it that is connected to the centre without crossing a depth
