@@ -525,7 +525,7 @@ def part_run(args) -> None:
         print(f"| {name} | {a_on:.4f} | {a_off:.4f} | {a_on / a_off:.2f} | {len(acc)} | {_false_loops(seq, acc)} | "
               f"{n_local} | {st.get('loops', {}).get('mean_ms', float('nan')):.1f} | "
               f"{st.get('backend', {}).get('mean_ms', float('nan')):.1f} | {kf} | "
-              f"{c['odometry'][0]:.1f} / {c['odometry'][1]:.1f} | {c['local'][0]:.1f} / {c['local'][1]:.1f} |", flush=True)
+              f"{c['odometry'][0]:.3g} / {c['odometry'][1]:.3g} | {c['local'][0]:.3g} / {c['local'][1]:.3g} |", flush=True)
     print(f"\nload average at end {os.getloadavg()[0]:.1f}")
 
 
