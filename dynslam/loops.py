@@ -33,13 +33,13 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from dynslam.cache import BoundedCache
+from dynslam.cache import BoundedCache, SpillStore
 from dynslam.config import LoopConfig
 from dynslam.errors import DynSlamError
 from dynslam.geometry import hat, inverse, make_transform, rotation_angle
 from dynslam.types import CameraIntrinsics, Keyframe, LoopConstraint, OdometryEstimate, RGBDFrame
 
-STATE_VERSION = 1
+STATE_VERSION = 2  # 2: keyframe images apart from their metadata (SpillStore)
 
 
 class LoopError(DynSlamError):
@@ -103,24 +103,24 @@ _UNPACK_CACHE = 6
 
 @dataclass(frozen=True)
 class _PackedKeyframe:
-    """A keyframe kept for later dense refinement, compressed (~0.25 MB instead of 2.5 MB at 640x480).
+    """What the loop detector keeps of a keyframe for later dense refinement, besides its images.
 
-    Every keyframe of a long run is kept, so full frames would grow memory by ~2.5 MB each. Depth
-    is stored losslessly as 16-bit PNG in 1/5000 m units (TUM's own), colour as JPEG (quality 95:
-    the dense refinement is robust to its sub-level errors), the mask bit-packed.
+    Every keyframe of a long run is kept, so full frames would grow memory by ~2.5 MB each. The
+    images are compressed (~0.25-0.4 MB instead of 2.5 MB at 640x480) and held in a
+    ``dynslam.cache.SpillStore`` (in memory up to ``loops.store_memory_mb``, then on disk): depth
+    losslessly as 16-bit PNG in 1/5000 m units (TUM's own), colour as JPEG (quality 95: the dense
+    refinement is robust to its sub-level errors), the mask bit-packed.
     """
 
     id: int
     frame_index: int
     timestamp: float
     T_world_cam: np.ndarray
-    rgb_jpeg: bytes
-    depth_png: bytes
-    mask_bits: bytes | None
     shape: tuple[int, int]
 
     @classmethod
-    def pack(cls, kf: Keyframe) -> "_PackedKeyframe":
+    def pack(cls, kf: Keyframe) -> tuple["_PackedKeyframe", tuple]:
+        """(metadata, (rgb_jpeg, depth_png, mask_bits or None)) of ``kf``."""
         f = kf.frame
         depth_u16 = np.clip(np.round(f.depth * 5000.0), 0, 65535).astype(np.uint16)
         ok1, rgb = cv2.imencode(".jpg", f.rgb, [cv2.IMWRITE_JPEG_QUALITY, 95])
@@ -128,16 +128,18 @@ class _PackedKeyframe:
         if not (ok1 and ok2):
             raise LoopError(f"keyframe {kf.id}: could not compress its images")
         bits = None if kf.mask is None else np.packbits(kf.mask.astype(bool)).tobytes()
-        return cls(int(kf.id), int(kf.frame_index), float(kf.timestamp), np.array(kf.T_world_cam, dtype=np.float64),
-                   rgb.tobytes(), depth.tobytes(), bits, tuple(f.depth.shape))
+        meta = cls(int(kf.id), int(kf.frame_index), float(kf.timestamp), np.array(kf.T_world_cam, dtype=np.float64),
+                   tuple(f.depth.shape))
+        return meta, (rgb.tobytes(), depth.tobytes(), bits)
 
-    def unpack(self) -> Keyframe:
-        rgb = cv2.imdecode(np.frombuffer(self.rgb_jpeg, np.uint8), cv2.IMREAD_COLOR)
-        depth = cv2.imdecode(np.frombuffer(self.depth_png, np.uint8), cv2.IMREAD_UNCHANGED).astype(np.float32) / 5000.0
+    def unpack(self, images: tuple) -> Keyframe:
+        rgb_jpeg, depth_png, mask_bits = images
+        rgb = cv2.imdecode(np.frombuffer(rgb_jpeg, np.uint8), cv2.IMREAD_COLOR)
+        depth = cv2.imdecode(np.frombuffer(depth_png, np.uint8), cv2.IMREAD_UNCHANGED).astype(np.float32) / 5000.0
         mask = None
-        if self.mask_bits is not None:
+        if mask_bits is not None:
             n = self.shape[0] * self.shape[1]
-            mask = np.unpackbits(np.frombuffer(self.mask_bits, np.uint8))[:n].reshape(self.shape).astype(bool)
+            mask = np.unpackbits(np.frombuffer(mask_bits, np.uint8))[:n].reshape(self.shape).astype(bool)
         frame = RGBDFrame(self.frame_index, self.timestamp, rgb, depth)
         return Keyframe(self.id, self.frame_index, self.timestamp, frame, self.T_world_cam.copy(), mask)
 
@@ -393,7 +395,10 @@ class LoopDetector:
         self._poses: dict[int, np.ndarray] = {}
         self._times: dict[int, float] = {}
         self._path: dict[int, float] = {}  # distance travelled from the first keyframe (m), as estimated
-        self._keyframes: dict[int, _PackedKeyframe] = {}  # compressed, for dense refinement
+        self._keyframes: dict[int, _PackedKeyframe] = {}  # for dense refinement; images in self._images
+        if getattr(self, "_images", None) is not None:
+            self._images.close()
+        self._images = SpillStore(self.cfg.store_memory_mb * 1024 * 1024, prefix="dynslam_loops_")
         self._unpack_cache = BoundedCache(_UNPACK_CACHE)  # a few decoded ones (see _unpacked)
         self._hypotheses: list[dict] = []  # verified, not yet confirmed loops of recent keyframes
         self._accepted: set[tuple[int, int]] = set()
@@ -459,7 +464,7 @@ class LoopDetector:
     def _unpacked(self, kid: int) -> Keyframe:
         """The stored keyframe decoded, from a small cache: the new keyframe is compared with
         several candidates, and on a revisit the same old keyframes come up again and again."""
-        return self._unpack_cache.get(kid, self._keyframes[kid].unpack)
+        return self._unpack_cache.get(kid, lambda: self._keyframes[kid].unpack(self._images.get(kid)))
 
     def update_poses(self, poses: dict[int, np.ndarray]) -> None:
         """Refresh the stored keyframe poses (e.g. with the back end's optimised ones)."""
@@ -497,7 +502,8 @@ class LoopDetector:
         self._path[kid] = 0.0 if prev is None else self._path[prev] + float(
             np.linalg.norm(self._poses[kid][:3, 3] - self._poses[prev][:3, 3]))
         if keyframe is not None:
-            self._keyframes[kid] = _PackedKeyframe.pack(keyframe)
+            self._keyframes[kid], images = _PackedKeyframe.pack(keyframe)
+            self._images.put(kid, images)
         result.timestamps = self._times
         if not self.cfg.enabled:
             return result
@@ -785,6 +791,9 @@ class LoopDetector:
             "features": {k: (f.desc, f.points, f.pixels) for k, f in self._features.items()},
             "poses": dict(self._poses), "times": dict(self._times), "path": dict(self._path),
             "keyframes": dict(self._keyframes),
+            # Spilled images go as SpillStore references: the checkpoint writer does not append
+            # the ones it already holds again (dynslam.io.checkpoint).
+            "images": {k: self._images.state_entry(k) for k in self._keyframes},
             "vocabulary": None if self.vocabulary is None else self.vocabulary.state(),
             "hypotheses": [{k: v for k, v in h.items()} for h in self._hypotheses],
             "accepted": sorted(self._accepted),
@@ -802,6 +811,8 @@ class LoopDetector:
         self._times = dict(state["times"])
         self._path = dict(state["path"])
         self._keyframes = dict(state["keyframes"])
+        for k in self._keyframes:
+            self._images.put(k, state["images"][k])
         self._unpack_cache.clear()
         if state["vocabulary"] is not None:
             v = state["vocabulary"]

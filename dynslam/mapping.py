@@ -41,8 +41,6 @@ from __future__ import annotations
 
 import math
 import os
-import shutil
-import tempfile
 import time
 import zlib
 from dataclasses import dataclass
@@ -50,6 +48,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from dynslam.cache import SpillStore
 from dynslam.config import MappingConfig
 from dynslam.errors import DynSlamError, OutputError
 from dynslam.geometry import inverse, rotation_angle
@@ -122,84 +121,34 @@ def auto_integration_scale(intrinsics: CameraIntrinsics, voxel_size: float, max_
     return 1.0
 
 
-class _KeyframeStore:
+class _KeyframeStore(SpillStore):
     """Cleaned keyframe images, compressed: depth uint16 zlib (lossless), colour JPEG.
 
-    Kept in memory until ``budget_bytes`` is used, then written to a temporary folder (removed
-    by ``close``), so a long sequence costs disk, not RAM.
+    A ``dynslam.cache.SpillStore`` (shared with the loop detector): in memory until
+    ``budget_bytes`` is used, then in a temporary spill file, so a long sequence costs disk, not RAM.
     """
 
     def __init__(self, budget_bytes: float):
-        self.budget = float(budget_bytes)
-        self.memory: dict[int, tuple[bytes, bytes]] = {}
-        self.memory_bytes = 0
-        self.disk_bytes = 0
-        self.folder: str | None = None
-        self.on_disk: set[int] = set()
+        super().__init__(budget_bytes, prefix="dynslam_map_")
 
-    def put(self, kf_id: int, depth_u16: np.ndarray, rgb: np.ndarray) -> None:
+    def put_images(self, kf_id: int, depth_u16: np.ndarray, rgb: np.ndarray) -> None:
         d = zlib.compress(np.ascontiguousarray(depth_u16).tobytes(), 1)
         ok, c = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, _JPEG_QUALITY])
         if not ok:
             raise MappingError(f"keyframe {kf_id}: colour image could not be encoded")
         self.put_encoded(kf_id, d, c.tobytes())
 
-    def put_encoded(self, kf_id: int, d: bytes, c: bytes) -> None:
-        self.discard(kf_id)
-        if self.memory_bytes + len(d) + len(c) <= self.budget:
-            self.memory[kf_id] = (d, c)
-            self.memory_bytes += len(d) + len(c)
-            return
-        if self.folder is None:
-            self.folder = tempfile.mkdtemp(prefix="dynslam_map_")
-        base = os.path.join(self.folder, str(kf_id))
+    def put_encoded(self, kf_id: int, d, c) -> None:
         try:
-            with open(base + ".depth", "wb") as fh:
-                fh.write(d)
-            with open(base + ".jpg", "wb") as fh:
-                fh.write(c)
+            self.put(kf_id, (d, c))
         except OSError as exc:
             raise OutputError(f"{self.folder}: cannot store keyframe images for re-fusion ({exc.strerror})") from None
-        self.on_disk.add(kf_id)
-        self.disk_bytes += len(d) + len(c)
 
-    def get_encoded(self, kf_id: int) -> tuple[bytes, bytes]:
-        if kf_id in self.memory:
-            return self.memory[kf_id]
-        base = os.path.join(self.folder, str(kf_id))
-        with open(base + ".depth", "rb") as fh:
-            d = fh.read()
-        with open(base + ".jpg", "rb") as fh:
-            c = fh.read()
-        return d, c
-
-    def get(self, kf_id: int, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-        d, c = self.get_encoded(kf_id)
+    def images(self, kf_id: int, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        d, c = self.get(kf_id)
         depth = np.frombuffer(zlib.decompress(d), dtype=np.uint16).reshape(shape)
         rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(c, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         return depth, rgb
-
-    def discard(self, kf_id: int) -> None:
-        if kf_id in self.memory:
-            d, c = self.memory.pop(kf_id)
-            self.memory_bytes -= len(d) + len(c)
-        if kf_id in self.on_disk:
-            base = os.path.join(self.folder, str(kf_id))
-            for ext in (".depth", ".jpg"):
-                try:
-                    self.disk_bytes -= os.path.getsize(base + ext)
-                    os.unlink(base + ext)
-                except OSError:
-                    pass
-            self.on_disk.discard(kf_id)
-
-    def close(self) -> None:
-        if self.folder is not None:
-            shutil.rmtree(self.folder, ignore_errors=True)
-            self.folder = None
-        self.memory.clear()
-        self.on_disk.clear()
-        self.memory_bytes = self.disk_bytes = 0
 
 
 class StaticMap:
@@ -264,7 +213,7 @@ class StaticMap:
             raise MappingError(f"keyframe {keyframe.id}: T_world_cam must be a finite 4x4 matrix")
         depth_u16, rgb, masked = self._clean(frame.depth, frame.rgb, keyframe.mask)
         replaced = keyframe.id in self._poses
-        self._store.put(keyframe.id, depth_u16, rgb)
+        self._store.put_images(keyframe.id, depth_u16, rgb)
         self._poses[keyframe.id] = T.copy()
         self._masked_fraction[keyframe.id] = masked
         self._cache = None
@@ -340,7 +289,7 @@ class StaticMap:
         """
         return {
             "version": 1,
-            "images": {k: self._store.get_encoded(k) for k in self._poses},
+            "images": {k: self._store.state_entry(k) for k in self._poses},
             "poses": {k: T.copy() for k, T in self._poses.items()},
             "fused_poses": {k: T.copy() for k, T in self._fused_poses.items()},
             "fused_order": list(self._fused_order),
@@ -363,7 +312,7 @@ class StaticMap:
         self._fused_poses, self._fused_order = {}, []
         shape = (self.fuse_intrinsics.height, self.fuse_intrinsics.width)
         for k in state["fused_order"]:
-            depth_u16, rgb = self._store.get(k, shape)
+            depth_u16, rgb = self._store.images(k, shape)
             self._integrate(k, depth_u16, rgb, np.asarray(state["fused_poses"][k], np.float64))
         self._stale = bool(state["stale"])
         self._cache = None
@@ -558,7 +507,7 @@ class StaticMap:
         self._fused_order = []
         shape = (self.fuse_intrinsics.height, self.fuse_intrinsics.width)
         for kf_id in sorted(self._poses):
-            depth_u16, rgb = self._store.get(kf_id, shape)
+            depth_u16, rgb = self._store.images(kf_id, shape)
             self._integrate(kf_id, depth_u16, rgb, self._poses[kf_id])
         self._stale = False
         self._cache = None

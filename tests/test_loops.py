@@ -266,3 +266,41 @@ def test_proximity_ranks_by_scene_motion_not_camera_distance():
     det.add_features(2, feats, pose(5.0, 0.0), 2.0)  # elsewhere (the path in between)
     det.add_features(3, feats, pose(0.0, 0.0), 3.0)
     assert det._proximity_candidates(3, 2, set()) == [(1, 0.0)]
+
+
+def test_images_on_disk_refine_and_resume_exactly(rpy_keyframes, tmp_path):
+    """loops.store_memory_mb = 0: every keyframe image is read back from the spill file for the dense
+    refinement; the inputs, the loops and a resume through a checkpoint folder equal the in-memory run."""
+    from dynslam.io.checkpoint import CheckpointStore
+
+    _, kfs = rpy_keyframes
+
+    def run(cfg, resume_at=None):
+        calls = []
+
+        def refine(kf_i, kf_j, T_init):
+            calls.append((kf_i.id, kf_j.id, hash(kf_i.frame.rgb.tobytes()), hash(kf_j.frame.depth.tobytes()),
+                          None if kf_j.mask is None else int(kf_j.mask.sum())))
+            return OdometryEstimate(T_init, np.eye(6) * 1e4, ok=True)
+
+        det = LoopDetector(cfg, _cam(rpy_keyframes))
+        out = []
+        for n, kf in enumerate(kfs):
+            if n == resume_at:
+                ck = CheckpointStore(str(tmp_path / "ck"))
+                ck.write({"loops": det.state_dict()})
+                ck.write({"loops": det.state_dict()})
+                assert ck.last_new_bytes == 0  # spilled images are not appended again
+                det = LoopDetector(cfg, _cam(rpy_keyframes))
+                det.load_state_dict(CheckpointStore(ck.folder).read()["loops"])
+            out.append(det.add_keyframe(kf, refine=refine).to_dict())
+        return out, calls, det
+
+    corner = np.zeros(kfs[0].frame.depth.shape, bool)
+    corner[:60, :80] = True  # a mask, so that its bit-packed copy is on disk too
+    kfs = [Keyframe(k.id, k.frame_index, k.timestamp, k.frame, k.T_world_cam, corner) for k in kfs]
+    ref, ref_calls, ref_det = run(LoopConfig(skip_recent=8))
+    assert not ref_det._images.disk and ref_calls
+    out, calls, det = run(LoopConfig(skip_recent=8, store_memory_mb=0.0), resume_at=25)
+    assert len(det._images.disk) == len(kfs) and not det._images.memory
+    assert out == ref and calls == ref_calls

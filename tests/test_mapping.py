@@ -225,6 +225,19 @@ def test_store_spills_to_disk_with_identical_result(room_views, tmp_path):
     for m in (in_memory, on_disk):
         m.update_poses({k: shift @ T for k, (T, _, _) in enumerate(views[:6])})
     np.testing.assert_array_equal(in_memory.points().positions, on_disk.points().positions)
+    # Checkpoints reference the spilled images (not appended again), and a resumed map is exact.
+    from dynslam.io.checkpoint import CheckpointStore
+
+    ck = CheckpointStore(str(tmp_path / "ck"))
+    ck.write(on_disk.state_dict())
+    first = ck.last_new_bytes
+    assert first >= on_disk.stats()["store_disk_bytes"]
+    ck.write(on_disk.state_dict())
+    assert ck.last_new_bytes == 0
+    resumed = StaticMap(cfg(store_memory_mb=0.0), CAM, (0.1, 6.0))
+    resumed.load_state_dict(CheckpointStore(ck.folder).read())
+    np.testing.assert_array_equal(resumed.points().positions, on_disk.points().positions)
+    resumed.close()
     folder = on_disk._store.folder
     on_disk.close()
     assert not __import__("os").path.exists(folder)

@@ -10,6 +10,11 @@ side file, each written once, and the state pickle holds only (offset, length) r
 Crash safety: blobs are appended and fsync'ed BEFORE the state pickle that refers to them replaces
 the previous one atomically, and the side file is never truncated, so the state on disk always
 refers to complete blobs. An interrupted append leaves unreferenced bytes at the end, nothing more.
+
+Entries a ``dynslam.cache.SpillStore`` keeps on disk come as ``SpilledBytes`` (a fresh read of
+them would be a new object every time, so identity cannot tell they were written before): they
+are matched by their content digest, computed once when spilled, and read back only if new. The
+blobs read on resume are digested too, so the first checkpoint after a resume appends nothing old.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ from __future__ import annotations
 import os
 import pickle
 
+from dynslam.cache import SpilledBytes, blob_digest
 from dynslam.errors import InputError
 from dynslam.io.files import atomic_open
 
@@ -37,6 +43,7 @@ class CheckpointStore:
         self.folder = folder
         self.min_blob = int(min_blob)
         self._written: dict[int, tuple[bytes, int, int]] = {}  # id -> (object, offset, length)
+        self._digests: dict[bytes, tuple[int, int]] = {}  # digest -> (offset, length), for SpilledBytes
         self.last_new_bytes = 0  # blob bytes appended by the last write()
 
     @property
@@ -51,12 +58,23 @@ class CheckpointStore:
         """Write ``state`` (any picklable object); on return the checkpoint on disk is ``state``."""
         os.makedirs(self.folder, exist_ok=True)
         seen: dict[int, tuple[bytes, int, int]] = {}
+        seen_digests: dict[bytes, tuple[int, int]] = {}
         new_bytes = 0
         with open(self.blobs_path, "ab") as blobs:
             end = blobs.seek(0, os.SEEK_END)
 
             def persistent_id(obj):
                 nonlocal end, new_bytes
+                if type(obj) is SpilledBytes:
+                    place = self._digests.get(obj.digest) or seen_digests.get(obj.digest)
+                    if place is None:
+                        data = obj.read()
+                        blobs.write(data)
+                        place = (end, len(data))
+                        end += len(data)
+                        new_bytes += len(data)
+                    seen_digests[obj.digest] = place
+                    return (_TAG, place[0], place[1])
                 if type(obj) is not bytes or len(obj) < self.min_blob:
                     return None
                 key = id(obj)
@@ -77,6 +95,7 @@ class CheckpointStore:
                 blobs.flush()
                 os.fsync(blobs.fileno())
         self._written = seen
+        self._digests = seen_digests
         self.last_new_bytes = new_bytes
 
     def read(self):
@@ -85,6 +104,7 @@ class CheckpointStore:
         if not os.path.isfile(path):
             raise FileNotFoundError(path)
         seen: dict[int, tuple[bytes, int, int]] = {}
+        digests: dict[bytes, tuple[int, int]] = {}
         try:
             blobs = open(self.blobs_path, "rb") if os.path.isfile(self.blobs_path) else None
         except OSError as exc:
@@ -102,6 +122,9 @@ class CheckpointStore:
                     if len(data) != length:
                         raise pickle.UnpicklingError(f"{BLOBS_NAME} ends before byte {offset + length}")
                     seen[id(data)] = (data, offset, length)
+                    # After resume, these may be spilled again (SpillStore) and come back as
+                    # SpilledBytes with this digest: they are then referenced, not appended.
+                    digests[blob_digest(data)] = (offset, length)
                     return data
 
                 unpickler.persistent_load = persistent_load
@@ -110,6 +133,7 @@ class CheckpointStore:
             if blobs is not None:
                 blobs.close()
         self._written = seen
+        self._digests = digests
         return state
 
     def remove(self) -> None:
@@ -124,3 +148,4 @@ class CheckpointStore:
         except OSError:
             pass
         self._written = {}
+        self._digests = {}
