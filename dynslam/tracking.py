@@ -130,6 +130,15 @@ class Tracker:
         """{id: T_world_kf} as currently known (copies)."""
         return {k: v.copy() for k, v in self._kf_poses.items()}
 
+    def keyframe_mask(self, kf_id: int) -> np.ndarray | None:
+        """The dynamic mask the tracker uses for keyframe ``kf_id`` now (a copy), or None when it is
+        not one of the keyframes it still holds. Keyframe 0's mask grows after it was started
+        (keyframes.first_mask_frames), so it can differ from ``Keyframe.mask`` of its TrackStep."""
+        for slot in [self._current, self._previous] + self._recent:
+            if slot is not None and slot.id == int(kf_id):
+                return None if slot.mask is None else slot.mask.copy()
+        return None
+
     def estimate(self, frame: RGBDFrame, mask: np.ndarray | None = None) -> OdometryEstimate:
         """Odometry of ``frame`` against the current keyframe (T_ref_cur = T_kf_cur); no state change."""
         cur = self._prepare(frame, mask)

@@ -303,5 +303,9 @@ def test_first_keyframe_takes_the_movers_mask_of_later_frames(first_mask_frames)
     dt, dr = _err(steps[-1].T_world_cam, poses[-1])
     if first_mask_frames:
         assert dt < 2e-3 and dr < 1e-3, (dt, dr)
+        # keyframe 0's grown mask covers the cube as it was in frame 0
+        kf0_mask = tracker.keyframe_mask(0)
+        assert kf0_mask is not None and (kf0_mask & masks[0]).sum() > 0.95 * masks[0].sum()
+        assert steps[0].new_keyframe.mask is None
     else:
         assert dt > 4e-3 or dr > 2e-3, (dt, dr)
