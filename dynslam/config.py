@@ -224,9 +224,10 @@ class LoopConfig:
                                              "metre travelled ...", min=0.0)
     max_drift_rotation_offset_deg: float = _f(10.0, "... plus this (deg)", min=0.0)
     seed: int = _f(0, "seed of vocabulary training and RANSAC (runs are reproducible)", min=0)
-    store_memory_mb: float = _f(256.0, "compressed keyframe images kept in memory for the dense refinement of "
-                                       "loop candidates; beyond this they go to a temporary file, read back on "
-                                       "demand", min=0.0)
+    store_memory_mb: float = _f(64.0, "compressed keyframe images kept in memory for the dense refinement of "
+                                      "loop candidates (~0.4 MB each at 640x480); beyond this they go to a "
+                                      "temporary file, read back on demand (at most one candidate per keyframe)",
+                                min=0.0)
 
 
 @dataclass

@@ -97,6 +97,40 @@ class _Features:
     pixels: np.ndarray  # (N, 2) float32
 
 
+def _points_from_pixels(pixels: np.ndarray, z: np.ndarray, cam: CameraIntrinsics) -> np.ndarray:
+    """Back-projection exactly as ``LoopDetector.features`` computes it (float32 pixels, float64 z)."""
+    return np.stack([(pixels[:, 0] - cam.cx) / cam.fx * z, (pixels[:, 1] - cam.cy) / cam.fy * z, z], axis=1)
+
+
+class _StoredFeatures:
+    """A keyframe's features as kept in the database: 20 bytes less per keypoint than ``_Features``.
+
+    The 3D points are recomputed from the pixels and their float32 depth (24 -> 4 bytes), bit for
+    bit as ``LoopDetector.features`` made them, when a keyframe is verified (a few times per
+    keyframe), so results do not change; ``stored`` keeps features it cannot reproduce as they are.
+    """
+
+    __slots__ = ("desc", "pixels", "z", "cam")
+
+    def __init__(self, desc: np.ndarray, pixels: np.ndarray, z: np.ndarray, cam: CameraIntrinsics):
+        self.desc, self.pixels, self.z, self.cam = desc, pixels, z, cam
+
+    @property
+    def points(self) -> np.ndarray:
+        return _points_from_pixels(self.pixels, self.z.astype(np.float64), self.cam)
+
+    @staticmethod
+    def stored(feats, cam: CameraIntrinsics):
+        if isinstance(feats, _StoredFeatures) or feats.points.shape[0] == 0:
+            return feats
+        z = feats.points[:, 2].astype(np.float32)
+        px = np.asarray(feats.pixels)
+        if px.dtype != np.float32 or not np.array_equal(
+                _points_from_pixels(px, z.astype(np.float64), cam), feats.points):
+            return feats  # e.g. synthetic features of a benchmark, not from an image
+        return _StoredFeatures(feats.desc, px, z, cam)
+
+
 # Decoded keyframes kept for refinement (each ~2.5 MB at 640x480).
 _UNPACK_CACHE = 6
 
@@ -434,7 +468,7 @@ class LoopDetector:
         z = frame.depth[v, u].astype(np.float64)
         ok = z > 0
         c = self.cam
-        pts = np.stack([(px[:, 0] - c.cx) / c.fx * z, (px[:, 1] - c.cy) / c.fy * z, z], axis=1)
+        pts = _points_from_pixels(px, z, c)
         desc = np.ascontiguousarray(desc[ok]).view(np.uint64)
         return _Features(desc, pts[ok], px[ok])
 
@@ -495,7 +529,7 @@ class LoopDetector:
         result = LoopResult()
         self._row[kid] = len(self._ids)
         self._ids.append(kid)
-        self._features[kid] = feats
+        self._features[kid] = _StoredFeatures.stored(feats, self.cam)
         self._poses[kid] = np.asarray(T_world_cam, dtype=np.float64).copy()
         self._times[kid] = float(timestamp)
         prev = self._ids[-2] if len(self._ids) > 1 else None
@@ -806,7 +840,7 @@ class LoopDetector:
         self._reset()
         self._ids = list(state["ids"])
         self._row = {k: r for r, k in enumerate(self._ids)}
-        self._features = {k: _Features(*v) for k, v in state["features"].items()}
+        self._features = {k: _StoredFeatures.stored(_Features(*v), self.cam) for k, v in state["features"].items()}
         self._poses = dict(state["poses"])
         self._times = dict(state["times"])
         self._path = dict(state["path"])

@@ -304,3 +304,20 @@ def test_images_on_disk_refine_and_resume_exactly(rpy_keyframes, tmp_path):
     out, calls, det = run(LoopConfig(skip_recent=8, store_memory_mb=0.0), resume_at=25)
     assert len(det._images.disk) == len(kfs) and not det._images.memory
     assert out == ref and calls == ref_calls
+
+
+def test_stored_features_are_compact_and_reproduce_points_exactly(rpy_keyframes):
+    from dynslam.loops import _Features, _StoredFeatures
+
+    _, kfs = rpy_keyframes
+    det = LoopDetector(LoopConfig(), _cam(rpy_keyframes))
+    feats = det.features(kfs[3].frame, None)
+    det.add_features(3, feats, kfs[3].T_world_cam, kfs[3].timestamp)
+    stored = det._features[3]
+    assert isinstance(stored, _StoredFeatures)
+    assert stored.points.dtype == np.float64 and np.array_equal(stored.points, feats.points)  # bit for bit
+    n = feats.desc.shape[0]
+    assert stored.desc.nbytes + stored.pixels.nbytes + stored.z.nbytes == 44 * n  # was 64 bytes per keypoint
+    # Features that are not the back-projection of their pixels (synthetic ones) are kept as given.
+    odd = _Features(feats.desc, feats.points + 1e-9, feats.pixels)
+    assert _StoredFeatures.stored(odd, det.cam) is odd
