@@ -203,12 +203,18 @@ def run_measured(seq_path: str, out_dir: str, cfg, max_frames: int | None = None
     ru_max = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # kB on Linux
     with open(os.path.join(out_dir, "timings.json"), encoding="utf-8") as fh:
         stages = json.load(fh)["stages"]
+    stores = {}  # the keyframe image stores (dynslam.cache.SpillStore) at the end of the run
+    for name, owner, attr in (("loops", pipeline.loops, "_images"), ("mapping", pipeline.map, "_store")):
+        store = getattr(owner, attr, None)
+        if store is not None:
+            stores[name] = (store.memory_bytes, store.disk_bytes, len(store.memory), len(store.disk))
     return {"summary": summary, "frame_ms": np.diff(t) * 1000.0,
             "frame_cpu_ms": np.diff(np.array([cpu_start] + cpu_stamps)) * 1000.0,
             "cpu_ms_per_frame": proc_cpu * 1000.0 / max(summary["frames"], 1),
             "frame_total_ms": np.asarray(pipeline.timer.samples.get("frame_total", []), float),
             "samples": samples, "peak_rss_bytes": int(max(samples[:, 2].max(initial=0), ru_max)),
-            "peak_rss_sampled_bytes": int(samples[:, 2].max(initial=0)), "wall_s": wall, "stages": stages}
+            "peak_rss_sampled_bytes": int(samples[:, 2].max(initial=0)), "wall_s": wall, "stages": stages,
+            "stores": stores}
 
 
 def _process_cpu_s() -> float:
@@ -327,6 +333,14 @@ def markdown(result: dict, window: int, args) -> str:
         rows += [(f"same, windows of {pw} frames (whole path periods): wall / main-thread CPU",
                   f"x{wr:.2f} / x{pr:.2f} ({pf:.1f} -> {pl:.1f} ms CPU)", "")]
     rows += [
+        ("RSS at frames " + " / ".join(str(f) for f in _rss_marks(result)), _rss_at(result), ""),
+        (f"end-to-end wall ms/frame per {window}-frame window", _per_window(result["frame_ms"], window), ""),
+        (f"main-thread CPU ms/frame per {window}-frame window", _per_window(result["frame_cpu_ms"], window), ""),
+    ]
+    for name, (mem, disk, n_mem, n_disk) in result.get("stores", {}).items():
+        rows.append((f"{name} keyframe images at the end: memory / disk (MB, keyframes)",
+                     f"{mem / 2**20:.0f} ({n_mem}) / {disk / 2**20:.0f} ({n_disk})", ""))
+    rows += [
         ("load average 1 min, first / last window", _load_windows(result, window), ""),
         ("ATE rmse (m, SE(3)-aligned)", f"{s.get('ate_rmse', float('nan')):.4f}", ""),
         ("load average 1 min (min / median / max)", f"{load.min():.1f} / {np.median(load):.1f} / {load.max():.1f}",
@@ -347,6 +361,26 @@ def _load_windows(result: dict, window: int) -> str:
     first = s[s[:, 1] <= min(window, n), 3]
     last = s[s[:, 1] >= n - window, 3]
     return f"{first.mean():.1f} / {last.mean():.1f}" if first.size and last.size else "n/a"
+
+
+def _rss_marks(result: dict) -> list[int]:
+    n = int(result["samples"][-1, 1]) if result["samples"].size else 0
+    return [f for f in (1000, 2000, 4000, 6000, 8000, 10000) if f <= n] or [n]
+
+
+def _rss_at(result: dict) -> str:
+    """RSS (GB) at the first sample with at least that many frames done."""
+    s = result["samples"]
+    out = []
+    for f in _rss_marks(result):
+        at = s[s[:, 1] >= f]
+        out.append(f"{at[0, 2] / GB:.2f}" if at.size else "n/a")
+    return " / ".join(out)
+
+
+def _per_window(ms: np.ndarray, window: int) -> str:
+    ms = np.asarray(ms, float)
+    return ", ".join(f"{ms[a:a + window].mean():.0f}" for a in range(0, ms.size, window) if ms[a:a + window].size)
 
 
 def _rss_growth(result: dict, window: int) -> str:
