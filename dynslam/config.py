@@ -109,6 +109,10 @@ class MaskingConfig:
     carry_overlap: float = _f(0.3, "a carried region counts as observed again when this fraction of it is "
                                    "covered by the new observations", min=0.0, max=1.0)
     carry_dilate_px: int = _f(2, "carried regions grow by this many pixels per frame since last seen", min=0)
+    motion_verify_area: float = _f(1.0, "when the motion check adds more than this fraction of the image, it runs "
+                                   "again with the re-estimated pose and that result is used (flags of a pose error "
+                                   "vanish with a better pose; 0 = always, 1 = never: off by default, see "
+                                   "BENCHMARKS.md)", min=0.0, max=1.0)
 
 
 @dataclass

@@ -214,6 +214,7 @@ class Masker:
         self._last: dict | None = None
         self._stash: dict | None = None
         self._colour: np.ndarray | None = None  # the movers' colour histogram (see _colour_gate)
+        self._colour_before: tuple | None = None  # (frame index, the histogram before its motion check)
 
     # ---- 1. semantic masks -----------------------------------------------------------------
 
@@ -459,6 +460,12 @@ class Masker:
         self._check_frame(cur_frame)
         self._check_frame(ref_frame)
         cfg = self.cfg
+        # A second check of the same frame (with a better pose, see the pipeline) replaces the
+        # first one, its colour learning included.
+        if self._colour_before is not None and self._colour_before[0] == int(cur_frame.index):
+            self._colour = self._colour_before[1]
+        else:
+            self._colour_before = (int(cur_frame.index), self._colour)
         h, w = self._small_shape
         z = self._small(cur_frame.depth, nearest=True)
         rgb_s = self._small(cur_frame.rgb, nearest=False)
@@ -902,5 +909,6 @@ class Masker:
         self._last_index = None if last < 0 else last
         self._tracks = tracks
         self._history, self._poses, self._last, self._stash = history, poses, last_regions, None
+        self._colour_before = None
         colour = state.get("colour")
         self._colour = None if colour is None else np.asarray(colour, np.float64)

@@ -312,9 +312,22 @@ class Pipeline:
                 with _Clock(self.timer, "motion_check"):
                     motion_mask = self.masker.motion(keyframe.frame, keyframe.mask, frame, estimate.T_ref_cur, mask)
                 if motion_mask is not None and motion_mask.any():
+                    sem_mask = mask
                     mask = motion_mask if mask is None else (mask | motion_mask)
                     with _Clock(self.timer, "odometry_refine"):
                         estimate = self.tracker.estimate(frame, mask)
+                    # 3b. a large new area may be the trace of a first pose the movers (or blur)
+                    #     pulled off: the residual test is only as good as its pose, so check
+                    #     again with the refined one and use that (off by default: measured
+                    #     mixed, BENCHMARKS.md). The masker's second check replaces its first.
+                    area = cfg.masking.motion_verify_area * motion_mask.size
+                    if estimate.ok and np.count_nonzero(motion_mask) > area:
+                        with _Clock(self.timer, "motion_check"):
+                            motion_mask = self.masker.motion(keyframe.frame, keyframe.mask, frame,
+                                                             estimate.T_ref_cur, sem_mask)
+                        mask = motion_mask if sem_mask is None else (sem_mask | motion_mask)
+                        with _Clock(self.timer, "odometry_refine"):
+                            estimate = self.tracker.estimate(frame, mask)
         # 4. final mask and commit
         if self.masker is not None:
             with _Clock(self.timer, "mask_combine"):

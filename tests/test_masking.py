@@ -382,3 +382,30 @@ def test_static_surface_a_detection_swallowed_is_released(box_texture):
     assert not any(f[1].any() for f in frames)
     out = run_masker(masker, frames, semantic=lambda i, f: bad if i == 6 else None)
     assert all(o.mean() < 0.01 for o in out[7:]), [o.mean() for o in out]
+
+
+def test_second_motion_check_of_a_frame_replaces_the_first(box_texture):
+    # The pipeline checks a frame again with its refined pose: the second call must leave the
+    # masker exactly as one call with that pose would (colour learning not counted twice), so
+    # the mask of the next frame does not depend on how many checks ran.
+    frames = [render_box_scene(t, box_texture) for t in range(8)]
+    cam = frames[0][3]
+    cfg = DynSlamConfig()
+    cfg.masking.mode = "motion"
+    outs = []
+    for twice in (False, True):
+        masker = Masker(cfg, cam)
+        kf = frames[0]
+        masker.combine(0, None, None, kf[2], depth=kf[0].depth)
+        for frame, _, T, _ in frames[1:]:
+            T_kf_cur = inverse(kf[2]) @ T
+            if twice:
+                wrong = T_kf_cur.copy()
+                wrong[0, 3] += 0.05  # a first pose 5 cm off
+                masker.motion(kf[0], None, frame, wrong)
+            moving = masker.motion(kf[0], None, frame, T_kf_cur)
+            final = masker.combine(frame.index, None, moving, T, depth=frame.depth)
+        outs.append((final, masker._colour))
+    assert np.array_equal(outs[0][0], outs[1][0])
+    assert outs[0][0].any()
+    np.testing.assert_allclose(outs[0][1], outs[1][1])
