@@ -151,6 +151,10 @@ class OdometryConfig:
                                      min=0.0)
     max_step_rotation_deg: float = _f(30.0, "health: a correction of the initial guess above this (deg) is not ok",
                                       min=0.0)
+    warm_start: bool = _f(True, "tracker: a frame estimated again (the motion check grew its mask) starts from "
+                                "its first estimate instead of the prediction (the prior stays on the prediction)")
+    warm_start_levels: int = _f(1, "dvo: pyramid levels (finest first) run from such a warm start (0 = all); one "
+                                   "that does not converge is redone from the prediction", min=0, max=8)
 
 
 @dataclass

@@ -129,7 +129,10 @@ class Odometry:
         sensors whose depth and colour are not simultaneous (None = simultaneous)."""
         raise NotImplementedError
 
-    def track(self, ref: Prepared, cur: Prepared, T_init: np.ndarray | None = None) -> OdometryEstimate:
+    def track(self, ref: Prepared, cur: Prepared, T_init: np.ndarray | None = None,
+              T_start: np.ndarray | None = None) -> OdometryEstimate:
+        """T_ref_cur of ``cur`` against ``ref``; ``T_init`` the prediction, ``T_start`` where the
+        iterations start when that is not the prediction (None = ``T_init``)."""
         raise NotImplementedError
 
 
@@ -193,6 +196,10 @@ def _clean_depth(depth: np.ndarray, depth_range: tuple[float, float]) -> np.ndar
 
 # ---- dvo ------------------------------------------------------------------------------------
 
+def _intensity_gradient(gray: np.ndarray, dx: int, dy: int) -> np.ndarray:
+    return cv2.Sobel(gray, cv2.CV_32F, dx, dy, ksize=3, scale=0.125)
+
+
 class _Level:
     """One pyramid level of a prepared frame.
 
@@ -202,14 +209,17 @@ class _Level:
     so that a bilinear sample touching such a pixel comes out NaN and is dropped.
     """
 
-    def __init__(self, cam: CameraIntrinsics, gray: np.ndarray, depth: np.ndarray, usable: np.ndarray):
+    def __init__(self, cam: CameraIntrinsics, gray: np.ndarray, depth: np.ndarray, usable: np.ndarray,
+                 gx: np.ndarray | None = None, gy: np.ndarray | None = None):
         self.cam = cam
         self.gray = gray
         self.depth = depth
         self.usable = usable
         h, w = gray.shape
-        gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-        gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+        # The intensity gradients do not depend on the mask: a second preparation of the same
+        # frame with a grown mask passes them in (DvoOdometry._unmasked).
+        gx = _intensity_gradient(gray, 1, 0) if gx is None else gx
+        gy = _intensity_gradient(gray, 0, 1) if gy is None else gy
         zn = np.where(usable, depth, np.float32(np.nan))
         # Sobel spreads NaN over its 3x3 support: depth gradients next to holes or the mask are
         # unreliable and the sample is dropped rather than trusted.
@@ -237,47 +247,72 @@ class DvoOdometry(Odometry):
             prior[3:] = 1.0 / cfg.prior_sigma_trans ** 2
         self._prior_info = np.diag(prior)
         self._kernel = np.ones((3, 3), np.uint8)
+        self._last_unmasked: tuple | None = None  # (frame, DvoOdometry._unmasked of it)
 
     # -- preparation --
 
     def prepare(self, frame: RGBDFrame, mask: np.ndarray | None = None,
                 T_color_depth: np.ndarray | None = None) -> Prepared:
-        cam = self.intrinsics
-        mask = _check_inputs(frame, mask, cam)
-        gray = cv2.cvtColor(np.ascontiguousarray(frame.rgb), cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(1 / 255)
-        depth = _clean_depth(frame.depth, self.depth_range)
-        valid = depth > 0
+        mask = _check_inputs(frame, mask, self.intrinsics)
         masked = mask.copy()
         levels = []
-        for lvl in range(self.cfg.levels):
+        for lvl, (cam, gray, gx, gy, depth, valid) in enumerate(self._unmasked(frame)):
             if lvl > 0:
-                # 2x2 box averages (INTER_AREA at exactly half size) keep the pixel-centre
-                # convention of CameraIntrinsics.scaled. A coarse pixel is masked when any fine
-                # pixel under it is, and its depth is valid only when all four are (no averaging
-                # across holes).
-                h2, w2 = gray.shape[0] // 2, gray.shape[1] // 2
-                half = (w2, h2)
-                gray = cv2.resize(gray[: 2 * h2, : 2 * w2], half, interpolation=cv2.INTER_AREA)
+                # A coarse pixel is masked when any fine pixel under it is (2x2 box average > 0).
+                h2, w2 = gray.shape
                 if masked.any():
-                    masked = cv2.resize(masked[: 2 * h2, : 2 * w2].astype(np.float32), half,
+                    masked = cv2.resize(masked[: 2 * h2, : 2 * w2].astype(np.float32), (w2, h2),
                                         interpolation=cv2.INTER_AREA) > 0.0
                 else:
                     masked = np.zeros((h2, w2), dtype=bool)
-                vf = cv2.resize(valid[: 2 * h2, : 2 * w2].astype(np.float32), half, interpolation=cv2.INTER_AREA)
-                valid = vf > 0.999
-                depth = np.where(valid, cv2.resize(depth[: 2 * h2, : 2 * w2], half, interpolation=cv2.INTER_AREA),
-                                 np.float32(0.0))
-                cam = cam.scaled(0.5)
             # Dilate the mask by the 3x3 gradient support, so no gradient or bilinear sample
             # used in the cost reads a masked pixel.
             near_mask = cv2.dilate(masked.view(np.uint8), self._kernel).view(bool) if masked.any() else masked
             usable = valid & ~near_mask
-            levels.append(_Level(cam, gray, np.where(usable, depth, np.float32(0.0)), usable))
+            levels.append(_Level(cam, gray, np.where(usable, depth, np.float32(0.0)), usable, gx, gy))
         valid_fraction = float(np.count_nonzero(levels[0].usable)) / levels[0].usable.size
         T_cd = None
         if T_color_depth is not None and not np.allclose(T_color_depth, np.eye(4), rtol=0, atol=1e-12):
             T_cd = _rigid(T_color_depth)
         return Prepared(self.method, frame.index, frame.timestamp, levels, valid_fraction, T_color_depth=T_cd)
+
+    def _unmasked(self, frame: RGBDFrame) -> list[tuple]:
+        """Per level (cam, gray, dI/du, dI/dv, depth, valid) of ``frame``: everything of a
+        preparation that does not depend on the mask.
+
+        The pipeline prepares each frame twice (before and after the motion check grows the
+        mask), so the last frame's part is kept and reused when the same frame object comes
+        again; only the masked part is redone. The arrays are shared between preparations and
+        made read-only. The cache is one tuple swapped whole, so a preparation from another
+        thread only causes a miss.
+        """
+        cached = self._last_unmasked
+        if cached is not None and cached[0] is frame:
+            return cached[1]
+        cam = self.intrinsics
+        gray = cv2.cvtColor(np.ascontiguousarray(frame.rgb), cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(1 / 255)
+        depth = _clean_depth(frame.depth, self.depth_range)
+        valid = depth > 0
+        out = []
+        for lvl in range(self.cfg.levels):
+            if lvl > 0:
+                # 2x2 box averages (INTER_AREA at exactly half size) keep the pixel-centre
+                # convention of CameraIntrinsics.scaled. A coarse pixel's depth is valid only
+                # when all four fine ones are (no averaging across holes).
+                h2, w2 = gray.shape[0] // 2, gray.shape[1] // 2
+                half = (w2, h2)
+                gray = cv2.resize(gray[: 2 * h2, : 2 * w2], half, interpolation=cv2.INTER_AREA)
+                vf = cv2.resize(valid[: 2 * h2, : 2 * w2].astype(np.float32), half, interpolation=cv2.INTER_AREA)
+                valid = vf > 0.999
+                depth = np.where(valid, cv2.resize(depth[: 2 * h2, : 2 * w2], half, interpolation=cv2.INTER_AREA),
+                                 np.float32(0.0))
+                cam = cam.scaled(0.5)
+            entry = (cam, gray, _intensity_gradient(gray, 1, 0), _intensity_gradient(gray, 0, 1), depth, valid)
+            for a in entry[1:]:
+                a.setflags(write=False)
+            out.append(entry)
+        self._last_unmasked = (frame, out)
+        return out
 
     def _selection(self, level: _Level, T_color_depth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Reference pixels of a level: 3D points (N, 3) float64 and intensities (N,).
@@ -321,13 +356,20 @@ class DvoOdometry(Odometry):
 
     # -- tracking --
 
-    def track(self, ref: Prepared, cur: Prepared, T_init: np.ndarray | None = None) -> OdometryEstimate:
+    def track(self, ref: Prepared, cur: Prepared, T_init: np.ndarray | None = None,
+              T_start: np.ndarray | None = None) -> OdometryEstimate:
+        """``T_init`` is the prediction (T_ref_cur): the centre of the motion prior and what the
+        plausibility check measures the correction from. ``T_start`` (default ``T_init``) is only
+        where Gauss-Newton starts, e.g. an earlier estimate of the same frame; from there only the
+        odometry.warm_start_levels finest levels run."""
         if ref.method != self.method or cur.method != self.method:
             raise ConfigError(f"dvo odometry got frames prepared by {ref.method!r}/{cur.method!r}")
         cfg = self.cfg
         T_ref_cur0 = np.eye(4) if T_init is None else _rigid(T_init)
         T = inverse(T_ref_cur0)  # T_cur_ref, the variable of the warp
         T_prior_inv = inverse(T)  # constant-velocity prior (ICRA Sec. IV-C): e = log(T T_prior^-1)
+        if T_start is not None:
+            T = inverse(_rigid(T_start))
         use_prior = T_init is not None and np.any(self._prior_info > 0)
         Sigma = None
         total_iters = 0
@@ -336,7 +378,12 @@ class DvoOdometry(Odometry):
         n_valid = 0
         n_sel = 0
         finest = min(cfg.finest_level, cfg.levels - 1)
-        for lvl in range(cfg.levels - 1, finest - 1, -1):
+        coarsest = cfg.levels - 1
+        if T_start is not None and cfg.warm_start_levels > 0:
+            # A start from an earlier estimate of the same frame is already within the finest
+            # level's basin: the coarse levels would only walk away from it and back.
+            coarsest = min(coarsest, finest + cfg.warm_start_levels - 1)
+        for lvl in range(coarsest, finest - 1, -1):
             pts, intens = self._selection(ref.levels[lvl], ref.T_color_depth)
             n_sel = pts.shape[0]
             clevel = cur.levels[lvl]
@@ -435,16 +482,18 @@ class Open3DOdometry(Odometry):
         valid_fraction = float(np.count_nonzero(depth > 0)) / depth.size
         return Prepared(self.method, frame.index, frame.timestamp, [], valid_fraction, data=rgbd)
 
-    def track(self, ref: Prepared, cur: Prepared, T_init: np.ndarray | None = None) -> OdometryEstimate:
+    def track(self, ref: Prepared, cur: Prepared, T_init: np.ndarray | None = None,
+              T_start: np.ndarray | None = None) -> OdometryEstimate:
         o3d = self._o3d
         odo = o3d.t.pipelines.odometry
         T0 = np.eye(4) if T_init is None else _rigid(T_init)
+        T_first = T0 if T_start is None else _rigid(T_start)  # Open3D has no prior: only the start
         if ref.valid_fraction == 0.0 or cur.valid_fraction == 0.0:
             return OdometryEstimate(T0.copy(), np.zeros((6, 6)), ok=False, converged=False, residual=float("nan"),
                                     valid_fraction=0.0, reason="no valid depth in the reference or current frame")
         try:
             result = odo.rgbd_odometry_multi_scale(
-                cur.data, ref.data, self._K, o3d.core.Tensor(T0), 1.0, self.depth_range[1],
+                cur.data, ref.data, self._K, o3d.core.Tensor(T_first), 1.0, self.depth_range[1],
                 self._criteria, self._method)
             T = result.transformation.numpy().astype(np.float64)
             info_left = odo.compute_odometry_information_matrix(

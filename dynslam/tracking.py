@@ -113,6 +113,8 @@ class Tracker:
         self._last_timestamp = float("nan")             # colour timestamp of the last committed frame
         self._frame_dt = 0.0                            # seconds spanned by self._velocity (0 = unknown)
         self._pending: tuple | None = None             # (frame index, mask, Prepared) from estimate()
+        self._last_estimate: tuple | None = None       # ((frame index, timestamp, keyframe id), mask,
+                                                        # T_kf_cur) of the last ok estimate()
         self._kf_mask_open = False                      # current keyframe's mask still takes later masks
 
     # ---- public API -----------------------------------------------------------------------
@@ -146,8 +148,29 @@ class Tracker:
             return OdometryEstimate(np.eye(4), np.zeros((6, 6)), ok=True, converged=True, residual=0.0,
                                     valid_fraction=1.0, iterations=0, reason="first frame: becomes keyframe 0")
         kf = self._current.prepared
+        prediction = self._T_kf_last @ self._velocity
+        # 0. the same frame again, with a grown mask (pipeline: after the motion check): its first
+        #    estimate is a far better start than the prediction, so fewer iterations are needed.
+        #    The motion prior stays centred on the prediction, so the cost is the same one.
+        #    Only for a strictly grown mask: estimating with the same or another mask again gives
+        #    exactly what a first estimate would.
+        key = (frame.index, frame.timestamp, self._current.id)
+        mask = None if mask is None else np.array(mask, dtype=bool)
+        last = self._last_estimate
+        est = None
+        if self.cfg.odometry.warm_start and last is not None and last[0] == key and _grown(last[1], mask):
+            est = self.odometry.track(kf, cur, prediction, T_start=last[2])
+        # A warm start that does not converge started too far away (the first estimate was pulled
+        # by the pixels now masked, and the finest level alone is a narrow basin): start over.
+        if est is None or not (est.ok and est.converged):
+            est = self._estimate_chain(kf, cur, prediction)
+        self._last_estimate = (key, mask, est.T_ref_cur.copy()) if est.ok else None
+        return est
+
+    def _estimate_chain(self, kf: Prepared, cur: Prepared, prediction: np.ndarray) -> OdometryEstimate:
+        """The fallback chain from the prediction: constant velocity, zero velocity, previous keyframe."""
         # 1. constant-velocity prediction
-        est = self.odometry.track(kf, cur, self._T_kf_last @ self._velocity)
+        est = self.odometry.track(kf, cur, prediction)
         if est.ok:
             return est
         first = est
@@ -468,6 +491,7 @@ class Tracker:
         except KeyError as exc:
             raise TrackingError(f"tracker checkpoint is missing {exc.args[0]!r}") from None
         self._pending = None
+        self._last_estimate = None
 
 
 def _same_mask(a: np.ndarray | None, b) -> bool:
@@ -475,3 +499,12 @@ def _same_mask(a: np.ndarray | None, b) -> bool:
         return a is None and b is None
     b = np.asarray(b)
     return a.shape == b.shape and bool(np.array_equal(a, b.astype(bool, copy=False)))
+
+
+def _grown(before: np.ndarray | None, after: np.ndarray | None) -> bool:
+    """``after`` masks every pixel ``before`` does, and more (None = nothing masked)."""
+    if after is None:
+        return False
+    if before is None:
+        return bool(after.any())
+    return before.shape == after.shape and not np.any(before & ~after) and bool(np.any(after & ~before))

@@ -308,3 +308,55 @@ def test_compiled_level_loop_helpers_match_geometry():
     assert ok
     np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-10)
     assert not O._nb_solve(np.zeros((6, 6)), b)[1]
+
+
+def test_a_second_prepare_with_a_grown_mask_is_bit_identical_to_a_fresh_one():
+    """The mask-independent part of the last frame is cached (the pipeline prepares each frame
+    again after the motion check); what comes out must not differ by a bit from a fresh prepare."""
+    _, ref, mref, cur, mcur = _moving_box_frames(obj_seed=5, obj_shift=0.15)
+    grown = mcur.copy()
+    grown[40:90, 30:200] = True  # more pixels, at every level's scale
+    odo = make_odometry(_cfg(levels=4), CAM)
+    first = odo.prepare(cur, mcur)
+    again = odo.prepare(cur, grown)
+    fresh = make_odometry(_cfg(levels=4), CAM).prepare(cur, grown)
+    assert again.levels[0].gray is first.levels[0].gray  # the cache was used
+    assert again.valid_fraction == fresh.valid_fraction < first.valid_fraction
+    for a, b in zip(again.levels, fresh.levels):
+        assert a.cam == b.cam
+        for name in ("gray", "depth", "usable", "stack"):
+            x, y = getattr(a, name), getattr(b, name)
+            assert x.dtype == y.dtype
+            np.testing.assert_array_equal(x, y, err_msg=name)
+        for x, y in zip(odo._selection(a), odo._selection(b)):
+            np.testing.assert_array_equal(x, y)
+    # Another frame object is prepared from scratch, not served from the cache.
+    other = odo.prepare(ref, mref)
+    assert other.levels[0].gray is not first.levels[0].gray
+    np.testing.assert_array_equal(other.levels[1].stack, make_odometry(_cfg(levels=4), CAM).prepare(ref, mref).levels[1].stack)
+
+
+@pytest.mark.parametrize("warm_levels", [0, 1])
+def test_warm_start_converges_to_the_same_pose_in_fewer_iterations(warm_levels):
+    """T_start only moves where Gauss-Newton begins: the prior stays on T_init, so the minimum is
+    the same one as from the prediction."""
+    odo = make_odometry(_cfg(warm_start_levels=warm_levels), CAM)
+    T_true, ref, mref, cur, mcur = _moving_box_frames(obj_seed=5, obj_shift=0.15)
+    pref = odo.prepare(ref, mref)
+    guess = T_true @ se3_exp(np.array([0.02, -0.015, 0.01, 0.03, 0.02, -0.03]))
+    first = odo.track(pref, odo.prepare(cur, None), T_init=guess)  # the mover pulls this one
+    grown_cur = odo.prepare(cur, mcur)
+    cold = odo.track(pref, grown_cur, T_init=guess)
+    warm = odo.track(pref, grown_cur, T_init=guess, T_start=first.T_ref_cur)
+    assert cold.ok and warm.ok, (cold.reason, warm.reason)
+    dt, dr = _errors(warm.T_ref_cur, cold.T_ref_cur)
+    assert dt < 2e-4 and dr < 1e-4, (dt, dr)
+    dt, dr = _errors(warm.T_ref_cur, T_true)
+    assert dt < 2e-3 and dr < 1e-3, (dt, dr)
+    # from all levels the coarse ones each take at least one step even from the solution
+    assert warm.iterations <= cold.iterations if warm_levels == 0 else warm.iterations < cold.iterations, \
+        (warm.iterations, cold.iterations)
+    # The plausibility check still measures from the prediction, not from the start.
+    far = odo.track(pref, grown_cur, T_init=guess @ se3_exp(np.array([0, 0, 0, 0.8, 0, 0])),
+                    T_start=first.T_ref_cur)
+    assert not far.ok and "implausible" in far.reason

@@ -309,3 +309,42 @@ def test_first_keyframe_takes_the_movers_mask_of_later_frames(first_mask_frames)
         assert steps[0].new_keyframe.mask is None
     else:
         assert dt > 4e-3 or dr > 2e-3, (dt, dr)
+
+
+@pytest.mark.parametrize("warm_levels", [0, 1])
+def test_a_grown_mask_reestimate_starts_from_the_first_estimate(warm_levels):
+    """As in the pipeline: estimate with part of the mover's mask (the detector's), then again with
+    all of it (the motion check added the rest). The second estimate starts from the first (fewer
+    iterations from the finest level alone) and lands where a start from the prediction lands;
+    the smaller mask once more gives bit for bit the first call's estimate (no warm start)."""
+    frames, masks, poses = _mover_sequence(6)
+    results = {}
+    for warm in (False, True):
+        cfg = _cfg(max_translation=0.5)
+        cfg.odometry.warm_start = warm
+        cfg.odometry.warm_start_levels = warm_levels
+        tracker = Tracker(cfg, CAM)
+        tracker.commit(frames[0], masks[0], tracker.estimate(frames[0], masks[0]))
+        out = []
+        for f, m in zip(frames[1:], masks[1:]):
+            rows = np.flatnonzero(m.any(axis=1))
+            part = m.copy()
+            part[rows[0] + int(0.8 * rows.size):] = False  # the bottom fifth of the mover missed
+            before = tracker.estimate(f, part)
+            est = tracker.estimate(f, m)
+            out.append(est)
+            np.testing.assert_array_equal(tracker.estimate(f, part).T_ref_cur, before.T_ref_cur)
+            tracker.commit(f, m, est)
+        results[warm] = out
+    cold, warm = results[False], results[True]
+    for c, w, T_true in zip(cold, warm, poses[1:]):
+        assert c.ok and w.ok
+        dt, dr = _err(w.T_ref_cur, c.T_ref_cur)
+        assert dt < 3e-4 and dr < 2e-4, (dt, dr)
+        dt, dr = _err(w.T_ref_cur, T_true)
+        assert dt < 3e-3 and dr < 2e-3, (dt, dr)
+    if warm_levels == 1:
+        # frame 1's first estimate is 2 cm off (the prediction is the identity): the finest level
+        # alone does not converge from there, so that frame is redone from the prediction
+        its_cold, its_warm = sum(e.iterations for e in cold[1:]), sum(e.iterations for e in warm[1:])
+        assert its_warm < 0.5 * its_cold, (its_warm, its_cold)

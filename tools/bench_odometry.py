@@ -9,6 +9,14 @@ odometry (prepare + track) per frame; speed ratios are against Open3D measured i
 Example (the BENCHMARKS.md figures):
     OMP_NUM_THREADS=1 python tools/bench_odometry.py
     python tools/bench_odometry.py --methods dvo --set odometry.finest_level=1
+
+--pipeline OUT runs the whole `dynslam run` pipeline instead (config and overrides as given) and
+reports, per call of Tracker.estimate, the first (semantic mask) and the second estimate of a frame
+(after the motion check grew the mask): CPU ms of the call and of its preparation, Gauss-Newton
+iterations, and the run's ATE. It only wraps the tracker's public methods, so it also measures an
+older checkout (run from outside the checkout with PYTHONPATH=SNAPSHOT):
+    OMP_NUM_THREADS=1 python tools/bench_odometry.py --pipeline /tmp/x --sequence SEQ \
+        --config configs/semantic.yaml --set masking.detect_every=1 [--set odometry.warm_start=false]
 """
 
 from __future__ import annotations
@@ -34,6 +42,8 @@ def _parse(argv):
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
     p.add_argument("--config", default=None, help="YAML config file")
     p.add_argument("--threads", type=int, default=1, help="OMP / OpenCV threads (default 1, as in tests)")
+    p.add_argument("--pipeline", default=None, metavar="OUT",
+                   help="run the whole pipeline into OUT and report the first and second estimate per frame")
     return p.parse_args(argv)
 
 
@@ -84,6 +94,55 @@ def _run(method: str, mode: str, cfg, frames, intrinsics):
     return np.array(poses), ms, cpu_ms, nkf, nlost, iters / max(len(frames) - 1, 1)
 
 
+def _pipeline(args, cfg) -> int:
+    """The pipeline with Tracker.estimate and the odometry's prepare wrapped (thread CPU time)."""
+    import json
+
+    import numpy as np
+
+    import dynslam
+    from dynslam.pipeline import Pipeline, open_sequence
+
+    pipe = Pipeline(cfg, open_sequence(args.sequence, cfg), args.pipeline)
+    tracker, odo = pipe.tracker, pipe.tracker.odometry
+    calls = []  # (frame index, n-th estimate of that frame, CPU s, prepare CPU s, iterations, ok)
+    prep = [0.0]
+    estimate, prepare = tracker.estimate, odo.prepare
+
+    def timed_prepare(*a, **k):
+        c0 = time.thread_time()
+        try:
+            return prepare(*a, **k)
+        finally:
+            prep[0] += time.thread_time() - c0
+
+    def timed_estimate(frame, mask=None):
+        prep[0] = 0.0
+        c0 = time.thread_time()
+        est = estimate(frame, mask)
+        nth = 1 + sum(1 for c in calls[-3:] if c[0] == frame.index)
+        calls.append((frame.index, nth, time.thread_time() - c0, prep[0], est.iterations, est.ok))
+        return est
+
+    tracker.estimate, odo.prepare = timed_estimate, timed_prepare
+    pipe.run(args.max_frames or None)
+    with open(os.path.join(args.pipeline, "metrics.json")) as fh:
+        ate_rmse = json.load(fh)["ate"]["rmse"]
+    print(f"dynslam from {os.path.dirname(dynslam.__file__)}; sequence {args.sequence}; overrides: "
+          f"{' '.join(args.set) or 'none'}; load {', '.join(f'{x:.1f}' for x in os.getloadavg())}")
+    print("| estimate | calls | CPU ms/call | prepare CPU ms/call | iterations/call | not ok | ATE (m) |")
+    print("|---|---|---|---|---|---|---|")
+    for nth in (1, 2):
+        # frame 0 (keyframe 0, nothing to track) and the first tracked frame (JIT load) are left out
+        rows = [c for c in calls if c[1] == nth and c[0] > 1]
+        if not rows:
+            continue
+        a = np.array([c[2:5] for c in rows], dtype=float)
+        print(f"| {'first' if nth == 1 else 'second'} | {len(rows)} | {1e3 * a[:, 0].mean():.2f} | "
+              f"{1e3 * a[:, 1].mean():.2f} | {a[:, 2].mean():.1f} | {sum(not c[5] for c in rows)} | {ate_rmse:.4f} |")
+    return 0
+
+
 def main(argv=None) -> int:
     args = _parse(argv)
     os.environ["OMP_NUM_THREADS"] = str(args.threads)
@@ -92,6 +151,8 @@ def main(argv=None) -> int:
 
     cv2.setNumThreads(args.threads)
     from dynslam.config import load_config
+    if args.pipeline:
+        return _pipeline(args, load_config(args.config, args.set))
     from dynslam.evaluation import ate, rpe
     from dynslam.io.tum import read_trajectory
     from dynslam.pipeline import open_sequence
