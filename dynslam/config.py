@@ -62,7 +62,7 @@ class MaskingConfig:
     depth_band: float = _f(0.3, "pixels within this depth (m) of an object's depth belong to it; further "
                                 "behind is background", min=0.01)
     margin_px: int = _f(1, "masks are dilated by this many pixels (full resolution)", min=0)
-    detect_every: int = _f(2, "run the detector on every Nth frame only (by frame index); the motion check's "
+    detect_every: int = _f(3, "run the detector on every Nth frame only (by frame index); the motion check's "
                               "tracks and the temporal carry keep the movers masked in between", min=1)
     grabcut_every: int = _f(10, "refine box masks with GrabCut on every Nth frame (0 = never, 1 = always); "
                                 "other frames use depth segmentation", min=0)
