@@ -210,16 +210,14 @@ class _Level:
     """
 
     def __init__(self, cam: CameraIntrinsics, gray: np.ndarray, depth: np.ndarray, usable: np.ndarray,
-                 gx: np.ndarray | None = None, gy: np.ndarray | None = None):
+                 gx: np.ndarray, gy: np.ndarray):
         self.cam = cam
         self.gray = gray
         self.depth = depth
         self.usable = usable
         h, w = gray.shape
-        # The intensity gradients do not depend on the mask: a second preparation of the same
-        # frame with a grown mask passes them in (DvoOdometry._unmasked).
-        gx = _intensity_gradient(gray, 1, 0) if gx is None else gx
-        gy = _intensity_gradient(gray, 0, 1) if gy is None else gy
+        # gx, gy: the intensity gradients, which do not depend on the mask (computed once per
+        # frame in DvoOdometry._unmasked and reused when the same frame comes with a grown mask).
         zn = np.where(usable, depth, np.float32(np.nan))
         # Sobel spreads NaN over its 3x3 support: depth gradients next to holes or the mask are
         # unreliable and the sample is dropped rather than trusted.

@@ -28,6 +28,7 @@ from dynslam.config import DynSlamConfig
 from dynslam.errors import TrackingError
 from dynslam.geometry import inverse, rotation_angle, se3_exp, se3_log
 from dynslam.keyframes import KeyframeEdge, KeyframePolicy
+from dynslam.masking import _dilate
 from dynslam.odometry import Prepared, _rigid, make_odometry
 from dynslam.types import CameraIntrinsics, Keyframe, LoopConstraint, OdometryEstimate, RGBDFrame
 
@@ -206,8 +207,7 @@ class Tracker:
             limit = self.cfg.keyframes.reset_after_lost
             # Never restart on a frame that cannot be tracked against (blank or depth-less, as
             # when the sensor is covered): a keyframe there would make every later frame fail.
-            usable = np.count_nonzero(frame.depth) >= 0.1 * frame.depth.size
-            if limit and self._lost_count >= limit and usable:
+            if limit and self._lost_count >= limit and np.count_nonzero(frame.depth) >= 0.1 * frame.depth.size:
                 # Start over at the last known pose; the edge says only "somewhere near".
                 edge_T = self._T_kf_last.copy()
                 step = self._start_keyframe(
@@ -303,8 +303,6 @@ class Tracker:
         mask = np.asarray(mask, dtype=bool)
         if not mask.any():
             return
-        import cv2
-
         slot = self._current
         H, W = mask.shape
         v, u = np.nonzero(mask & (frame.depth > 0))
@@ -318,13 +316,11 @@ class Tracker:
         uk = np.rint(cam.fx * Y[0, front] / Y[2, front] + cam.cx).astype(np.int64)
         vk = np.rint(cam.fy * Y[1, front] / Y[2, front] + cam.cy).astype(np.int64)
         inside = (uk >= 0) & (uk < W) & (vk >= 0) & (vk < H)
-        warped = np.zeros((H, W), np.uint8)
-        warped[vk[inside], uk[inside]] = 1
-        r = self.cfg.keyframes.first_mask_dilate_px
-        if r > 0:
-            warped = cv2.dilate(warped, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+        warped = np.zeros((H, W), bool)
+        warped[vk[inside], uk[inside]] = True
+        warped = _dilate(warped, self.cfg.keyframes.first_mask_dilate_px)
         old = slot.mask if slot.mask is not None else np.zeros((H, W), bool)
-        new = old | warped.view(bool)
+        new = old | warped
         if np.count_nonzero(new) == np.count_nonzero(old):
             return
         # A new array (the Keyframe handed to the pipeline keeps the mask it was started with).
