@@ -289,7 +289,7 @@ class PoseGraph:
         gated, removed, warm = [], [], []
         if hard:
             # 3.
-            est = self._isam.calculateEstimate()
+            est = self._isam.calculateEstimate() if self.cfg.loop_gate_chi2 > 0.0 else None
             for n in hard:
                 if self.cfg.loop_gate_chi2 > 0.0:
                     chi2 = self._predicted_chi2(n, est)

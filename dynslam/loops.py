@@ -736,7 +736,7 @@ class LoopDetector:
                 return None, (f"dense refinement moved the pose {np.linalg.norm(delta[:3, 3]):.3f} m / "
                               f"{np.degrees(rotation_angle(delta[:3, :3])):.1f} deg from the RANSAC pose")
             T, info = est.T_ref_cur, est.information
-        if feats_j is None:
+            # The refined pose must stay within the drift budget too (the RANSAC pose was checked).
             why = self._drift_check(i, j, T)
             if why:
                 return None, why
