@@ -530,11 +530,9 @@ class Masker:
         if (region & ~confirmed).any():  # pending regions help this frame's pose, not its final mask
             final = full & _dilate(cv2.resize(confirmed.view(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST)
                                    .astype(bool), cfg.margin_px)
-        # For combine (the final mask, the frame as a later view, the tracks); static, flagged and
-        # track are kept too so a benchmark can show what the check saw.
+        # For combine (the final mask, the frame as a later view, the tracks).
         self._stash = {"index": int(cur_frame.index), "z": z, "gray": g, "region": region, "age": age,
-                       "confirmed": confirmed, "final": final,
-                       "static": static, "flagged": motion_seed, "track": track_seed}
+                       "confirmed": confirmed, "final": final}
         out = full.copy()
         if known_mask is not None:
             out &= ~known_mask
