@@ -313,6 +313,12 @@ class RunConfig:
                                 "the oldest; each job's optimised poses reach tracking when the keyframe this many "
                                 "keyframes later arrives (a fixed point: results still do not depend on timing)",
                              min=1)
+    read_ahead: int = _f(2, "frames the reader thread (decoding, detection, the frame-only part of the odometry's "
+                            "preparation) may work ahead of tracking", min=1)
+    prepare_ahead: bool = _f(True, "the reader thread also makes the frame-only part of the dense odometry's "
+                                   "preparation (pyramids, gradients), off the tracking thread (same result)")
+    worker_nice: int = _f(0, "nice value added to the reader and keyframe threads (Linux), so the tracking "
+                             "thread, the pipeline's critical path, gets a core first (same result)", min=0)
 
 
 @dataclass
