@@ -303,6 +303,23 @@ class MappingConfig:
 
 
 @dataclass
+class SmoothingConfig:
+    enabled: bool = _f(False, "at the end of a run, re-solve every frame's position from the tracker's measurements, "
+                             "the optimised keyframe positions and a motion prior (dynslam.smoothing); "
+                             "trajectory.txt and metrics.json are then the smoothed trajectory, "
+                             "trajectory_raw.txt the one before")
+    accel_sigma: float = _f(1.0, "motion prior: std (m/s^2, per axis) of the camera's acceleration averaged over a "
+                                 "1/30 s frame; white-noise acceleration, so it scales with the real time steps. "
+                                 "Handheld ground truths (TUM fr1_rpy, fr1_xyz, fr2_desk, Bonn) have 0.24-0.56 RMS; "
+                                 "1 covers 88-99.5 % of their frames per axis", min=1e-6)
+    keyframe_sigma: float = _f(0.01, "std (m) with which the back end's optimised keyframe positions are kept",
+                               min=1e-6)
+    noise_scale: float = _f(0.0, "factor on the odometry's information (it treats pixels as independent); 0 = "
+                                 "estimated from the data (within-keyframe second differences)", min=0.0)
+    robust_iterations: int = _f(3, "reweighting passes (Cauchy kernel) against bad frame measurements", min=0)
+
+
+@dataclass
 class RunConfig:
     initial_pose: str = _f("identity", "pose of the first frame", choices=("identity", "groundtruth"))
     threads: int = _f(2, "worker threads (OpenCV, OpenMP, onnxruntime share them)", min=1)
@@ -331,6 +348,7 @@ class DynSlamConfig:
     loops: LoopConfig = field(default_factory=LoopConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
+    smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)
     run: RunConfig = field(default_factory=RunConfig)
 
 

@@ -132,6 +132,7 @@ class Pipeline:
         self._handed, self._handed_rows = np.zeros((0, 4, 4)), {}  # poses last handed on (_changed_poses)
         self._gt = None
         self.ate_result = None
+        self._smoothed = None  # (Trajectory, SmoothResult) once smoothing ran at the end (smoothing.enabled)
         configure_threads(cfg.run.threads)
         self._build_stages()
 
@@ -491,6 +492,13 @@ class Pipeline:
     # ---- outputs ------------------------------------------------------------------------------
 
     def trajectory(self) -> Trajectory:
+        """The run's trajectory: after the end-of-run smoothing (smoothing.enabled) the smoothed
+        one, else (and during the run) ``raw_trajectory()``."""
+        if self._smoothed is not None:
+            return self._smoothed[0]
+        return self.raw_trajectory()
+
+    def raw_trajectory(self) -> Trajectory:
         """One pose per processed (not skipped) frame: optimised keyframe pose @ T_kf_cur.
 
         Frames where tracking was lost have no measurement of their own; once tracking is back,
@@ -518,9 +526,21 @@ class Pipeline:
         return Trajectory(np.array([self.keyframe_times[i] for i in ids]),
                           np.array([self.keyframe_poses[i] for i in ids]).reshape(-1, 4, 4), "keyframes")
 
+    def _smooth(self):
+        """(Trajectory, SmoothResult) of dynslam.smoothing over the whole run, or None."""
+        from dynslam.smoothing import smooth_run
+
+        frames = [r.index for r in self.records if r.keyframe_id >= 0]
+        traj, result = smooth_run(self.raw_trajectory(), frames, self.keyframe_poses, self.tracker.keyframe_frames(),
+                                  self.tracker.measurements(), self.cfg.smoothing)
+        return None if result is None else (traj, result)
+
     def _write_trajectory_files(self) -> None:
         header = f"dynslam trajectory of {self.seq.folder}: T_world_cam per frame"
         write_trajectory(os.path.join(self.out, "trajectory.txt"), self.trajectory(), header)
+        if self._smoothed is not None:
+            write_trajectory(os.path.join(self.out, "trajectory_raw.txt"), self.raw_trajectory(),
+                             header + ", before smoothing")
         write_trajectory(os.path.join(self.out, "keyframes.txt"), self.keyframe_trajectory(),
                          "dynslam keyframes: T_world_cam (optimised)")
         with atomic_open(os.path.join(self.out, "frames.csv")) as fh:
@@ -540,6 +560,9 @@ class Pipeline:
                 self.map.save(self.out)
         if self.graph is not None and hasattr(self.graph, "save_g2o"):
             self.graph.save_g2o(os.path.join(self.out, "pose_graph.g2o"))
+        if self.cfg.smoothing.enabled and self.cfg.odometry.method != "groundtruth":
+            with _Clock(self.timer, "smoothing"):
+                self._smoothed = self._smooth()
         self._write_trajectory_files()
         write_json(os.path.join(self.out, "loops.json"), self.loop_log)
         processed = sum(1 for r in self.records if r.keyframe_id >= 0)
@@ -580,7 +603,15 @@ class Pipeline:
             self.warnings.append(f"no metrics: {exc}")
             return None
         self.ate_result = a  # the report plots it
-        return {"ate": a.to_dict(), "rpe": r.to_dict(), "align": "se3", "rpe_delta": "1 frame"}
+        metrics = {"ate": a.to_dict(), "rpe": r.to_dict(), "align": "se3", "rpe_delta": "1 frame"}
+        if self._smoothed is not None:  # ate/rpe above are of the smoothed trajectory.txt
+            raw = self.raw_trajectory()
+            result = self._smoothed[1]
+            metrics["smoothing"] = {
+                "evaluated": "trajectory.txt (smoothed)", "noise_scale": result.noise_scale,
+                "reweighted": result.reweighted, "raw_ate_rmse": ate(gt, raw, align="se3").rmse,
+                "raw_rpe_trans_rmse": rpe(gt, raw, delta=1, delta_unit="frames", align="none").trans_rmse}
+        return metrics
 
     # ---- checkpoints --------------------------------------------------------------------------
 

@@ -32,7 +32,7 @@ from dynslam.masking import _dilate
 from dynslam.odometry import Prepared, _rigid, make_odometry
 from dynslam.types import CameraIntrinsics, Keyframe, LoopConstraint, OdometryEstimate, RGBDFrame
 
-__all__ = ["Tracker", "TrackStep", "LocalConstraints"]
+__all__ = ["Tracker", "TrackStep", "LocalConstraints", "FrameMeasurements"]
 
 STATE_VERSION = 1
 
@@ -72,6 +72,23 @@ class LocalConstraints:
 
     accepted: list
     log: list
+
+
+@dataclass(frozen=True)
+class FrameMeasurements:
+    """Every relative pose the tracker accepted, one row per measured frame (for the smoother).
+
+    frame_index (M,) int: the measured frame; ref_keyframe (M,) int: the keyframe it was measured
+    against (for a keyframe's own frame: the previous keyframe, i.e. its edge); T_ref_cur (M, 4, 4):
+    the frame in that keyframe's camera frame; information (M, 6, 6): the odometry's information
+    of T_ref_cur (right perturbation, rotation first, odometry.information_scale applied).
+    Frames that were lost, and keyframes started with a weak edge after a loss, have no row.
+    """
+
+    frame_index: np.ndarray
+    ref_keyframe: np.ndarray
+    T_ref_cur: np.ndarray
+    information: np.ndarray
 
 
 @dataclass
@@ -117,6 +134,7 @@ class Tracker:
         self._last_estimate: tuple | None = None       # ((frame index, timestamp, keyframe id), mask,
                                                         # T_kf_cur) of the last ok estimate()
         self._kf_mask_open = False                      # current keyframe's mask still takes later masks
+        self._meas: list[tuple] = []                    # (frame index, ref keyframe id, T_ref_cur, information)
 
     # ---- public API -----------------------------------------------------------------------
 
@@ -132,6 +150,18 @@ class Tracker:
     def keyframe_poses(self) -> dict[int, np.ndarray]:
         """{id: T_world_kf} as currently known (copies)."""
         return {k: v.copy() for k, v in self._kf_poses.items()}
+
+    def keyframe_frames(self) -> dict[int, int]:
+        """{keyframe id: index of the frame it was made from}."""
+        return {k: int(v[0]) for k, v in self._kf_frames.items()}
+
+    def measurements(self) -> FrameMeasurements:
+        """The relative poses of all committed frames so far (see FrameMeasurements)."""
+        m = self._meas
+        return FrameMeasurements(np.array([r[0] for r in m], dtype=np.int64),
+                                 np.array([r[1] for r in m], dtype=np.int64),
+                                 np.array([r[2] for r in m], dtype=np.float64).reshape(-1, 4, 4),
+                                 np.array([r[3] for r in m], dtype=np.float64).reshape(-1, 6, 6))
 
     def keyframe_mask(self, kf_id: int) -> np.ndarray | None:
         """The dynamic mask the tracker uses for keyframe ``kf_id`` now (a copy), or None when it is
@@ -231,6 +261,8 @@ class Tracker:
             # earlier keyframes (pipeline) decides where it is.
             return self._start_keyframe(frame, mask, estimate, T_world=T_world_cur,
                                         edge=(T_kf_cur, self.policy.reset_information(), False))
+        self._meas.append((int(frame.index), int(self._current.id), T_kf_cur.copy(),
+                           np.asarray(estimate.information, dtype=np.float64).copy()))
         why = self.policy.decide(T_kf_cur, estimate, self._frames_since_kf + 1)
         if why:
             return self._start_keyframe(frame, mask, estimate, T_world=T_world_cur,
@@ -420,6 +452,9 @@ class Tracker:
             "frame_dt": float(self._frame_dt),
             "kf_mask_open": bool(self._kf_mask_open),
         }
+        meas = self.measurements()
+        state.update(meas_index=meas.frame_index, meas_ref=meas.ref_keyframe, meas_T=meas.T_ref_cur,
+                     meas_info=meas.information)
         state["recent_count"] = len(self._recent)
         named = [("current", self._current), ("previous", self._previous)]
         named += [(f"recent{k}", slot) for k, slot in enumerate(self._recent)]
@@ -465,6 +500,12 @@ class Tracker:
             self._last_timestamp = float(state["last_timestamp"])
             self._frame_dt = float(state["frame_dt"])
             self._kf_mask_open = bool(state.get("kf_mask_open", False))
+            if "meas_index" in state:
+                T_m = np.asarray(state["meas_T"], dtype=np.float64).reshape(-1, 4, 4)
+                I_m = np.asarray(state["meas_info"], dtype=np.float64).reshape(-1, 6, 6)
+                self._meas = [(int(i), int(r), T_m[k].copy(), I_m[k].copy()) for k, (i, r) in
+                              enumerate(zip(np.asarray(state["meas_index"]).reshape(-1),
+                                            np.asarray(state["meas_ref"]).reshape(-1)))]
             slots = {}
             recent = [f"recent{k}" for k in range(int(state.get("recent_count", 0)))]
             for name in ["current", "previous"] + recent:

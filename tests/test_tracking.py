@@ -348,3 +348,30 @@ def test_a_grown_mask_reestimate_starts_from_the_first_estimate(warm_levels):
         # alone does not converge from there, so that frame is redone from the prediction
         its_cold, its_warm = sum(e.iterations for e in cold[1:]), sum(e.iterations for e in warm[1:])
         assert its_warm < 0.5 * its_cold, (its_warm, its_cold)
+
+
+def test_measurements_are_every_committed_relative_pose_and_survive_a_checkpoint(sequence):
+    """Tracker.measurements(): what the end-of-run smoother reads (dynslam.smoothing)."""
+    frames, _ = sequence
+    tracker = Tracker(_cfg(), CAM)
+    steps = _track(tracker, frames)
+    meas = tracker.measurements()
+    np.testing.assert_array_equal(meas.frame_index, np.arange(1, len(frames)))
+    for m, step in enumerate(steps[1:]):
+        if step.new_keyframe is None:
+            assert meas.ref_keyframe[m] == step.keyframe_id
+            np.testing.assert_array_equal(meas.T_ref_cur[m], step.T_kf_cur)
+        else:  # a keyframe's own frame: its edge to the previous keyframe
+            assert meas.ref_keyframe[m] == step.edge.prev_id
+            np.testing.assert_array_equal(meas.T_ref_cur[m], step.edge.T_prev_new)
+            np.testing.assert_array_equal(meas.information[m], step.edge.information)
+        assert np.linalg.eigvalsh(meas.information[m])[0] > 0
+    assert tracker.keyframe_frames() == {s.new_keyframe.id: s.frame_index for s in steps if s.new_keyframe}
+    first = Tracker(_cfg(), CAM)
+    _track(first, frames[:7])
+    resumed = Tracker(_cfg(), CAM)
+    resumed.load_state_dict(first.state_dict())
+    _track(resumed, frames[7:])
+    again = resumed.measurements()
+    for name in ("frame_index", "ref_keyframe", "T_ref_cur", "information"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(meas, name))
