@@ -198,9 +198,17 @@ class PoseGraph:
             noise = gtsam.noiseModel.Isotropic.Sigma(6, f["sigma"])
             return gtsam.PriorFactorPose3(_key(f["i"]), _pose3(f["T"]), noise)
         noise = gtsam.noiseModel.Gaussian.Covariance(f["cov"])
-        if f["kind"] == "loop" and robust and self.cfg.robust_kernel != "none":
-            k = self.cfg.kernel_width
-            est = (gtsam.noiseModel.mEstimator.Cauchy.Create(k) if self.cfg.robust_kernel == "cauchy"
+        kernel, k = "none", 1.0
+        if f["kind"] == "loop" and robust:
+            kernel, k = self.cfg.robust_kernel, self.cfg.kernel_width
+        elif f["kind"] == "odometry":
+            # Odometry fails too (a mover filling the first frames, blur): one wrong edge then
+            # shifts everything after it, and a later loop to the other side bends a whole lap
+            # to absorb it. Behind a kernel, the edge that disagrees with the cycles through it
+            # (local constraints, loops) loses its weight instead (BENCHMARKS.md, issue 6).
+            kernel, k = self.cfg.odometry_kernel, self.cfg.odometry_kernel_width
+        if kernel != "none":
+            est = (gtsam.noiseModel.mEstimator.Cauchy.Create(k) if kernel == "cauchy"
                    else gtsam.noiseModel.mEstimator.Huber.Create(k))
             noise = gtsam.noiseModel.Robust.Create(est, noise)
         return gtsam.BetweenFactorPose3(_key(f["i"]), _key(f["j"]), _pose3(f["T"]), noise)
