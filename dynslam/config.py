@@ -307,7 +307,7 @@ class MappingConfig:
 
 @dataclass
 class SmoothingConfig:
-    enabled: bool = _f(False, "at the end of a run, re-solve every frame's position from the tracker's measurements, "
+    enabled: bool = _f(True, "at the end of a run, re-solve every frame's position from the tracker's measurements, "
                              "the optimised keyframe positions and a motion prior (dynslam.smoothing); "
                              "trajectory.txt and metrics.json are then the smoothed trajectory, "
                              "trajectory_raw.txt the one before")

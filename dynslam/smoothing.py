@@ -38,7 +38,7 @@ in time and memory linear in the number of frames, deterministically.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -141,7 +141,8 @@ def estimate_noise_scale(times, meas_i, meas_j, meas_d, meas_W, q: float) -> tup
 
 def smooth_positions(times, meas_i, meas_j, meas_d, meas_W, anchor_rows, anchor_positions,
                      anchor_sigma: float, q: float, noise_scale: float | None = None,
-                     robust_iterations: int = 3, robust_c: float = 3.0) -> SmoothResult:
+                     robust_iterations: int = 3, robust_c: float = 3.0, robust_anchors: bool = False,
+                     anchor_information: np.ndarray | None = None) -> SmoothResult:
     """Solve for the positions of N frames (see the module docstring).
 
     times (N,): seconds, increasing; meas_i, meas_j (M,): row indices, measurement p_j - p_i =
@@ -167,55 +168,60 @@ def smooth_positions(times, meas_i, meas_j, meas_d, meas_W, anchor_rows, anchor_
         noise_scale, triples = estimate_noise_scale(t, mi, mj, d, W, q)
     s = float(noise_scale)
 
-    # Constant part of the normal equations: the prior and the anchors (3x3 blocks = scalar x I).
+    # Constant part of the normal equations: the prior (3x3 blocks = scalar x I, per axis).
     pi, coef, pw = _prior_weights(t, q)
-    rows, cols, vals = [], [], []
-    for a in range(3):
-        for b in range(3):
-            rows.append(pi - 1 + a)
-            cols.append(pi - 1 + b)
-            vals.append(pw * coef[:, a] * coef[:, b])
-    wa = 1.0 / float(anchor_sigma) ** 2
-    rows.append(rows_a)
-    cols.append(rows_a)
-    vals.append(np.full(rows_a.size, wa))
-    r_s, c_s, v_s = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
-    eye = np.eye(3)
-    H_const = sp.coo_matrix((np.repeat(v_s, 3), (3 * np.repeat(r_s, 3) + np.tile(np.arange(3), r_s.size),
-                                                 3 * np.repeat(c_s, 3) + np.tile(np.arange(3), r_s.size))),
+    rows = np.concatenate([pi - 1 + a for a in range(3) for _ in range(3)])
+    cols = np.concatenate([pi - 1 + b for _ in range(3) for b in range(3)])
+    vals = np.concatenate([pw * coef[:, a] * coef[:, b] for a in range(3) for b in range(3)])
+    axis = np.tile(np.arange(3), rows.size)
+    H_prior = sp.coo_matrix((np.repeat(vals, 3), (3 * np.repeat(rows, 3) + axis, 3 * np.repeat(cols, 3) + axis)),
                             shape=(3 * N, 3 * N)).tocsr()
-    b_const = np.zeros((N, 3))
-    np.add.at(b_const, rows_a, wa * c)
-    del eye
+    wa = 1.0 / float(anchor_sigma) ** 2
+    if anchor_information is None:
+        Wa = np.repeat(np.eye(3)[None] * wa, len(rows_a), axis=0)
+    else:  # in units of the measurement information: scaled by s like it
+        Wa = np.asarray(anchor_information, dtype=np.float64).reshape(-1, 3, 3) * s
+    ar = np.broadcast_to(3 * rows_a[:, None, None] + np.arange(3)[None, :, None], (len(rows_a), 3, 3)).ravel()
+    ac = np.broadcast_to(3 * rows_a[:, None, None] + np.arange(3)[None, None, :], (len(rows_a), 3, 3)).ravel()
 
     # Measurement blocks: (i,i) += W, (j,j) += W, (i,j) = (j,i) -= W; b_i -= W d, b_j += W d.
     blk = np.arange(3)
-    ri = (3 * mi[:, None, None] + blk[None, :, None]) + 0 * blk[None, None, :]
-    ci_ = (3 * mi[:, None, None] + blk[None, None, :]) + 0 * blk[None, :, None]
-    rj = (3 * mj[:, None, None] + blk[None, :, None]) + 0 * blk[None, None, :]
-    cj = (3 * mj[:, None, None] + blk[None, None, :]) + 0 * blk[None, :, None]
+    ri = np.broadcast_to(3 * mi[:, None, None] + blk[None, :, None], (len(mi), 3, 3))
+    ci_ = np.broadcast_to(3 * mi[:, None, None] + blk[None, None, :], (len(mi), 3, 3))
+    rj = np.broadcast_to(3 * mj[:, None, None] + blk[None, :, None], (len(mj), 3, 3))
+    cj = np.broadcast_to(3 * mj[:, None, None] + blk[None, None, :], (len(mj), 3, 3))
     R_idx = np.concatenate([ri, rj, ri, rj]).ravel()
     C_idx = np.concatenate([ci_, cj, cj, ci_]).ravel()
 
     weights = np.ones(len(mi))
+    a_weights = np.ones(len(rows_a))
     x = None
     reweighted = 0
     for it in range(max(1, robust_iterations + 1)):
         Wm = W * (s * weights)[:, None, None]
         V = np.concatenate([Wm, Wm, -Wm, -Wm]).ravel()
-        H = H_const + sp.coo_matrix((V, (R_idx, C_idx)), shape=(3 * N, 3 * N)).tocsr()
+        Wak = Wa * a_weights[:, None, None]
+        H = (H_prior + sp.coo_matrix((V, (R_idx, C_idx)), shape=(3 * N, 3 * N))
+             + sp.coo_matrix((Wak.ravel(), (ar, ac)), shape=(3 * N, 3 * N)))
         Wd = np.einsum("mij,mj->mi", Wm, d)
-        b = b_const.copy()
+        b = np.zeros((N, 3))
+        np.add.at(b, rows_a, np.einsum("kij,kj->ki", Wak, c))
         np.add.at(b, mi, -Wd)
         np.add.at(b, mj, Wd)
         x = spsolve(H.tocsc(), b.ravel(), permc_spec="MMD_AT_PLUS_A").reshape(N, 3)
         if it == robust_iterations:
             break
+        # Cauchy weights on the whitened residual norms (3 dof: ~sqrt(3) for an inlier): a bad
+        # frame alignment, or a keyframe the frames around it disagree with, gives way.
         r = x[mj] - x[mi] - d
         chi2 = s * np.einsum("mi,mij,mj->m", r, W, r)
-        # Cauchy weights on the whitened norm (3 dof: the norm is ~ sqrt(3) for an inlier).
         weights = 1.0 / (1.0 + chi2 / (robust_c ** 2 * 3.0))
         reweighted = int(np.count_nonzero(weights < 0.5))
+        if robust_anchors:
+            ra = x[rows_a] - c
+            chi2_a = np.einsum("ki,kij,kj->k", ra, Wa, ra)
+            a_weights = 1.0 / (1.0 + chi2_a / (robust_c ** 2 * 3.0))
+            reweighted += int(np.count_nonzero(a_weights < 0.5))
     return SmoothResult(x, s, int(triples), reweighted)
 
 
@@ -255,10 +261,32 @@ def smooth_run(trajectory, frame_indices, keyframe_poses: dict, keyframe_frames:
     W = marginal_translation_information(measurements.information[use], R_world_ref @ T[:, :3, :3])
     rows_a = np.array([r for r, _ in anchors], dtype=np.int64)
     c = np.array([np.asarray(keyframe_poses[k], dtype=np.float64)[:3, 3] for _, k in anchors])
+    # A keyframe's optimised position is held with the information of the one measurement that
+    # placed it (its edge to the previous keyframe; the same scale s applies): the back end's
+    # loops add to that, the chain of edges before it takes away. One without an edge of its own
+    # (started after tracking loss) gets the median one; the first keyframe is the gauge (the
+    # first pose stays where the run put it: identity or the ground truth).
+    edge_of = {int(j): m for m, j in enumerate(mj)}
+    W_a = np.array([W[edge_of[r]] if r in edge_of else np.full((3, 3), np.nan) for r, _ in anchors])
+    have = ~np.isnan(W_a[:, 0, 0])
+    if have.any():
+        traces = np.trace(W_a[have], axis1=1, axis2=2)
+        median = W_a[have][np.argsort(traces, kind="stable")[len(traces) // 2]]
+        strongest = float(traces.max())
+    else:
+        median, strongest = np.median(W, axis=0), float(np.trace(W, axis1=1, axis2=2).max())
+    W_a[~have] = median
+    first = rows_a == 0
+    W_a[first] = np.eye(3) * strongest * 1e6
     q = float(cfg.accel_sigma) ** 2 * ACCEL_TIME
-    result = smooth_positions(times, mi, mj, d, W, rows_a, c, cfg.keyframe_sigma, q,
+    result = smooth_positions(times, mi, mj, d, W, rows_a, c, 1.0, q,
                               noise_scale=cfg.noise_scale if cfg.noise_scale > 0 else None,
-                              robust_iterations=cfg.robust_iterations)
+                              robust_iterations=cfg.robust_iterations, robust_anchors=True,
+                              anchor_information=W_a * cfg.keyframe_weight)
+    if first.any():  # exactly, not to the solver's precision
+        positions = result.positions + (c[first][0] - result.positions[0])
+        positions[0] = c[first][0]
+        result = replace(result, positions=positions)
     out = poses.copy()
     out[:, :3, 3] = result.positions
     return Trajectory(times, out, trajectory.name), result

@@ -158,3 +158,35 @@ def test_ten_thousand_frames_take_seconds(rng):
     res = smooth_positions(t, mi, mj, d, W, kf, p[kf], 0.01, ACCEL_TIME)
     assert time.process_time() - c0 < 10.0
     assert np.all(np.isfinite(res.positions))
+
+
+def test_a_run_writes_the_smoothed_trajectory_and_evaluates_it(tmp_path):
+    """dynslam run with smoothing on (the default): trajectory.txt is the smoothed trajectory,
+    trajectory_raw.txt the one before, metrics.json evaluates trajectory.txt and says so."""
+    import json
+    import os
+
+    from dynslam.config import load_config
+    from dynslam.evaluation import ate, rpe
+    from dynslam.io.tum import read_trajectory
+    from dynslam.pipeline import run_sequence
+    from dynslam.synth import generate_room
+
+    seq = str(tmp_path / "room")
+    generate_room(seq, frames=40, loop=True, movers=1, seed=3, scale=0.25)
+    out = str(tmp_path / "run")
+    cfg = load_config(None, ["mapping.enabled=false", "run.threads=1", "masking.mode=motion"])
+    assert cfg.smoothing.enabled
+    run_sequence(seq, out, cfg, overwrite=True)
+    gt = read_trajectory(os.path.join(seq, "groundtruth.txt"))
+    final = read_trajectory(os.path.join(out, "trajectory.txt"))
+    raw = read_trajectory(os.path.join(out, "trajectory_raw.txt"))
+    assert len(final) == len(raw) == 40
+    np.testing.assert_array_equal(final.poses[0], raw.poses[0])  # the first pose stays where it was
+    np.testing.assert_allclose(final.poses[:, :3, :3], raw.poses[:, :3, :3], atol=1e-9)
+    metrics = json.load(open(os.path.join(out, "metrics.json")))
+    assert metrics["ate"]["rmse"] == pytest.approx(ate(gt, final, align="se3").rmse, rel=1e-9)
+    assert metrics["smoothing"]["raw_ate_rmse"] == pytest.approx(ate(gt, raw, align="se3").rmse, rel=1e-9)
+    r_final = rpe(gt, final, delta=1, delta_unit="frames").trans_rmse
+    r_raw = rpe(gt, raw, delta=1, delta_unit="frames").trans_rmse
+    assert r_final < r_raw
