@@ -315,8 +315,9 @@ class SmoothingConfig:
                                  "1/30 s frame; white-noise acceleration, so it scales with the real time steps. "
                                  "Handheld ground truths (TUM fr1_rpy, fr1_xyz, fr2_desk, Bonn) have 0.24-0.56 RMS; "
                                  "1 covers 88-99.5 % of their frames per axis", min=1e-6)
-    keyframe_sigma: float = _f(0.01, "std (m) with which the back end's optimised keyframe positions are kept",
-                               min=1e-6)
+    keyframe_weight: float = _f(1.0, "the back end's optimised keyframe positions are kept with this many times "
+                                     "the information of the keyframe's own edge (robustly: a keyframe its frames "
+                                     "disagree with gives way)", min=1e-6)
     noise_scale: float = _f(0.0, "factor on the odometry's information (it treats pixels as independent); 0 = "
                                  "estimated from the data (within-keyframe second differences)", min=0.0)
     robust_iterations: int = _f(3, "reweighting passes (Cauchy kernel) against bad frame measurements", min=0)
