@@ -64,6 +64,24 @@ def test_resumed_store_reuses_the_blobs_it_read(tmp_path, rng):
     assert CheckpointStore(folder).read()["n"] == 9
 
 
+def test_release_after_resume_frees_the_blobs_nothing_kept(tmp_path, rng):
+    """After resume, blobs the stages dropped (e.g. spilled to their own file) are no longer held
+    by the store; those still held are still referenced, not appended, at the next checkpoint."""
+    folder = str(tmp_path / "ck")
+    CheckpointStore(folder).write(_state(rng))
+    again = CheckpointStore(folder)
+    loaded = again.read()
+    kept = {k: v for k, v in loaded["keyframes"].items() if k < 2}  # what a stage kept in memory
+    dropped = [v for k, v in loaded["keyframes"].items() if k >= 2]
+    ids = {id(v) for v in dropped}
+    del loaded, dropped
+    assert again.release_unreferenced() == 2
+    assert not ids & set(again._written)  # nothing of the dropped blobs is held any more
+    again.write({"keyframes": kept, "small": b"tiny", "poses": np.eye(4), "n": 1})
+    assert again.last_new_bytes == 0
+    assert CheckpointStore(folder).read()["keyframes"] == kept
+
+
 def test_failed_or_torn_write_leaves_the_last_checkpoint(tmp_path, rng):
     store = CheckpointStore(str(tmp_path / "ck"))
     state = _state(rng)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import sys
 
 from dynslam.cache import SpilledBytes, blob_digest
 from dynslam.errors import InputError
@@ -135,6 +136,24 @@ class CheckpointStore:
         self._written = seen
         self._digests = digests
         return state
+
+    def release_unreferenced(self) -> int:
+        """Forget the blobs read by ``read`` that nothing else holds any more; returns how many.
+
+        ``read`` remembers every blob it loaded (by identity, so the next ``write`` references
+        instead of appending them), which keeps them all in memory. Once the stages have taken
+        their state, the ones they did not keep (e.g. images a SpillStore moved to its own file,
+        which come back as SpilledBytes matched by digest) would stay in RAM until the next
+        checkpoint: hundreds of MB after resuming a long run. Call this after loading.
+        """
+        keep = {}
+        for key, entry in self._written.items():
+            # References: the entry tuple and getrefcount's own argument; more = held elsewhere.
+            if sys.getrefcount(entry[0]) > 2:
+                keep[key] = entry
+        released = len(self._written) - len(keep)
+        self._written = keep
+        return released
 
     def remove(self) -> None:
         """Delete the checkpoint files (and the folder if it is then empty)."""
