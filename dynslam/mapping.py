@@ -526,8 +526,9 @@ class StaticMap:
         if self._grid is None or self._block_counts()[0] == 0:
             return empty_pts, empty_mesh
         w = float(self.cfg.min_weight)
+        # One after the other: Open3D's copy of the points is freed before the mesh is extracted
+        # (at the end of a long run this is the run's peak memory).
         pcd = self._grid.extract_point_cloud(w)
-        tmesh = self._grid.extract_triangle_mesh(w)
         pts = empty_pts
         if "positions" in pcd.point and len(pcd.point.positions) > 0:
             pts = MapPoints(pcd.point.positions.numpy().astype(np.float64),
@@ -535,6 +536,8 @@ class StaticMap:
                             np.full((len(pcd.point.positions), 3), 200, np.uint8),
                             pcd.point.normals.numpy().astype(np.float64) if "normals" in pcd.point else
                             np.zeros((len(pcd.point.positions), 3)))
+        del pcd
+        tmesh = self._grid.extract_triangle_mesh(w)
         mesh = empty_mesh
         if "positions" in tmesh.vertex and len(tmesh.vertex.positions) > 0 and len(tmesh.triangle.indices) > 0:
             V = tmesh.vertex.positions.numpy().astype(np.float64)

@@ -13,8 +13,11 @@ interrupted run to the same result. All files are written atomically.
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
+import signal
+import threading
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -87,6 +90,25 @@ class _Clock:
         return False
 
 
+def _since(t0: float, c0: float) -> tuple[float, float]:
+    """(wall ms, thread CPU ms) since perf_counter ``t0`` / thread_time ``c0``."""
+    return (time.perf_counter() - t0) * 1000.0, (time.thread_time() - c0) * 1000.0
+
+
+@dataclass
+class _Read:
+    """What the reader thread hands the main loop for one frame."""
+
+    index: int
+    frame: object = None  # RGBDFrame, None if unreadable
+    error: DynSlamError | None = None
+    semantic: object = None  # masking.SemanticResult, or None without semantic masking
+    prepared: object = None  # the frame-only part of the odometry preparation (_PrepareAhead)
+    read_ms: tuple = (0.0, 0.0)
+    semantic_ms: tuple | None = None
+    prepare_ms: tuple | None = None
+
+
 def open_sequence(path: str, cfg: DynSlamConfig) -> TumSequence:
     """Open a sequence folder with the input section of the config."""
     camera = None if cfg.input.camera == "auto" else cfg.input.camera
@@ -103,6 +125,100 @@ def configure_threads(n: int) -> None:
         cv2.setNumThreads(max(1, n // 2))
     except Exception:  # pragma: no cover - cv2 is a base dependency
         pass
+
+
+def _return_free_memory() -> None:
+    """Hand memory freed on the heap back to the system (glibc's malloc_trim; elsewhere a no-op).
+
+    Freed small blocks stay in the process otherwise, and the next large arrays (the map
+    extraction's) are mapped anew on top of them, so freeing would not lower the peak.
+    """
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
+def _lower_thread_priority(nice: int) -> None:
+    """Raise the calling thread's nice value by ``nice`` (Linux: per thread; elsewhere a no-op).
+
+    The main thread (tracking) is the pipeline's critical path; the reader and keyframe threads
+    have slack (the reader runs ahead, keyframe jobs may queue). With three busy threads on two
+    cores, the scheduler otherwise splits the cores evenly and the main thread waits for a core.
+    """
+    if nice <= 0 or not hasattr(os, "setpriority"):
+        return
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + int(nice)))
+    except OSError:  # not permitted or not per-thread here: only a scheduling hint
+        pass
+
+
+class _CtrlC:
+    """Ctrl-C during a run stops it at the next frame boundary, where the state is consistent.
+
+    The first SIGINT only sets ``requested`` (the loop then checkpoints what it has done and
+    raises KeyboardInterrupt itself); a second one raises at once and sets ``forced``: the state
+    may then be half-updated, so no new checkpoint is written (the last one stays valid).
+    Installed only in the main thread and only over Python's default SIGINT handler.
+    """
+
+    def __init__(self):
+        self.requested = False
+        self.forced = False
+        self._installed = False
+
+    def __enter__(self):
+        if (threading.current_thread() is threading.main_thread()
+                and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
+            signal.signal(signal.SIGINT, self._handler)
+            self._installed = True
+        return self
+
+    def _handler(self, signum, frame):
+        if self.requested:
+            self.forced = True
+            raise KeyboardInterrupt
+        self.requested = True
+        log.warning("Ctrl-C: stopping after this frame, with a checkpoint to --resume from "
+                    "(Ctrl-C again to stop at once)")
+
+    def __exit__(self, *exc):
+        if self._installed:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            self._installed = False
+        return False
+
+
+class _PrepareAhead:
+    """The mask-independent part of the odometry's preparation, made in the reader thread.
+
+    DvoOdometry splits a preparation into a part that depends on the frame only (grey and depth
+    pyramids, gradients, validity; ``_unmasked``) and the masked part, and keeps the last frame's
+    first part for the second estimate of the same frame. The reader thread computes that part
+    for frame k+1 with its own odometry object (same config: bit-identical arrays) while frame k
+    is tracked; the main thread hands it to the tracker's odometry just before the frame's first
+    estimate. Only for odometry methods with that split (dvo); otherwise ``available`` is False.
+    """
+
+    def __init__(self, tracker, cfg: DynSlamConfig, cam):
+        from dynslam.odometry import DvoOdometry
+
+        self.target = getattr(tracker, "odometry", None)
+        self.available = bool(cfg.run.prepare_ahead) and isinstance(self.target, DvoOdometry)
+        self._own = (DvoOdometry(cfg.odometry, cam, (cfg.input.min_depth, cfg.input.max_depth))
+                     if self.available else None)
+
+    def compute(self, frame):
+        """Reader thread: the frame-only part of the preparation of ``frame``."""
+        return self._own._unmasked(frame)
+
+    def install(self, frame, parts) -> None:
+        """Main thread: make ``parts`` the tracker odometry's cached preparation of ``frame``."""
+        self.target._last_unmasked = (frame, parts)
 
 
 class Pipeline:
@@ -132,9 +248,19 @@ class Pipeline:
         self._handed, self._handed_rows = np.zeros((0, 4, 4)), {}  # poses last handed on (_changed_poses)
         self._gt = None
         self.ate_result = None
+        self.store_stats: dict = {}  # keyframe image stores at the end: name -> (memory, disk bytes, entries)
         self._smoothed = None  # (Trajectory, SmoothResult) once smoothing ran at the end (smoothing.enabled)
         configure_threads(cfg.run.threads)
         self._build_stages()
+        self._ahead = _PrepareAhead(self.tracker, cfg, self.cam)
+        # Loop refinement (keyframe thread) prepares with an odometry object of its own: the same
+        # config gives the same result, and the tracker's cache of the frame being tracked stays.
+        odo = getattr(self.tracker, "odometry", None)
+        if odo is not None and cfg.odometry.method == "dvo":
+            from dynslam.odometry import make_odometry
+
+            odo = make_odometry(cfg.odometry, self.cam, (cfg.input.min_depth, cfg.input.max_depth))
+        self._refine_odometry = odo
 
     # ---- stages -------------------------------------------------------------------------------
 
@@ -182,22 +308,27 @@ class Pipeline:
 
     # ---- frames -------------------------------------------------------------------------------
 
-    def _read(self, index: int):
-        """Read frame ``index`` and its semantic mask (runs in the worker thread)."""
+    def _read(self, index: int) -> "_Read":
+        """Read frame ``index``, its semantic mask and the frame-only part of its odometry
+        preparation (runs in the reader thread, up to ``run.read_ahead`` frames ahead)."""
         t0, c0 = time.perf_counter(), time.thread_time()
         try:
             # A frame without any depth reading is not bad input but a tracking problem (sensor
             # blinded, covered): it goes through the tracker and is flagged lost, keeping a pose.
             frame = self.seq.frame(index, allow_empty_depth=True)
         except InputError as exc:
-            return index, None, None, exc, ((time.perf_counter() - t0) * 1000.0, (time.thread_time() - c0) * 1000.0), None
+            return _Read(index, error=exc, read_ms=_since(t0, c0))
         frame = self._clip_depth(frame)
-        t1, c1 = time.perf_counter(), time.thread_time()
-        semantic = None
+        out = _Read(index, frame=frame, read_ms=_since(t0, c0))
         if self.masker is not None and self.cfg.masking.mode in ("semantic", "semantic+motion"):
-            semantic = self.masker.semantic(frame)
-        return (index, frame, semantic, None, ((t1 - t0) * 1000.0, (c1 - c0) * 1000.0),
-                ((time.perf_counter() - t1) * 1000.0, (time.thread_time() - c1) * 1000.0))
+            t1, c1 = time.perf_counter(), time.thread_time()
+            out.semantic = self.masker.semantic(frame)
+            out.semantic_ms = _since(t1, c1)
+        if self._ahead.available:
+            t2, c2 = time.perf_counter(), time.thread_time()
+            out.prepared = self._ahead.compute(frame)
+            out.prepare_ms = _since(t2, c2)
+        return out
 
     def _clip_depth(self, frame):
         from dataclasses import replace
@@ -218,49 +349,63 @@ class Pipeline:
         write_marker(self.out, "running", sequence=os.path.abspath(self.seq.folder), frames=n)
         bar = self._progress_bar(n)
         start = time.perf_counter() - self.elapsed_s
-        executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dynslam-read")
-        self._kf_executor = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="dynslam-keyframes")
+        nice = self.cfg.run.worker_nice
+        executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dynslam-read",
+                                      initializer=_lower_thread_priority, initargs=(nice,))
+        self._kf_executor = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="dynslam-keyframes",
+                                                initializer=_lower_thread_priority, initargs=(nice,))
                              if self.cfg.run.async_keyframes else None)
-        try:
-            pending = executor.submit(self._read, self.next_index) if self.next_index < n else None
-            while pending is not None:
-                index, frame, semantic, error, read_ms, sem_ms = pending.result()
-                pending = executor.submit(self._read, index + 1) if index + 1 < n else None
-                t_frame, c_frame = time.perf_counter(), time.thread_time()
-                self.timer.add("read", *read_ms)
-                if semantic is not None:
-                    self.timer.add("detect+semantic_mask", *sem_ms)
-                if error is not None:
-                    self._skip(index, error)
-                else:
-                    self._process(frame, semantic)
-                frame_ms = (time.perf_counter() - t_frame) * 1000.0
-                self.timer.add("frame_total", frame_ms, (time.thread_time() - c_frame) * 1000.0)
-                if self.records and self.records[-1].index == index:
-                    self.records[-1].ms = frame_ms
-                self.next_index = index + 1
-                self.elapsed_s = time.perf_counter() - start
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix_str(self._status_text(), refresh=False)
-                if self.next_index % self.cfg.run.checkpoint_every == 0 and self.next_index < n:
-                    self._write_checkpoint()
-        except BaseException:
-            executor.shutdown(wait=True, cancel_futures=True)
+        # The reader works up to run.read_ahead frames ahead, so a burst on the main thread or a
+        # keyframe job that takes the reader's core for a while does not leave tracking waiting.
+        reads: deque = deque()
+        ahead = max(1, int(self.cfg.run.read_ahead))
+        to_read = self.next_index
+
+        def top_up() -> None:
+            nonlocal to_read
+            while len(reads) < ahead and to_read < n:
+                reads.append(executor.submit(self._read, to_read))
+                to_read += 1
+
+        with _CtrlC() as ctrl_c:
             try:
-                self._sync_keyframe_work()
-            except Exception:  # a keyframe job failed half-way: its stages cannot be checkpointed
-                self._kf_jobs.clear()
-            consistent = not self._job_failed
-            self._shutdown_keyframe_thread()
-            if self.next_index > 0 and consistent:
-                self._write_checkpoint()
-                self._write_trajectory_files()
-            write_marker(self.out, "interrupted", next_frame=self.next_index)
-            raise
-        finally:
-            if bar is not None:
-                bar.close()
+                top_up()
+                while reads:
+                    got = reads.popleft().result()
+                    top_up()
+                    t_frame, c_frame = time.perf_counter(), time.thread_time()
+                    self.timer.add("read", *got.read_ms)
+                    if got.semantic_ms is not None:
+                        self.timer.add("detect+semantic_mask", *got.semantic_ms)
+                    if got.prepare_ms is not None:
+                        self.timer.add("prepare_ahead", *got.prepare_ms)
+                    if got.error is not None:
+                        self._skip(got.index, got.error)
+                    else:
+                        if got.prepared is not None:
+                            self._ahead.install(got.frame, got.prepared)
+                        self._process(got.frame, got.semantic)
+                    index = got.index
+                    del got  # the frame may be freed as soon as the stages let go of it
+                    frame_ms = (time.perf_counter() - t_frame) * 1000.0
+                    self.timer.add("frame_total", frame_ms, (time.thread_time() - c_frame) * 1000.0)
+                    if self.records and self.records[-1].index == index:
+                        self.records[-1].ms = frame_ms
+                    self.next_index = index + 1
+                    self.elapsed_s = time.perf_counter() - start
+                    if bar is not None:
+                        bar.update(1)
+                        bar.set_postfix_str(self._status_text(), refresh=False)
+                    if self.next_index % self.cfg.run.checkpoint_every == 0 and self.next_index < n:
+                        self._write_checkpoint()
+                    if ctrl_c.requested and reads:
+                        raise KeyboardInterrupt
+            except BaseException:
+                self._stop_after(clean=not ctrl_c.forced, executor=executor)
+                raise
+            finally:
+                if bar is not None:
+                    bar.close()
         executor.shutdown(wait=True)
         self._sync_keyframe_work()
         self._shutdown_keyframe_thread()
@@ -268,6 +413,32 @@ class Pipeline:
         summary = self._finish(n)
         write_marker(self.out, "complete", next_frame=self.next_index, summary=summary)
         return summary
+
+    def _stop_after(self, clean: bool, executor) -> None:
+        """Leave an interrupted or failed run resumable: finish the keyframe jobs already queued,
+        checkpoint what is consistent, mark the run folder ``interrupted``.
+
+        An interruption (Ctrl-C, see _CtrlC; SystemExit) only stops the loop: the frames processed
+        so far are kept and the run resumes after them. Not checkpointed (the last checkpoint
+        stays): after an error inside a keyframe job (its stages are half-updated), after a
+        forced second Ctrl-C (``clean`` False), or when Ctrl-C comes again while saving.
+        """
+        executor.shutdown(wait=True, cancel_futures=True)
+        try:
+            try:
+                self._sync_keyframe_work()
+            except Exception:  # a keyframe job failed half-way: its stages cannot be checkpointed
+                self._kf_jobs.clear()
+            self._shutdown_keyframe_thread()
+            if self.next_index > 0 and clean and not self._job_failed:
+                self._write_checkpoint()
+        except KeyboardInterrupt:
+            log.warning("interrupted again while saving: the last checkpoint written is kept")
+            for job in self._kf_jobs:
+                job.cancel()
+            self._kf_jobs.clear()
+        finally:
+            write_marker(self.out, "interrupted", next_frame=self.next_index)
 
     def _shutdown_keyframe_thread(self) -> None:
         if self._kf_executor is not None:
@@ -378,15 +549,19 @@ class Pipeline:
         """Wait for the oldest pending keyframe jobs, in order, until ``keep`` are left, applying
         their optimised poses."""
         while len(self._kf_jobs) > keep:
-            job = self._kf_jobs.popleft()
+            job = self._kf_jobs[0]
             try:
                 poses = job.result()
-            except BaseException:
+            except BaseException as exc:
+                if not (job.done() and not job.cancelled() and job.exception() is exc):
+                    raise  # the WAIT was interrupted (Ctrl-C): the job runs on and stays queued
+                self._kf_jobs.popleft()
                 self._job_failed = True  # the stages may be half-updated: no checkpoint of them
                 for later in self._kf_jobs:  # they would run on the half-updated stages
                     later.cancel()
                 self._kf_jobs.clear()
                 raise
+            self._kf_jobs.popleft()
             self._apply_poses(poses)
 
     def _apply_poses(self, poses: dict) -> None:
@@ -483,11 +658,11 @@ class Pipeline:
         Preparations (pyramids, pixel selection) are cached: all candidates of a new keyframe share
         its own, and on a revisit the same old keyframes are candidates again and again.
         """
-        return self.tracker.odometry.track(self._prepared(kf_i), self._prepared(kf_j), T_i_j)
+        return self._refine_odometry.track(self._prepared(kf_i), self._prepared(kf_j), T_i_j)
 
     def _prepared(self, kf):
         """Odometry preparation of a keyframe, from a small cache."""
-        return self._refine_cache.get(kf.id, lambda: self.tracker.odometry.prepare(kf.frame, kf.mask))
+        return self._refine_cache.get(kf.id, lambda: self._refine_odometry.prepare(kf.frame, kf.mask))
 
     # ---- outputs ------------------------------------------------------------------------------
 
@@ -553,6 +728,7 @@ class Pipeline:
             # iSAM2 postpones some relinearisation between loops (relinearize_skip): settle it.
             with _Clock(self.timer, "backend"):
                 self._apply_poses(self.graph.finish())
+        self._release_for_finish()
         if self.map is not None:
             with _Clock(self.timer, "mapping_finalize"):
                 self.map.update_poses(self.keyframe_poses)
@@ -588,6 +764,23 @@ class Pipeline:
         write_report(self, summary, metrics)
         self._remove_checkpoint()
         return summary
+
+    def _release_for_finish(self) -> None:
+        """Let go of what the finish does not need before the map is extracted.
+
+        After the last keyframe job and the final settle, the loop detector (features, word
+        index, its keyframe images) and the cached keyframe preparations are dead weight, and the
+        map extraction at the very end of a long run is where its peak memory is (0.29 GB above
+        the last frame's, 10,000 frames). ``store_stats`` keeps the image stores' figures.
+        """
+        for name, owner, attr in (("loops", self.loops, "_images"), ("mapping", self.map, "_store")):
+            store = getattr(owner, attr, None)
+            if store is not None:
+                self.store_stats[name] = (store.memory_bytes, store.disk_bytes, len(store.memory), len(store.disk))
+        self.loops = None
+        self._refine_cache.clear()
+        gc.collect()
+        _return_free_memory()
 
     def _metrics(self) -> dict | None:
         gt = self.seq.groundtruth
@@ -682,6 +875,8 @@ class Pipeline:
         for name, stage in self._stages().items():
             if stage is not None:
                 stage.load_state_dict(state[name])
+        del state
+        self._checkpoints.release_unreferenced()
 
 
 def run_sequence(sequence_path: str, out_dir: str, cfg: DynSlamConfig, max_frames: int | None = None,

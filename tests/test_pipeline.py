@@ -323,3 +323,88 @@ def test_depth_outside_the_input_range_is_cleared():
     assert out.depth.dtype == np.float32
     np.testing.assert_array_equal(out.depth, expected)
     np.testing.assert_array_equal(frame.depth, depth)  # the input frame is not modified (NaN == NaN here)
+
+
+def test_ctrl_c_stops_after_the_frame_and_resumes_to_the_same_trajectory(room, tmp_path, monkeypatch):
+    """A real SIGINT in the middle of a frame: that frame is finished, a checkpoint is written
+    (not only the periodic one: 27 frames are kept, the last periodic checkpoint had 20) and
+    --resume gives the uninterrupted run's trajectory."""
+    overrides = ["masking.mode=motion", "run.checkpoint_every=10", "mapping.enabled=false"]
+    full = str(tmp_path / "full")
+    _run(room, full, overrides)
+    part = str(tmp_path / "part")
+    original = Pipeline._process
+
+    def interrupted(self, frame, semantic):
+        if frame.index == 26:
+            os.kill(os.getpid(), signal.SIGINT)  # delivered while this frame is being processed
+        return original(self, frame, semantic)
+
+    monkeypatch.setattr(Pipeline, "_process", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        _run(room, part, overrides)
+    monkeypatch.setattr(Pipeline, "_process", original)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    marker = json.load(open(os.path.join(part, "run.json")))
+    assert marker["status"] == "interrupted" and marker["next_frame"] == 27
+    assert len(read_trajectory(os.path.join(part, "trajectory.txt"))) == 27
+    run_sequence(room, part, load_config(None, FAST + overrides), resume=True)
+    a = read_trajectory(os.path.join(full, "trajectory.txt"))
+    b = read_trajectory(os.path.join(part, "trajectory.txt"))
+    assert len(a) == len(b) == 48
+    np.testing.assert_allclose(b.poses, a.poses, atol=1e-9, rtol=0)
+
+
+def test_interrupted_wait_for_a_keyframe_job_is_not_a_failed_job():
+    """KeyboardInterrupt while tracking waits for a keyframe job leaves the job queued (it runs
+    on and its poses are applied later), so the run can still be checkpointed; a job that
+    raised is a failure (no checkpoint of half-updated stages)."""
+    from collections import deque
+    from concurrent.futures import Future
+    from types import SimpleNamespace
+
+    class Waiting(Future):
+        def result(self, timeout=None):
+            raise KeyboardInterrupt  # what Ctrl-C does to the main thread's wait
+
+    applied = []
+    holder = SimpleNamespace(_kf_jobs=deque([Waiting()]), _job_failed=False)
+    holder._apply_poses = applied.append
+    with pytest.raises(KeyboardInterrupt):
+        Pipeline._sync_keyframe_work(holder)
+    assert not holder._job_failed and len(holder._kf_jobs) == 1
+    done = Future()
+    done.set_result({0: np.eye(4)})
+    holder._kf_jobs = deque([done])
+    Pipeline._sync_keyframe_work(holder)
+    assert len(applied) == 1 and not holder._kf_jobs
+    failed = Future()
+    failed.set_exception(RuntimeError("stage exploded"))
+    holder._kf_jobs = deque([failed, Future()])
+    with pytest.raises(RuntimeError):
+        Pipeline._sync_keyframe_work(holder)
+    assert holder._job_failed and not holder._kf_jobs
+
+
+def test_prepare_ahead_gives_the_trackers_own_preparation(room):
+    """The reader thread's frame-only preparation (run.prepare_ahead) is bit-identical to the one
+    the tracker's odometry makes itself, and once installed the tracker uses it."""
+    from dynslam.pipeline import _PrepareAhead
+    from dynslam.tracking import Tracker
+
+    cfg = load_config(None, FAST)
+    seq = open_sequence(room, cfg)
+    tracker = Tracker(cfg, seq.intrinsics)
+    ahead = _PrepareAhead(tracker, cfg, seq.intrinsics)
+    assert ahead.available and ahead._own is not tracker.odometry
+    frame = seq.frame(5)
+    parts = ahead.compute(frame)
+    own = tracker.odometry._unmasked(seq.frame(5))
+    assert len(parts) == len(own) == cfg.odometry.levels
+    for a, b in zip(parts, own):
+        for x, y in zip(a[1:], b[1:]):
+            assert x.dtype == y.dtype and np.array_equal(x, y)
+    ahead.install(frame, parts)
+    assert tracker.odometry._unmasked(frame) is parts
+    off = _PrepareAhead(tracker, load_config(None, FAST + ["run.prepare_ahead=false"]), seq.intrinsics)
+    assert not off.available

@@ -170,12 +170,16 @@ def run_measured(seq_path: str, out_dir: str, cfg, max_frames: int | None = None
     Returns dict: summary (the pipeline's), frame_ms (end-to-end ms per frame), frame_cpu_ms (main
     thread CPU ms per frame), cpu_ms_per_frame (whole process, all threads, run only: the stages are
     built before it starts), frame_total_ms (the pipeline's per-frame processing time), samples (N x 4: s, frames, rss bytes, load),
-    peak_rss_bytes (max of sampled RSS and ru_maxrss), wall_s, stages (timings.json stages).
+    peak_rss_bytes (max of sampled RSS and ru_maxrss), wall_s (run only: the loop and the finish),
+    startup_s / startup_cpu_s (opening the sequence and building the stages: models, Open3D import),
+    stages (timings.json stages).
     """
     from dynslam.pipeline import Pipeline, StageTimer, open_sequence
 
+    t_build, c_build = time.perf_counter(), _process_cpu_s()
     seq = open_sequence(seq_path, cfg)
     pipeline = Pipeline(cfg, seq, out_dir, progress=progress)
+    startup = (time.perf_counter() - t_build, _process_cpu_s() - c_build)  # stages built, models loaded
     stamps: list[float] = []
     cpu_stamps: list[float] = []
     pipeline.timer = _stamping_timer(StageTimer, stamps, cpu_stamps)
@@ -203,18 +207,16 @@ def run_measured(seq_path: str, out_dir: str, cfg, max_frames: int | None = None
     ru_max = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # kB on Linux
     with open(os.path.join(out_dir, "timings.json"), encoding="utf-8") as fh:
         stages = json.load(fh)["stages"]
-    stores = {}  # the keyframe image stores (dynslam.cache.SpillStore) at the end of the run
-    for name, owner, attr in (("loops", pipeline.loops, "_images"), ("mapping", pipeline.map, "_store")):
-        store = getattr(owner, attr, None)
-        if store is not None:
-            stores[name] = (store.memory_bytes, store.disk_bytes, len(store.memory), len(store.disk))
+    # The keyframe image stores (dynslam.cache.SpillStore) at the end of the run, as the pipeline
+    # recorded them before releasing the loop detector for the finish.
+    stores = dict(getattr(pipeline, "store_stats", {}))
     return {"summary": summary, "frame_ms": np.diff(t) * 1000.0,
             "frame_cpu_ms": np.diff(np.array([cpu_start] + cpu_stamps)) * 1000.0,
             "cpu_ms_per_frame": proc_cpu * 1000.0 / max(summary["frames"], 1),
             "frame_total_ms": np.asarray(pipeline.timer.samples.get("frame_total", []), float),
             "samples": samples, "peak_rss_bytes": int(max(samples[:, 2].max(initial=0), ru_max)),
             "peak_rss_sampled_bytes": int(samples[:, 2].max(initial=0)), "wall_s": wall, "stages": stages,
-            "stores": stores}
+            "stores": stores, "startup_s": startup[0], "startup_cpu_s": startup[1]}
 
 
 def _process_cpu_s() -> float:
