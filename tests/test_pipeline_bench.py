@@ -6,6 +6,7 @@ import importlib.util
 import pathlib
 import sys
 
+import numpy as np
 import pytest
 
 TOOLS = pathlib.Path(__file__).resolve().parents[1] / "tools"
@@ -34,3 +35,15 @@ def test_thread_cpu_sums_each_threads_stages_per_frame():
     assert t["end"] == pytest.approx(5.0)
     rows = {r[0]: r for r in bp.stage_shares(stages, 100)}
     assert rows["loops"][5] == pytest.approx(10.0) and rows["loops"][2] == pytest.approx(40.0)
+
+
+def test_steady_fps_leaves_out_the_first_frames_and_the_finish():
+    """Steady-state frames/s counts only the per-frame loop after the warm-up frames: a slow
+    first frame (models, numba) changes nothing; the finish is not in frame_ms at all."""
+    bp = _bench_pipeline()
+    frame_ms = np.full(101, 40.0)
+    frame_ms[0] = 3000.0
+    assert bp.steady_fps({"frame_ms": frame_ms}, skip=20) == pytest.approx(25.0)
+    frame_ms[30:] = 50.0  # 10 frames at 40 ms, 71 at 50 ms after the skip
+    assert bp.steady_fps({"frame_ms": frame_ms}, skip=20) == pytest.approx(1000.0 * 80 / (9 * 40 + 71 * 50))
+    assert np.isnan(bp.steady_fps({"frame_ms": np.full(10, 40.0)}, skip=20))

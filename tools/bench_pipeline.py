@@ -47,7 +47,7 @@ def semantic_overrides(root: str) -> list[str]:
 
 
 # Which thread runs each stage (dynslam.pipeline): the rest run on the main thread, inside frame_total.
-READER_STAGES = ("read", "detect+semantic_mask")
+READER_STAGES = ("read", "detect+semantic_mask", "prepare_ahead")
 KEYFRAME_STAGES = ("backend", "loops", "mapping", "relocalise", "local_constraints")
 
 
@@ -55,8 +55,8 @@ def stage_shares(stages: dict, frames: int) -> list[tuple[str, float, float, int
     """(stage, mean ms, ms per frame, count, share of frame_total, CPU ms per frame) by ms per frame.
 
     ms per frame = mean * count / frames (a stage run per keyframe costs its mean times the
-    keyframe rate). 'read' and 'detect+semantic_mask' run in the reader thread, beside the loop;
-    frame_total is the main thread's per-frame work; the share is relative to it (with
+    keyframe rate). 'read', 'detect+semantic_mask' and 'prepare_ahead' run in the reader thread,
+    beside the loop; frame_total is the main thread's per-frame work; the share is relative to it (with
     run.async_keyframes, backend/loops/mapping run in a keyframe thread too, beside the loop).
     CPU ms per frame: the same with the CPU time of the thread that ran the stage (nan if the
     stage has none).
@@ -74,7 +74,8 @@ def thread_cpu(stages: dict, frames: int) -> dict:
     """CPU ms per frame of each pipeline thread, from the stages' own CPU times.
 
     main = frame_total (the per-frame loop, keyframe_wait included: waiting costs no CPU);
-    reader = read + detection; keyframes = back end, loops, map (per keyframe, amortised);
+    reader = read + detection + the frame-only odometry preparation (run.prepare_ahead);
+    keyframes = back end, loops, map (per keyframe, amortised);
     end = the once-per-run finish (final back-end settle, map extraction, report), amortised.
     """
     def cpu(names):
@@ -171,10 +172,20 @@ def main(argv=None) -> int:
     return 0
 
 
+def steady_fps(d: dict, skip: int = 20) -> float:
+    """Frames/s of the per-frame loop alone: frame completions ``skip`` .. last (no start-up, no
+    warm-up of the first frames, no finish). "frames/s (wall)" is the run (loop + finish, the
+    stages built before); "end to end" adds the start-up (models, Open3D import) as a user sees."""
+    ends = np.cumsum(d["frame_ms"])
+    if ends.size <= skip + 1:
+        return float("nan")
+    return 1000.0 * (ends.size - 1 - skip) / (ends[-1] - ends[skip])
+
+
 def markdown_tables(rows, stage_tables, peer_method: str = "point2plane") -> str:
-    out = ["| seed | system | frames | frames/s (wall) | CPU ms/frame | main / other threads CPU ms | "
-           "CPU-bound frames/s (est.) | ATE rmse (m) | load avg (1 min) |",
-           "|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
+    out = ["| seed | system | frames | frames/s (wall) | steady / end-to-end frames/s | CPU ms/frame | "
+           "main / other threads CPU ms | CPU-bound frames/s (est.) | ATE rmse (m) | load avg (1 min) |",
+           "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     ratios = []
     for seed, d, peers in rows:
         s = d["summary"]
@@ -183,15 +194,16 @@ def markdown_tables(rows, stage_tables, peer_method: str = "point2plane") -> str
         other = d["cpu_ms_per_frame"] - main_cpu
         fps = n / d["wall_s"]
         load = d["samples"][:, 3]
+        steady, e2e = steady_fps(d), n / (d["wall_s"] + d.get("startup_s", 0.0))
         out.append(f"| {seed} | dynslam (semantic+motion, detector every frame) | {n} | {fps:.2f} | "
-                   f"{d['cpu_ms_per_frame']:.0f} | {main_cpu:.0f} / {other:.0f} | {1000.0 / max(main_cpu, other):.1f} | "
+                   f"{steady:.2f} / {e2e:.2f} | {d['cpu_ms_per_frame']:.0f} | {main_cpu:.0f} / {other:.0f} | {1000.0 / max(main_cpu, other):.1f} | "
                    f"{s.get('ate_rmse', float('nan')):.4f} | {load.mean():.1f} |")
         for masks, p in peers.items():
             pf = p["frames"] / p["wall_s"]
             label = (f"Open3D f2f {peer_method} odometry + TSDF, "
                      + ("unmasked" if masks == "none" else "true masks (reference)"))
             pcpu = float(p["ms"]["cpu"].mean())
-            out.append(f"| {seed} | {label} | {p['frames']} | {pf:.2f} | {pcpu:.0f} | - | {1000.0 / pcpu:.1f} | "
+            out.append(f"| {seed} | {label} | {p['frames']} | {pf:.2f} | - | {pcpu:.0f} | - | {1000.0 / pcpu:.1f} | "
                        f"{p['ate']:.4f} | {np.mean(p['load']):.1f} |")
             if masks == "none":
                 ratios.append((seed, fps / pf, d["cpu_ms_per_frame"] / pcpu, s.get("ate_rmse", np.nan) / p["ate"]))
@@ -202,7 +214,8 @@ def markdown_tables(rows, stage_tables, peer_method: str = "point2plane") -> str
     for seed, d in stage_tables:
         n = d["summary"]["frames"]
         out += ["", f"dynslam stages, seed {seed} ({n} frames, {d['summary']['keyframes']} keyframes, "
-                    f"{d['summary']['loops']} loops; read and detect+semantic_mask run in the reader thread, and "
+                    f"{d['summary']['loops']} loops; read, detect+semantic_mask and prepare_ahead run in the reader "
+                    "thread, and "
                     "with run.async_keyframes backend, loops and mapping in the keyframe thread):", "",
                 "| stage | mean ms (wall) | ms per frame (wall) | CPU ms per frame | count | "
                 "share of main-thread frame_total (wall) |",
