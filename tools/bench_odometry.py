@@ -38,7 +38,9 @@ def _parse(argv):
     p.add_argument("--methods", default="dvo,open3d-p2plane,open3d-intensity,open3d-hybrid",
                    help="comma-separated odometry methods")
     p.add_argument("--modes", default="tracker,f2f",
-                   help="tracker = frame-to-keyframe Tracker; f2f = chained frame to frame (no keyframes)")
+                   help="tracker = frame-to-keyframe Tracker; tracker+smooth = the same, then the end-of-run "
+                        "smoother (dynslam.smoothing, config smoothing.*, no back end); f2f = chained frame to frame "
+                        "(no keyframes)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
     p.add_argument("--config", default=None, help="YAML config file")
     p.add_argument("--threads", type=int, default=1, help="OMP / OpenCV threads (default 1, as in tests)")
@@ -61,7 +63,8 @@ def _run(method: str, mode: str, cfg, frames, intrinsics):
     cfg = copy.deepcopy(cfg)
     cfg.odometry.method = method
     poses, times, cpu, nkf, nlost, iters = [], [], [], 0, 0, 0
-    if mode == "tracker":
+    smooth_cpu_ms = float("nan")
+    if mode in ("tracker", "tracker+smooth"):
         tracker = Tracker(cfg, intrinsics)
         for f in frames:
             t0, c0 = time.perf_counter(), time.thread_time()
@@ -73,6 +76,16 @@ def _run(method: str, mode: str, cfg, frames, intrinsics):
             poses.append(step.T_world_cam)
             nkf += step.new_keyframe is not None
             nlost += step.lost
+        if mode == "tracker+smooth":
+            from dynslam.smoothing import smooth_run
+            from dynslam.types import Trajectory
+
+            c0 = time.thread_time()
+            raw = Trajectory(np.array([f.timestamp for f in frames]), np.array(poses), "tracker")
+            smoothed, _ = smooth_run(raw, [f.index for f in frames], tracker.keyframe_poses(),
+                                     tracker.keyframe_frames(), tracker.measurements(), cfg.smoothing)
+            smooth_cpu_ms = 1e3 * (time.thread_time() - c0)
+            poses = list(smoothed.poses)
     else:
         odo = make_odometry(cfg.odometry, intrinsics, (cfg.input.min_depth, cfg.input.max_depth))
         prev, T, vel = None, np.eye(4), np.eye(4)
@@ -91,7 +104,7 @@ def _run(method: str, mode: str, cfg, frames, intrinsics):
             prev = cur
     ms = 1e3 * float(np.mean(times[1:])) if len(times) > 1 else float("nan")
     cpu_ms = 1e3 * float(np.mean(cpu[1:])) if len(cpu) > 1 else float("nan")
-    return np.array(poses), ms, cpu_ms, nkf, nlost, iters / max(len(frames) - 1, 1)
+    return np.array(poses), ms, cpu_ms, nkf, nlost, iters / max(len(frames) - 1, 1), smooth_cpu_ms
 
 
 def _pipeline(args, cfg) -> int:
@@ -167,10 +180,12 @@ def main(argv=None) -> int:
     # Warm-up: load the compiled dvo kernel (numba cache) outside the timed runs.
     _run("dvo", "f2f", cfg, frames[:2], seq.intrinsics)
 
-    rows = []
+    rows, smoothing_cpu = [], []
     for method in [m.strip() for m in args.methods.split(",") if m.strip()]:
         for mode in [m.strip() for m in args.modes.split(",") if m.strip()]:
-            poses, ms, cpu_ms, nkf, nlost, it = _run(method, mode, cfg, frames, seq.intrinsics)
+            poses, ms, cpu_ms, nkf, nlost, it, smooth_ms = _run(method, mode, cfg, frames, seq.intrinsics)
+            if smooth_ms == smooth_ms:
+                smoothing_cpu.append(f"{method} {mode}: {smooth_ms:.0f} ms")
             est = Trajectory(stamps, poses, f"{method}-{mode}")
             a = ate(gt, est, align="se3")
             r = rpe(gt, est, delta=1, delta_unit="frames")
@@ -191,11 +206,13 @@ def main(argv=None) -> int:
         ratio = ref_ms / cpu_ms if cpu_ms == cpu_ms and ref_ms == ref_ms else float("nan")
         its = f"{it:.1f}" if method == "dvo" else "-"
         print(f"| {method} | {mode} | {a:.4f} | {r:.4f} | {rd:.3f} | {ms:.1f} | {cpu_ms:.1f} | {ratio:.2f} | {its} | "
-              f"{nkf if mode == 'tracker' else '-'} | {nlost} |")
+              f"{nkf if mode.startswith('tracker') else '-'} | {nlost} |")
     print()
     print(f"x Open3D speed = median Open3D CPU ms/frame in this run ({ref_ms:.1f} ms) / this row's CPU ms/frame "
           f"(> 1 is faster). Load average at the end: {', '.join(f'{x:.1f}' for x in os.getloadavg())} "
           "(2 shared cores: wall times are pessimistic).")
+    if smoothing_cpu:
+        print(f"End-of-run smoothing (once, not in the per-frame times), CPU: {'; '.join(smoothing_cpu)}.")
     return 0
 
 
