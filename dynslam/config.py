@@ -103,6 +103,8 @@ class MaskingConfig:
                                       "times its area", min=1.0)
     motion_confirm: bool = _f(True, "a moving region that touches neither the semantic mask nor an earlier "
                                     "region joins the final mask only when seen again in the next frame")
+    motion_pending_frames: int = _f(1, "a moving region not yet confirmed waits this many frames without new "
+                                       "evidence for its second sighting (0 = the next frame only)", min=0, max=5)
     carry_frames: int = _f(10, "a tracked region with no new evidence (motion or a detection) lives at most this "
                               "many frames (and a region is carried, warped, at most this long on frames the "
                               "motion check does not see)", min=0)

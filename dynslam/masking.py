@@ -59,8 +59,8 @@ left it; four things give the whole mover (all at ``motion_scale``):
    colour models: it stops a person's region at the desk they stand at, at the same depth.
 4. life: a region with evidence this frame is young; a track without evidence ages and dies after
    ``carry_frames``; a moving region that touches neither a detection nor a track is confirmed
-   only when seen again next frame (``motion_confirm``; the residue of one bad pose does not
-   persist). Regions come back to full resolution with their boundary re-fitted to the
+   only when seen again within ``motion_pending_frames`` + 1 frames (``motion_confirm``; the residue
+   of one bad pose does not persist). Regions come back to full resolution with their boundary re-fitted to the
    full-resolution depth (``motion_refine_tolerance``).
 
 Temporal carry (``combine``). After ``motion`` the confirmed regions are the final mask, and the
@@ -86,7 +86,8 @@ from dynslam.types import CameraIntrinsics, Detection, RGBDFrame
 
 MODES = ("none", "semantic", "motion", "semantic+motion")
 _POSES_KEPT = 1000  # camera poses remembered (to place the keyframe in the motion check)
-_PENDING = 255  # age of a moving region not yet confirmed (seen once, supported by nothing else)
+_PENDING = 255  # age of a moving region not yet confirmed (seen once, supported by nothing else);
+# 254, 253, ...: the same, carried that many frames without new evidence (motion_pending_frames)
 
 
 @dataclass(frozen=True)
@@ -349,15 +350,17 @@ class Masker:
         return z_near
 
     def _front_residual(self, z: np.ndarray, z_near: np.ndarray, T_dst_src: np.ndarray,
-                        exclude_dst: np.ndarray | None, xy: tuple[np.ndarray, np.ndarray] | None = None):
+                        exclude_dst: np.ndarray | None, xy: tuple[np.ndarray, np.ndarray] | None = None,
+                        movers_src: np.ndarray | None = None):
         """How far each source pixel's point lies in FRONT of the destination view's surface.
 
         z: source depth, z_near: the destination's ``_near_depth``, both at the motion resolution;
-        xy: the source points' X and Y (``_rays_small`` * z) when already computed. Returns
-        (residual, threshold, valid, masked, u, v): residual = destination depth - the point's depth
-        there (positive = in front), the per-pixel threshold, which pixels could be compared, which
-        of those land on ``exclude_dst`` (the view's own mask), and where they land in the
-        destination image. The robust scale comes from the unmasked comparisons only.
+        xy: the source points' X and Y (``_rays_small`` * z) when already computed; movers_src: source
+        pixels already known to move (tracks, detections). Returns (residual, threshold, valid,
+        masked, u, v): residual = destination depth - the point's depth there (positive = in front),
+        the per-pixel threshold, which pixels could be compared, which of those land on
+        ``exclude_dst`` (the view's own mask), and where they land in the destination image. The
+        robust scale comes from the unmasked comparisons of pixels not known to move only.
         """
         cfg = self.cfg
         c = self._small_cam
@@ -382,11 +385,16 @@ class Masker:
         r = np.where(valid, np.where(valid, d_meas, 0.0) - Zr, 0.0)
         thr = cfg.motion_depth_threshold + cfg.motion_depth_quadratic * Zr * Zr
         free = valid & ~masked
+        if movers_src is not None:
+            free = free & ~movers_src
         if cfg.motion_mad_factor > 0 and np.count_nonzero(free) > 100:
             # Residuals must stay large RELATIVE to the frame's: when the first pose estimate is
             # off, static pixels have large residuals too, and the threshold rises with them
             # (robust scale: 1.4826 x the median absolute residual, Hampel 1974; from every
-            # other row and column, which is plenty for a median and 4x cheaper).
+            # other row and column, which is plenty for a median and 4x cheaper). The known
+            # movers are left out: a person covering a fifth of the image, whose residuals are
+            # large by nature, raised the threshold over the rest of him (synth people s4: the
+            # person was lost for 8 frames under a first pose 3 mm / 0.4 deg off).
             rv = r[::2, ::2][free[::2, ::2]]
             if rv.size > 25:
                 scale = 1.4826 * float(np.median(np.abs(rv - np.median(rv))))
@@ -476,8 +484,14 @@ class Masker:
         agree = np.zeros((h, w), bool)
         score = np.zeros((h, w), np.float32)  # residual / threshold, the largest over the views
         xy = (self._rays_small[..., 0] * z, self._rays_small[..., 1] * z)
+        track_seed, track_age = self._track_prior(z, T_world_cur)
+        known_small = None
+        if known_mask is not None:
+            known_small = self._small(known_mask.view(np.uint8), nearest=True).astype(bool)
+        movers = track_seed if known_small is None else (track_seed | known_small)
         for z_v, g_v, mask_v, T_v_cur in views:
-            r, thr, valid, masked, u, v = self._front_residual(z, z_v, T_v_cur, mask_v, xy)
+            r, thr, valid, masked, u, v = self._front_residual(z, z_v, T_v_cur, mask_v, xy,
+                                                               movers if movers.any() else None)
             free = valid & ~masked
             dI = np.abs(g - g_v[v, u]) if g_v is not None else np.full((h, w), np.inf, np.float32)
             hit = r > thr
@@ -515,9 +529,8 @@ class Masker:
             motion_seed |= sel
         free = (z > 0) & ~static
         sem_seed = np.zeros((h, w), bool)
-        if known_mask is not None:
-            sem_seed = self._small(known_mask.view(np.uint8), nearest=True).astype(bool) & free
-        track_seed, track_age = self._track_prior(z, T_world_cur)
+        if known_small is not None:
+            sem_seed = known_small & free
         track_seed &= free
         # Colour: a track follows only pixels coloured like the movers, not like the static scene.
         colour = self._colour_gate(rgb_s, motion_seed | sem_seed, static)
@@ -659,16 +672,24 @@ class Masker:
             evidence = (motion_seed & seed).any() or (sem_seed & seed).any()
             prior = track_age[seed & track_seed]
             prior_age = int(prior.min()) if prior.size else _PENDING
+            pending_last = _PENDING - int(cfg.motion_pending_frames)  # oldest pending age
             if evidence:
                 a = 0
-            elif prior_age == _PENDING:
-                continue  # a warped pending region not seen again
+            elif prior_age >= pending_last:
+                if prior_age == pending_last:
+                    continue  # a warped pending region not seen again
+                # A pending region without new evidence waits (still pending) for a sighting:
+                # the flags on a mover entering the view come and go from frame to frame.
+                new = grown & ~region
+                region |= grown
+                age[new] = prior_age - 1
+                continue
             else:
                 a = prior_age + 1
                 if a > cfg.carry_frames:
                     continue  # no evidence for too long: the track dies
             # Confirmed: detected, continuing a confirmed track, or a moving region seen twice.
-            ok = (sem_seed & seed).any() or prior_age < _PENDING
+            ok = (sem_seed & seed).any() or prior_age < pending_last
             if not ok and (motion_seed & seed).any():
                 ok = (not cfg.motion_confirm) or (track_seed & seed).any()
             new = grown & ~region
