@@ -409,3 +409,55 @@ def test_second_motion_check_of_a_frame_replaces_the_first(box_texture):
     assert np.array_equal(outs[0][0], outs[1][0])
     assert outs[0][0].any()
     np.testing.assert_allclose(outs[0][1], outs[1][1])
+
+
+def test_robust_scale_leaves_out_the_known_movers(data):
+    # A static plane at 1 m (1 cm depth noise) seen again from the same pose, and a mover over 40 %
+    # of the image 10-50 cm in front of it. The threshold must be the fixed one of the static
+    # plane (4 cm + 1 cm/m^2 * z^2 = 5 cm), as it is when the mover is known; counting the mover's
+    # own residuals in the robust scale raises it over the mover.
+    seq, _, _, _ = data
+    masker = make_masker(seq, mode="motion")
+    h, w = masker._small_shape
+    rng = np.random.default_rng(5)
+    view = np.full((h, w), 1.0, np.float32)
+    z = (view + rng.normal(0.0, 0.01, (h, w))).astype(np.float32)
+    mover = np.zeros((h, w), bool)
+    mover[:, : int(0.4 * w)] = True
+    z[mover] = (1.0 - rng.uniform(0.1, 0.5, int(mover.sum()))).astype(np.float32)
+    z_near = masker._near_depth(view)
+    _, thr_known, valid, *_ = masker._front_residual(z, z_near, np.eye(4), None, None, mover)
+    _, thr_blind, *_ = masker._front_residual(z, z_near, np.eye(4), None)
+    expected = masker.cfg.motion_depth_threshold + masker.cfg.motion_depth_quadratic * z * z
+    assert valid[~mover].all()
+    np.testing.assert_allclose(thr_known[~mover], expected[~mover], rtol=1e-5)
+    assert np.median(thr_blind[~mover]) > 1.5 * np.median(expected[~mover])
+
+
+def test_unconfirmed_region_waits_pending_frames_for_its_second_sighting(data):
+    # A box 30 cm in front of a wall, flagged as moving on frames 1 and 3 but not on frame 2:
+    # with motion_pending_frames=1 it waits (pending, not in the final mask) through frame 2 and
+    # is confirmed on frame 3; with 0 it is dropped on frame 2 and pending again on frame 3.
+    seq, _, _, _ = data
+    for pending, confirmed_on_3 in ((1, True), (0, False)):
+        masker = make_masker(seq, mode="motion", motion_pending_frames=pending)
+        h, w = masker._small_shape
+        z = np.full((h, w), 1.2, np.float32)
+        box = np.zeros((h, w), bool)
+        box[30:70, 40:80] = True
+        z[box] = 0.9
+        none = np.zeros((h, w), bool)
+        static, colour = none, np.ones((h, w), np.float32)
+        fresh = np.full((h, w), 255, np.uint8)
+        region, age, confirmed = masker._regions(z, static, colour, box, none, none, fresh)
+        assert (region == box).all() and not confirmed.any() and (age[box] == 255).all()
+        region, age2, confirmed = masker._regions(z, static, colour, none, none, box, age)
+        assert not confirmed.any()
+        if pending:
+            assert (region == box).all() and (age2[box] == 254).all()
+        else:
+            assert not region.any()
+            age2 = fresh
+        region, _, confirmed = masker._regions(z, static, colour, box, none, box if pending else none, age2)
+        assert (region == box).all()
+        assert (confirmed == box).all() if confirmed_on_3 else not confirmed.any()
