@@ -233,6 +233,12 @@ class LoopConfig:
     max_drift_rotation_deg_per_m: float = _f(2.0, "a loop may correct the relative rotation by at most this per "
                                              "metre travelled ...", min=0.0)
     max_drift_rotation_offset_deg: float = _f(10.0, "... plus this (deg)", min=0.0)
+    change_mask: bool = _f(True, "before the dense refinement of a loop, pixels of either keyframe that see something in "
+                           "front of the surface the other one saw there (under the RANSAC pose: a mover that has "
+                           "left) are masked too")
+    change_tolerance: float = _f(0.05, "... nearer by more than this (m) ...", min=0.0)
+    change_relative: float = _f(0.02, "... plus this fraction of the depth", min=0.0)
+    change_dilate_px: int = _f(3, "... and the pixels found are dilated by this many pixels", min=0)
     seed: int = _f(0, "seed of vocabulary training and RANSAC (runs are reproducible)", min=0)
     store_memory_mb: float = _f(64.0, "compressed keyframe images kept in memory for the dense refinement of "
                                       "loop candidates (~0.4 MB each at 640x480); beyond this they go to a "

@@ -405,6 +405,44 @@ def point_information(points_j: np.ndarray, T_i_j: np.ndarray, sigma: float) -> 
     return H / sigma**2
 
 
+def changed_pixels(depth_i: np.ndarray, depth_j: np.ndarray, T_i_j: np.ndarray, cam: CameraIntrinsics,
+                   tolerance: float, relative: float, mask_j: np.ndarray | None = None) -> np.ndarray:
+    """Pixels of view i that show something in front of the surface view j sees there.
+
+    View j's depth (its static pixels: ``mask_j`` False) is warped into view i with T_i_j (a
+    z-buffer keeps the nearest point per pixel); a pixel of i whose own depth is nearer than the
+    warped one by more than ``tolerance + relative * depth`` sees an object that was not there
+    when j was taken, through which j saw the scene behind: a mover that left. Between the two
+    ends of a loop, seconds or minutes apart, this finds the movers a keyframe's mask missed
+    (keyframe 0's mask has no earlier view to be made from). Occlusion edges of the static scene
+    flag a few pixels too; those are only static pixels left out of the alignment.
+    """
+    H, W = depth_i.shape
+    ok = depth_j > 0
+    if mask_j is not None:
+        ok &= ~np.asarray(mask_j, dtype=bool)
+    v, u = np.nonzero(ok)
+    if u.size == 0:
+        return np.zeros((H, W), bool)
+    z = depth_j[v, u].astype(np.float64)
+    X = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z])
+    Y = T_i_j[:3, :3] @ X + T_i_j[:3, 3:4]
+    front = Y[2] > 1e-6
+    Y = Y[:, front]
+    ui = np.rint(cam.fx * Y[0] / Y[2] + cam.cx).astype(np.int64)
+    vi = np.rint(cam.fy * Y[1] / Y[2] + cam.cy).astype(np.int64)
+    inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
+    ui, vi, zi = ui[inside], vi[inside], Y[2, inside]
+    warped = np.full(H * W, np.inf)
+    np.minimum.at(warped, vi * W + ui, zi)
+    warped = warped.reshape(H, W)
+    d = depth_i.astype(np.float64)
+    seen = np.isfinite(warped)
+    out = np.zeros((H, W), bool)
+    out[seen] = (d[seen] > 0) & (d[seen] < warped[seen] - (tolerance + relative * warped[seen]))
+    return out
+
+
 # ---- the detector ------------------------------------------------------------------------------
 
 class LoopDetector:
@@ -726,7 +764,8 @@ class LoopDetector:
             if why:
                 return None, why
         if refine is not None and feats_j is None and i in self._keyframes and j in self._keyframes:
-            est = refine(self._unpacked(i), self._unpacked(j), T)
+            kf_i, kf_j = self._change_masked(i, j, T)
+            est = refine(kf_i, kf_j, T)
             if not isinstance(est, OdometryEstimate) or not est.ok:
                 why = getattr(est, "reason", "") or "not ok"
                 return None, f"dense refinement failed ({why})"
@@ -742,6 +781,41 @@ class LoopDetector:
                 return None, why
         loop = LoopConstraint(i, j, T, info, n_in, self._times.get(i, 0.0), self._times.get(j, 0.0))
         return loop, ""
+
+    def _change_masked(self, i: int, j: int, T_i_j: np.ndarray) -> tuple[Keyframe, Keyframe]:
+        """Keyframes i and j for the dense refinement, their masks grown by what changed between them.
+
+        A keyframe's mask holds what the motion check saw when it was made; keyframe 0's has no
+        earlier view at all, and it is the older end of every loop that closes a first lap.
+        Under the RANSAC pose, a pixel that sees something in front of the surface the other
+        view saw there (``changed_pixels``) is masked for the alignment: a mover left in
+        keyframe 0 pulled the refined loop by 1-4 mm / 0.1 deg on synth room --loop seed 1
+        (0.3-0.8 mm with it, BENCHMARKS.md issue 6). A keyframe whose mask grew is handed on
+        with a negative id: its preparation differs from the stored
+        keyframe's, so a cache of preparations by id must not mix them up: keyframe i goes as
+        -1 - 2 n, keyframe j as -2 - 2 n, with n = i << 32 | j (a loop pair is verified once).
+        """
+        from dataclasses import replace
+
+        kf_i, kf_j = self._unpacked(i), self._unpacked(j)
+        cfg = self.cfg
+        if not cfg.change_mask:
+            return kf_i, kf_j
+        out = []
+        n = (int(i) << 32) | int(j)
+        for side, (kf, other, T) in enumerate(((kf_i, kf_j, T_i_j), (kf_j, kf_i, inverse(T_i_j)))):
+            changed = changed_pixels(kf.frame.depth, other.frame.depth, T, self.cam, cfg.change_tolerance,
+                                     cfg.change_relative, other.mask)
+            if cfg.change_dilate_px > 0 and changed.any():
+                k = 2 * cfg.change_dilate_px + 1
+                changed = cv2.dilate(changed.view(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+            old = np.zeros(changed.shape, bool) if kf.mask is None else np.asarray(kf.mask, dtype=bool)
+            grown = old | changed
+            if np.count_nonzero(grown) == np.count_nonzero(old):
+                out.append(kf)
+            else:
+                out.append(replace(kf, id=-1 - side - 2 * n, mask=grown))
+        return out[0], out[1]
 
     def _ransac_budget(self) -> int:
         """Most RANSAC hypotheses worth drawing: enough to find an all-inlier sample of 3 with

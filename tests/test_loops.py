@@ -8,7 +8,8 @@ import pytest
 
 from dynslam.config import LoopConfig
 from dynslam.geometry import inverse, rotation_angle, se3_exp, transform_points
-from dynslam.loops import InvertedIndex, LoopDetector, LoopError, Vocabulary, point_information, ransac_rigid
+from dynslam.loops import (InvertedIndex, LoopDetector, LoopError, Vocabulary, changed_pixels, point_information,
+                           ransac_rigid)
 from dynslam.types import Keyframe, OdometryEstimate
 
 
@@ -321,3 +322,36 @@ def test_stored_features_are_compact_and_reproduce_points_exactly(rpy_keyframes)
     # Features that are not the back-projection of their pixels (synthetic ones) are kept as given.
     odd = _Features(feats.desc, feats.points + 1e-9, feats.pixels)
     assert _StoredFeatures.stored(odd, det.cam) is odd
+
+
+def test_change_mask_finds_a_mover_that_left(rpy_keyframes):
+    """A box pasted into keyframe i's depth 40 % nearer than the scene (a mover that left before
+    keyframe j): under the ground-truth pose the depth check finds it, and little else; the dense
+    refinement then gets keyframe i with the box masked, under ids of its own (so a cache of
+    preparations by keyframe id cannot hand back the unmasked one)."""
+    from dataclasses import replace
+
+    seq, kfs = rpy_keyframes
+    cam = _cam(rpy_keyframes)
+    for a, b in ((0, 2), (20, 22)):  # frames 0-6 and 60-66
+        ki, kj = kfs[a], kfs[b]
+        depth = ki.frame.depth.copy()
+        box = np.zeros(depth.shape, bool)
+        box[200:300, 250:400] = True
+        box &= depth > 0
+        depth[box] *= 0.6
+        moved = replace(ki, id=0, frame=replace(ki.frame, depth=depth))
+        T = inverse(ki.T_world_cam) @ kj.T_world_cam
+        found = changed_pixels(depth, kj.frame.depth, T, cam, 0.05, 0.02)
+        assert (found & box).sum() >= 0.9 * box.sum()
+        assert (found & ~box).sum() <= 0.03 * found.size  # occlusion edges, depth noise, lens distortion
+        det = LoopDetector(LoopConfig(enabled=False), cam)
+        det.add_keyframe(moved)
+        det.add_keyframe(replace(kj, id=1))
+        mi, mj = det._change_masked(0, 1, T)
+        assert (mi.id, mj.id) == (-1 - 2 * 1, -2 - 2 * 1)
+        assert (mi.mask & box).sum() >= 0.9 * box.sum()
+        off = LoopDetector(LoopConfig(enabled=False, change_mask=False), cam)
+        off.add_keyframe(moved)
+        off.add_keyframe(replace(kj, id=1))
+        assert [k.id for k in off._change_masked(0, 1, T)] == [0, 1]

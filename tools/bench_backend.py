@@ -11,7 +11,9 @@ Parts (--part, default all):
           simulated drifting odometry between keyframes (isolates the back end and loops).
   run     the whole pipeline (`dynslam run`, map off) on rendered sequences with loops on and
           off: ATE ratio, loops accepted, false loops (> 0.2 m or 10 deg from the ground-truth
-          relative pose), loops/backend stage cost. Each run is a subprocess of this python, so
+          relative pose), loops/backend stage cost, and the floor: the ATE with every keyframe at
+          its ground-truth pose (frames follow their keyframe), which no back end or loop can beat
+          (a ratio target below floor / off is out of reach of loop closure). Each run is a subprocess of this python, so
           PYTHONPATH may point at a snapshot of the code (e.g. `git archive HEAD`).
 
 Prints markdown tables. Timings on the shared 2-core machine are pessimistic.
@@ -500,6 +502,33 @@ def _edge_chi2(run_dir: str, seq_path: str) -> dict:
             for k, v in chi2.items()}
 
 
+def _floor_ate(run_dir: str, seq_path: str) -> float:
+    """ATE (m) of the run's frames with every keyframe moved to its ground-truth pose and each frame
+    following its keyframe (T_w_f = K_gt K^-1 T_w_f, as the pipeline's trajectory is made): the
+    best any back end or loop can do with this tracker. trajectory_raw.txt (before an end-of-run
+    smoothing) is used where the run wrote it."""
+    import csv
+
+    from dynslam.evaluation.metrics import ate
+    from dynslam.io.tum import TumSequence, read_trajectory
+    from dynslam.types import Trajectory
+
+    seq = TumSequence(seq_path)
+    gt, _ = seq.groundtruth_at()
+    ts = np.asarray(seq.timestamps, float)
+    kf = read_trajectory(os.path.join(run_dir, "keyframes.txt"))
+    gt_kf = gt[[int(np.argmin(np.abs(ts - t))) for t in kf.timestamps]]
+    raw = os.path.join(run_dir, "trajectory_raw.txt")
+    traj = read_trajectory(raw if os.path.exists(raw) else os.path.join(run_dir, "trajectory.txt"))
+    with open(os.path.join(run_dir, "frames.csv"), encoding="utf-8") as fh:
+        kid = {round(float(r["timestamp"]), 6): int(r["keyframe_id"]) for r in csv.DictReader(fh)}
+    ids = sorted(kid[k] for k in set(kid) if kid[k] >= 0)
+    row = {k: r for r, k in enumerate(sorted(set(ids)))}  # keyframes.txt lists them in id order
+    P = np.array([gt_kf[row[kid[round(float(t), 6)]]] @ inverse(kf.poses[row[kid[round(float(t), 6)]]]) @ T
+                  for t, T in zip(traj.timestamps, traj.poses)])
+    return ate(seq.groundtruth, Trajectory(traj.timestamps, P, "floor")).rmse
+
+
 def part_run(args) -> None:
     """ATE of the whole pipeline with loops on / off on rendered sequences (see the module doc)."""
     import tempfile
@@ -509,8 +538,9 @@ def part_run(args) -> None:
           f"{os.getloadavg()[0]:.1f}\n")
     print("| sequence | ATE loops on (m) | ATE loops off (m) | on / off | loops accepted | false loops | "
           "local constraints | loops ms per keyframe (wall) | backend ms per call (wall; ~2 calls per keyframe) | keyframes | "
-          "chi2 vs ground truth: odometry edges mean / median | local constraints mean / median |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "chi2 vs ground truth: odometry edges mean / median | local constraints mean / median | "
+          "floor: ATE with keyframes at ground truth (m) | floor / off |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for seq in args.sequences:
         name = os.path.basename(os.path.normpath(seq))
         on = _run_pipeline(seq, os.path.join(work, name + "_on"), list(args.set))
@@ -522,10 +552,12 @@ def part_run(args) -> None:
         st = on["timings"]["stages"]
         kf = st.get("loops", {}).get("count", 0)
         c = _edge_chi2(os.path.join(work, name + "_off"), seq)
+        floor = _floor_ate(os.path.join(work, name + "_off"), seq)
         print(f"| {name} | {a_on:.4f} | {a_off:.4f} | {a_on / a_off:.2f} | {len(acc)} | {_false_loops(seq, acc)} | "
               f"{n_local} | {st.get('loops', {}).get('mean_ms', float('nan')):.1f} | "
               f"{st.get('backend', {}).get('mean_ms', float('nan')):.1f} | {kf} | "
-              f"{c['odometry'][0]:.3g} / {c['odometry'][1]:.3g} | {c['local'][0]:.3g} / {c['local'][1]:.3g} |", flush=True)
+              f"{c['odometry'][0]:.3g} / {c['odometry'][1]:.3g} | {c['local'][0]:.3g} / {c['local'][1]:.3g} | "
+              f"{floor:.4f} | {floor / a_off:.2f} |", flush=True)
     print(f"\nload average at end {os.getloadavg()[0]:.1f}")
 
 
