@@ -46,8 +46,10 @@ class DetectionConfig:
     names: str = _f("", "class names file, one per line ('' = coco.names beside the model, else COCO)")
     format: str = _f("auto", "output layout of the model", choices=("auto", "fastestv2", "yolov5", "yolov8"))
     input_size: int = _f(0, "network input size in pixels (0 = from the model)", min=0)
-    score_threshold: float = _f(0.35, "minimum class score of a detection (YOLO-FastestV2 scores a monitor "
-                                      "'person' up to 0.39; missed frames are bridged by the temporal carry)",
+    score_threshold: float = _f(0.25, "minimum class score of a detection (YOLO-FastestV2 scores the cut, headless "
+                                      "people of synth people 0.25-0.35 and a monitor 'person' up to 0.39: with "
+                                      "semantic+motion the motion check drops box pixels verified static; missed "
+                                      "frames are bridged by the tracks and the temporal carry)",
                                 min=0.0, max=1.0)
     nms_threshold: float = _f(0.45, "IoU above which overlapping boxes of a class are suppressed", min=0.0, max=1.0)
     dynamic_classes: list = _f(["person"], "class names treated as dynamic")
