@@ -190,3 +190,18 @@ def test_a_run_writes_the_smoothed_trajectory_and_evaluates_it(tmp_path):
     r_final = rpe(gt, final, delta=1, delta_unit="frames").trans_rmse
     r_raw = rpe(gt, raw, delta=1, delta_unit="frames").trans_rmse
     assert r_final < r_raw
+
+
+def test_frames_without_measurements_are_bridged_by_the_prior(rng):
+    """Lost frames (no measurement) between tracked ones: the prior carries the path across."""
+    t, p = _truth(200, rng)
+    mi, mj, d, W, kf = _measure(t, p, rng)
+    gap = (mj >= 90) & (mj < 100) & ~np.isin(mj, kf)
+    res = smooth_positions(t, mi[~gap], mj[~gap], d[~gap], W[~gap], kf, p[kf], 0.01, ACCEL_TIME)
+    full = smooth_positions(t, mi, mj, d, W, kf, p[kf], 0.01, ACCEL_TIME)
+    inside = np.arange(90, 100)[~np.isin(np.arange(90, 100), kf)]
+    assert np.all(np.isfinite(res.positions))
+    # 1/3 s without measurements on a path moving ~0.2 m/s: 7.2 mm off there, against 6.0 mm
+    # with the (7.5 mm noisy) measurements
+    err_gap, err_full = _rms(res.positions[inside] - p[inside]), _rms(full.positions[inside] - p[inside])
+    assert err_gap < 0.01 and err_gap < 1.5 * err_full
