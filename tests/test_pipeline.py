@@ -408,3 +408,16 @@ def test_prepare_ahead_gives_the_trackers_own_preparation(room):
     assert tracker.odometry._unmasked(frame) is parts
     off = _PrepareAhead(tracker, load_config(None, FAST + ["run.prepare_ahead=false"]), seq.intrinsics)
     assert not off.available
+
+
+def test_records_pack_for_checkpoints_exactly(rng):
+    """The per-frame records go into checkpoints as arrays (fast to pickle) and come back equal."""
+    from dynslam.pipeline import FrameResult, pack_records, unpack_records
+
+    records = [FrameResult(i, 1305031102.175304 + 0.0333 * i, i // 4 if i != 5 else -1, rng.normal(size=(4, 4)),
+                           ("ok", "keyframe", "lost", "skipped")[i % 4], 10.0 + rng.random()) for i in range(9)]
+    back = unpack_records(pack_records(records))
+    assert [(r.index, r.timestamp, r.keyframe_id, r.status, r.ms) for r in back] == \
+           [(r.index, r.timestamp, r.keyframe_id, r.status, r.ms) for r in records]
+    assert all(np.array_equal(a.T_kf_cur, b.T_kf_cur) for a, b in zip(back, records))
+    assert unpack_records(pack_records([])) == []
