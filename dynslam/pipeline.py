@@ -751,11 +751,13 @@ class Pipeline:
                 fh.write(f"{r.index},{r.timestamp:.6f},{r.keyframe_id},{r.status},{r.ms:.3f}\n")
 
     def _finish(self, n: int) -> dict:
+        # First: a long run's memory peaks at its end, before the finish's release (10,000
+        # frames: 1.97 GiB ru_maxrss, 1.27 GiB right after the release).
+        self._release_for_finish()
         if self.graph is not None:
             # iSAM2 postpones some relinearisation between loops (relinearize_skip): settle it.
             with _Clock(self.timer, "backend"):
                 self._apply_poses(self.graph.finish())
-        self._release_for_finish()
         if self.map is not None:
             with _Clock(self.timer, "mapping_finalize"):
                 self.map.update_poses(self.keyframe_poses)
@@ -795,10 +797,10 @@ class Pipeline:
     def _release_for_finish(self) -> None:
         """Let go of what the finish does not need before the map is extracted.
 
-        After the last keyframe job and the final settle, the loop detector (features, word
-        index, its keyframe images) and the cached keyframe preparations are dead weight, and the
-        map extraction at the very end of a long run is where its peak memory is (0.29 GB above
-        the last frame's, 10,000 frames). ``store_stats`` keeps the image stores' figures.
+        After the last keyframe job, the loop detector (features, word index, its keyframe
+        images) and the cached keyframe preparations are dead weight, and the finish (the back
+        end's final settle, the map extraction) is where a long run's memory peaks (10,000
+        frames: 0.29 GiB above the last frame's). ``store_stats`` keeps the image stores' figures.
         """
         for name, owner, attr in (("loops", self.loops, "_images"), ("mapping", self.map, "_store")):
             store = getattr(owner, attr, None)
