@@ -416,30 +416,39 @@ def changed_pixels(depth_i: np.ndarray, depth_j: np.ndarray, T_i_j: np.ndarray, 
     ends of a loop, seconds or minutes apart, this finds the movers a keyframe's mask missed
     (keyframe 0's mask has no earlier view to be made from). Occlusion edges of the static scene
     flag a few pixels too; those are only static pixels left out of the alignment.
+
+    Above ~80,000 pixels the test runs on a grid of every s-th row and column (s = 2 at
+    640x480) and the result is scaled back up: the z-buffer's scatter-min is the cost (~50 ms
+    CPU for all 307,200 pixels, ~12 ms on the grid).
     """
     H, W = depth_i.shape
-    ok = depth_j > 0
+    s = max(1, int(round(np.sqrt(H * W / 80000.0))))
+    dj = depth_j[::s, ::s]
+    ok = dj > 0
     if mask_j is not None:
-        ok &= ~np.asarray(mask_j, dtype=bool)
+        ok &= ~np.asarray(mask_j, dtype=bool)[::s, ::s]
+    h, w = dj.shape
     v, u = np.nonzero(ok)
     if u.size == 0:
         return np.zeros((H, W), bool)
-    z = depth_j[v, u].astype(np.float64)
+    z = dj[v, u].astype(np.float64)
+    u, v = u * s, v * s  # full-resolution pixel of each grid point
     X = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z])
     Y = T_i_j[:3, :3] @ X + T_i_j[:3, 3:4]
     front = Y[2] > 1e-6
     Y = Y[:, front]
-    ui = np.rint(cam.fx * Y[0] / Y[2] + cam.cx).astype(np.int64)
-    vi = np.rint(cam.fy * Y[1] / Y[2] + cam.cy).astype(np.int64)
-    inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
-    ui, vi, zi = ui[inside], vi[inside], Y[2, inside]
-    warped = np.full(H * W, np.inf)
-    np.minimum.at(warped, vi * W + ui, zi)
-    warped = warped.reshape(H, W)
-    d = depth_i.astype(np.float64)
+    ui = np.rint((cam.fx * Y[0] / Y[2] + cam.cx) / s).astype(np.int64)
+    vi = np.rint((cam.fy * Y[1] / Y[2] + cam.cy) / s).astype(np.int64)
+    inside = (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+    warped = np.full(h * w, np.inf)
+    np.minimum.at(warped, vi[inside] * w + ui[inside], Y[2, inside])
+    warped = warped.reshape(h, w)
+    d = depth_i[::s, ::s].astype(np.float64)
     seen = np.isfinite(warped)
-    out = np.zeros((H, W), bool)
+    out = np.zeros((h, w), bool)
     out[seen] = (d[seen] > 0) & (d[seen] < warped[seen] - (tolerance + relative * warped[seen]))
+    if s > 1:
+        out = np.repeat(np.repeat(out, s, axis=0), s, axis=1)[:H, :W]
     return out
 
 
@@ -787,13 +796,14 @@ class LoopDetector:
 
         A keyframe's mask holds what the motion check saw when it was made; keyframe 0's has no
         earlier view at all, and it is the older end of every loop that closes a first lap.
-        Under the RANSAC pose, a pixel that sees something in front of the surface the other
-        view saw there (``changed_pixels``) is masked for the alignment: a mover left in
-        keyframe 0 pulled the refined loop by 1-4 mm / 0.1 deg on synth room --loop seed 1
-        (0.3-0.8 mm with it, BENCHMARKS.md issue 6). A keyframe whose mask grew is handed on
-        with a negative id: its preparation differs from the stored
-        keyframe's, so a cache of preparations by id must not mix them up: keyframe i goes as
-        -1 - 2 n, keyframe j as -2 - 2 n, with n = i << 32 | j (a loop pair is verified once).
+        Under the RANSAC pose, a pixel of the older keyframe i that sees something in front of
+        the surface keyframe j sees there (``changed_pixels``) is masked for the alignment: a
+        mover left in keyframe 0 pulled the refined loop by 1-4 mm / 0.1 deg on synth room
+        --loop seed 1 (0.3-0.8 mm with it, BENCHMARKS.md issue 6). The new keyframe j keeps its
+        own mask (the motion check made it from the frames just before). When i's mask grew, i
+        is handed on with id -1 - (i << 32 | j): its preparation differs from the stored
+        keyframe's, so a cache of preparations by id must not mix them up (a pair is verified
+        once).
         """
         from dataclasses import replace
 
@@ -801,21 +811,16 @@ class LoopDetector:
         cfg = self.cfg
         if not cfg.change_mask:
             return kf_i, kf_j
-        out = []
-        n = (int(i) << 32) | int(j)
-        for side, (kf, other, T) in enumerate(((kf_i, kf_j, T_i_j), (kf_j, kf_i, inverse(T_i_j)))):
-            changed = changed_pixels(kf.frame.depth, other.frame.depth, T, self.cam, cfg.change_tolerance,
-                                     cfg.change_relative, other.mask)
-            if cfg.change_dilate_px > 0 and changed.any():
-                k = 2 * cfg.change_dilate_px + 1
-                changed = cv2.dilate(changed.view(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
-            old = np.zeros(changed.shape, bool) if kf.mask is None else np.asarray(kf.mask, dtype=bool)
-            grown = old | changed
-            if np.count_nonzero(grown) == np.count_nonzero(old):
-                out.append(kf)
-            else:
-                out.append(replace(kf, id=-1 - side - 2 * n, mask=grown))
-        return out[0], out[1]
+        changed = changed_pixels(kf_i.frame.depth, kf_j.frame.depth, T_i_j, self.cam, cfg.change_tolerance,
+                                 cfg.change_relative, kf_j.mask)
+        if cfg.change_dilate_px > 0 and changed.any():
+            k = 2 * cfg.change_dilate_px + 1
+            changed = cv2.dilate(changed.view(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+        old = np.zeros(changed.shape, bool) if kf_i.mask is None else np.asarray(kf_i.mask, dtype=bool)
+        grown = old | changed
+        if np.count_nonzero(grown) == np.count_nonzero(old):
+            return kf_i, kf_j
+        return replace(kf_i, id=-1 - ((int(i) << 32) | int(j)), mask=grown), kf_j
 
     def _ransac_budget(self) -> int:
         """Most RANSAC hypotheses worth drawing: enough to find an all-inlier sample of 3 with

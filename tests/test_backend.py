@@ -209,3 +209,29 @@ def test_batched_loop_residuals_equal_scalar(scene, rng):
     cached = graph._active.chi2(graph._estimate_array, np.asarray(graph._ids_sorted))
     order = {int(n): k for k, n in enumerate(graph._active.n)}
     assert np.allclose([cached[order[n]] for n in active], [graph.loop_chi2(n) for n in active], rtol=1e-9, atol=1e-12)
+
+
+def test_robust_odometry_edge_gives_way_to_the_cycles_through_it():
+    """One wrong odometry edge (the first, 3.4 deg / 5 cm off, as a mover in the first frames
+    makes it) with local constraints over it and a loop to keyframe 0 at the end of the lap:
+    with plain Gaussian odometry the loop bends the whole lap to absorb the edge's error; behind
+    a Cauchy kernel the edge gives way and the ATE stays that of the graph without the error."""
+    out = {}
+    for kernel in ("none", "cauchy"):
+        cfg = BackendConfig(odometry_kernel=kernel)
+        rng = np.random.default_rng(3)
+        n = 60
+        gt = sim.revisiting_trajectory(n + 1, laps=1.0)[:n]
+        meas, info = sim.simulate_odometry(gt, rng, rot_sigma=0.0005, trans_sigma=0.001, rot_bias=0.0)
+        local = sim.simulate_local(gt, rng, count=2, rot_sigma=0.0005, trans_sigma=0.001)
+        bad = list(meas)
+        bad[0] = meas[0] @ se3_exp([0.0, 0.06, 0.0, 0.05, 0.0, 0.0])
+        loop = LoopConstraint(0, n - 1, inverse(gt[0]) @ gt[n - 1], info, 100)
+        _, good = sim.build_graph(cfg, gt, meas, info, local + [loop])
+        _, broken = sim.build_graph(cfg, gt, bad, info, local + [loop])
+        out[kernel] = (sim.position_ate(gt, good), sim.position_ate(gt, broken))
+    good, broken = out["cauchy"]
+    assert broken < 1.5 * good + 5e-4, out
+    assert broken < 0.5 * out["none"][1], out
+    # Without the error the kernel changes nothing that matters.
+    assert abs(good - out["none"][0]) < 0.2 * out["none"][0] + 1e-4, out

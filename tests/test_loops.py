@@ -238,7 +238,8 @@ def test_dense_refinement_runs_only_within_the_drift_budget(rpy_keyframes):
     calls = []
 
     def refine(kf_i, kf_j, T_init):
-        calls.append((kf_i.id, kf_j.id))
+        # An older keyframe whose mask the change check grew comes as -1 - (i << 32 | j).
+        calls.append((kf_i.id if kf_i.id >= 0 else (-1 - kf_i.id) >> 32, kf_j.id))
         return OdometryEstimate(T_init, np.eye(6) * 1e4, ok=True)
 
     det = LoopDetector(LoopConfig(skip_recent=8), _cam(rpy_keyframes))
@@ -327,7 +328,7 @@ def test_stored_features_are_compact_and_reproduce_points_exactly(rpy_keyframes)
 def test_change_mask_finds_a_mover_that_left(rpy_keyframes):
     """A box pasted into keyframe i's depth 40 % nearer than the scene (a mover that left before
     keyframe j): under the ground-truth pose the depth check finds it, and little else; the dense
-    refinement then gets keyframe i with the box masked, under ids of its own (so a cache of
+    refinement then gets keyframe i with the box masked, under an id of its own (so a cache of
     preparations by keyframe id cannot hand back the unmasked one)."""
     from dataclasses import replace
 
@@ -349,7 +350,7 @@ def test_change_mask_finds_a_mover_that_left(rpy_keyframes):
         det.add_keyframe(moved)
         det.add_keyframe(replace(kj, id=1))
         mi, mj = det._change_masked(0, 1, T)
-        assert (mi.id, mj.id) == (-1 - 2 * 1, -2 - 2 * 1)
+        assert (mi.id, mj.id) == (-1 - 1, 1) and mj.mask is None
         assert (mi.mask & box).sum() >= 0.9 * box.sum()
         off = LoopDetector(LoopConfig(enabled=False, change_mask=False), cam)
         off.add_keyframe(moved)
