@@ -252,9 +252,12 @@ class LoopConfig:
 class BackendConfig:
     robust_kernel: str = _f("cauchy", "robust kernel on loop factors", choices=("cauchy", "huber", "none"))
     kernel_width: float = _f(1.0, "robust kernel width in whitened units (sigmas) of the loop residual", min=1e-6)
-    odometry_kernel: str = _f("none", "robust kernel on odometry edges (a failed edge then gives way to the cycles "
-                              "through it instead of shifting everything after it)", choices=("cauchy", "huber", "none"))
-    odometry_kernel_width: float = _f(1.0, "... its width in whitened units (sigmas) of the edge residual", min=1e-6)
+    odometry_kernel: str = _f("cauchy", "robust kernel on odometry edges (a failed edge then gives way to the cycles "
+                              "through it, local constraints and loops, instead of shifting everything after it)",
+                              choices=("cauchy", "huber", "none"))
+    odometry_kernel_width: float = _f(1.5, "... its width in whitened units (sigmas) of the edge residual (at 1, a "
+                                      "false loop let in at full weight by the warm start could break the chain: "
+                                      "BENCHMARKS.md, issue 6)", min=1e-6)
     loop_gate_chi2: float = _f(30.0, "a new loop whose squared Mahalanobis distance from the current estimate "
                                "(loop covariance + the graph's covariance of the relative pose) is above this "
                                "is not added (0 = no gate)", min=0.0)
