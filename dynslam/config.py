@@ -349,8 +349,9 @@ class RunConfig:
                              min=1)
     read_ahead: int = _f(2, "frames the reader thread (decoding, detection, the frame-only part of the odometry's "
                             "preparation) may work ahead of tracking", min=1)
-    prepare_ahead: bool = _f(True, "the reader thread also makes the frame-only part of the dense odometry's "
-                                   "preparation (pyramids, gradients), off the tracking thread (same result)")
+    prepare_ahead: bool = _f(False, "the reader thread also makes the frame-only part of the dense odometry's "
+                                    "preparation (pyramids, gradients), off the tracking thread (same result; "
+                                    "more CPU in all, off until shown faster on an idle machine, BENCHMARKS.md)")
     worker_nice: int = _f(0, "nice value added to the reader and keyframe threads (Linux), so the tracking "
                              "thread, the pipeline's critical path, gets a core first (same result)", min=0)
 

@@ -392,7 +392,7 @@ def test_prepare_ahead_gives_the_trackers_own_preparation(room):
     from dynslam.pipeline import _PrepareAhead
     from dynslam.tracking import Tracker
 
-    cfg = load_config(None, FAST)
+    cfg = load_config(None, FAST + ["run.prepare_ahead=true"])
     seq = open_sequence(room, cfg)
     tracker = Tracker(cfg, seq.intrinsics)
     ahead = _PrepareAhead(tracker, cfg, seq.intrinsics)
