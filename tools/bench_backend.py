@@ -176,8 +176,8 @@ def part_graph(args) -> None:
         ("robust (default: gate + warm start + Cauchy + outlier removal)", BackendConfig()),
         ("Cauchy only (no gate, no warm start, no removal)",
          BackendConfig(loop_gate_chi2=0.0, loop_warm_start=False, loop_outlier_chi2=0.0)),
-        ("no kernel (plain least squares)", BackendConfig(robust_kernel="none", loop_gate_chi2=0.0,
-                                                          loop_outlier_chi2=0.0)),
+        ("no kernel (plain least squares)", BackendConfig(robust_kernel="none", odometry_kernel="none",
+                                                          loop_gate_chi2=0.0, loop_outlier_chi2=0.0)),
     ]
     print(f"\nSimulated pose graphs: {args.keyframes_graph} keyframes, 2 laps, yaw-biased odometry, "
           f"{args.false_loops} false loops injected\n")
