@@ -109,13 +109,19 @@ class PoseGraph:
     # ---- building ------------------------------------------------------------------------------
 
     def add_keyframe(self, id: int, T_world_kf_guess: np.ndarray, prev_id: int | None = None,
-                     T_prev_cur: np.ndarray | None = None, information: np.ndarray | None = None) -> None:
+                     T_prev_cur: np.ndarray | None = None, information: np.ndarray | None = None,
+                     measured: bool = True) -> None:
         """Add keyframe ``id`` with its initial pose and (optionally) the odometry from ``prev_id``.
 
         T_prev_cur: pose of this keyframe in keyframe ``prev_id``'s frame; information: its 6x6
         information (rotation first), scaled by ``odometry_information_scale``; None uses the
-        default sigmas. The first keyframe is anchored by a tight prior; a later keyframe without
-        odometry (a new segment after tracking loss) gets a weak prior at its guess.
+        default sigmas. measured=False: ``information`` is a designed placeholder, not the
+        odometry's (the weak edge to a keyframe started after tracking loss,
+        keyframes.reset_sigma_*): it is used as given, since the dense-information scale would turn
+        its 30 deg into ~950 deg, and such a near-free edge made iSAM2 stop with "Indeterminate
+        linear system" (synth damage on a looping room). The first keyframe is anchored by a tight
+        prior; a later keyframe without odometry (a new segment after tracking loss) gets a weak
+        prior at its guess.
         """
         id = int(id)
         if id in self._guess:
@@ -129,7 +135,8 @@ class PoseGraph:
             T_prev_cur = _check_transform(T_prev_cur, f"odometry {prev_id}->{id}")
         self._log.append(("keyframe", id, T_world_kf_guess.copy(), None if prev_id is None else int(prev_id),
                           None if T_prev_cur is None else T_prev_cur.copy(),
-                          None if information is None else np.array(information, dtype=np.float64)))
+                          None if information is None else np.array(information, dtype=np.float64),
+                          bool(measured)))
         self._guess[id] = T_world_kf_guess.copy()
         bisect.insort(self._ids_sorted, id)
         self._pending_ids.append(id)
@@ -137,7 +144,8 @@ class PoseGraph:
             sigma = self.cfg.prior_sigma if not self._factors else self.cfg.segment_prior_sigma
             self._push({"kind": "prior", "i": id, "T": T_world_kf_guess.copy(), "sigma": float(sigma)})
         else:
-            cov = self._covariance(information, self.cfg.odometry_information_scale, f"odometry {prev_id}->{id}")
+            scale = self.cfg.odometry_information_scale if measured else 1.0
+            cov = self._covariance(information, scale, f"odometry {prev_id}->{id}")
             self._push({"kind": "odometry", "i": int(prev_id), "j": id, "T": T_prev_cur.copy(), "cov": cov})
 
     def add_loop(self, loop: LoopConstraint) -> None:
@@ -508,8 +516,10 @@ class PoseGraph:
         self._reset()
         for entry in state["log"]:
             if entry[0] == "keyframe":
-                _, id, T, prev, T_prev, info = entry
-                self.add_keyframe(id, T, prev_id=prev, T_prev_cur=T_prev, information=info)
+                # A state written before 'measured' existed has six fields: all edges measured.
+                _, id, T, prev, T_prev, info, *rest = entry
+                self.add_keyframe(id, T, prev_id=prev, T_prev_cur=T_prev, information=info,
+                                  measured=bool(rest[0]) if rest else True)
             elif entry[0] == "loop":
                 _, i, j, T, info, inliers, ti, tj = entry
                 self.add_loop(LoopConstraint(i, j, T, info, inliers, ti, tj))

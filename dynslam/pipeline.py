@@ -609,7 +609,8 @@ class Pipeline:
                     self.graph.add_keyframe(kf.id, kf.T_world_cam)
                 else:
                     self.graph.add_keyframe(kf.id, kf.T_world_cam, prev_id=edge.prev_id,
-                                            T_prev_cur=edge.T_prev_new, information=edge.information)
+                                            T_prev_cur=edge.T_prev_new, information=edge.information,
+                                            measured=edge.reliable)
             if step.local_refs:
                 # Kerl et al. (IROS 2013): the new keyframe is also aligned densely to a few earlier
                 # keyframes; the verified alignments join the graph like loops (robust kernel).

@@ -235,3 +235,50 @@ def test_robust_odometry_edge_gives_way_to_the_cycles_through_it():
     assert broken < 0.5 * out["none"][1], out
     # Without the error the kernel changes nothing that matters.
     assert abs(good - out["none"][0]) < 0.2 * out["none"][0] + 1e-4, out
+
+
+def _chain_with_reset_edge(measured: bool) -> PoseGraph:
+    """30 strongly measured keyframes, the weak edge of a restart after tracking loss (30 deg /
+    1 m, keyframes.reset_sigma_*), then a strongly measured segment with local constraints,
+    updated keyframe by keyframe as the pipeline does (synth damage on a looping room)."""
+    g = PoseGraph(BackendConfig())
+    info = np.diag([2e6, 3e6, 2e7, 9e7, 5e8, 7e8])  # a dense edge's information, unscaled
+    step = se3_exp(np.array([0.0, 0.08, 0.0, -0.1, -0.02, 0.035]))
+    T, poses = np.eye(4), {}
+    for i in range(35):
+        if i == 0:
+            g.add_keyframe(0, T)
+        elif i == 30:
+            r = 1.0 / np.radians(30.0) ** 2
+            g.add_keyframe(30, T, prev_id=29, T_prev_cur=np.eye(4), information=np.diag([r] * 3 + [1.0] * 3),
+                           measured=measured)
+        else:
+            T = T @ step
+            g.add_keyframe(i, T, prev_id=i - 1, T_prev_cur=step, information=info)
+        poses[i] = T
+        for j in range(max(30, i - 4), i - 1):
+            g.add_loop(LoopConstraint(j, i, inverse(poses[j]) @ poses[i], info, 0, 0.0, 0.0))
+        g.update()
+    return g
+
+
+def test_reset_edge_after_loss_keeps_its_designed_sigmas():
+    # Scaled like dense information (x 0.001) the 30 deg / 1 m placeholder became ~950 deg /
+    # 32 m, and iSAM2 stopped the run with "Indeterminate linear system".
+    with pytest.raises(RuntimeError, match="Indeterminate"):
+        _chain_with_reset_edge(measured=True)
+    g = _chain_with_reset_edge(measured=False)
+    n = g._odometry_into[30]
+    sigmas = np.sqrt(np.diag(g._factors[n]["cov"]))
+    cfg = BackendConfig()
+    np.testing.assert_allclose(sigmas[:3], np.hypot(np.radians(30.0), cfg.rotation_sigma_floor), rtol=1e-9)
+    np.testing.assert_allclose(sigmas[3:], np.hypot(1.0, cfg.translation_sigma_floor), rtol=1e-9)
+    est = g.estimate()
+    # The segment after the restart keeps its own measured shape.
+    np.testing.assert_allclose(inverse(est[30]) @ est[34], np.linalg.matrix_power(se3_exp(
+        np.array([0.0, 0.08, 0.0, -0.1, -0.02, 0.035])), 4), atol=1e-6)
+    # ... and a state saved with it replays to the same estimate.
+    g2 = PoseGraph(BackendConfig())
+    g2.load_state_dict(g.state_dict())
+    for k, T in est.items():
+        np.testing.assert_allclose(g2.estimate()[k], T, atol=1e-12)
