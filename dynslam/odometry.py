@@ -274,6 +274,16 @@ class DvoOdometry(Odometry):
             T_cd = _rigid(T_color_depth)
         return Prepared(self.method, frame.index, frame.timestamp, levels, valid_fraction, T_color_depth=T_cd)
 
+    def frame_part(self, frame: RGBDFrame) -> list[tuple]:
+        """The mask-independent part of ``frame``'s preparation (see ``_unmasked``), e.g. made
+        ahead in another thread by another DvoOdometry of the same config."""
+        return self._unmasked(frame)
+
+    def adopt_frame_part(self, frame: RGBDFrame, parts: list[tuple]) -> None:
+        """Take ``parts`` (``frame_part(frame)`` of a DvoOdometry with the same config: the same
+        arrays) as this object's cached part of ``frame``."""
+        self._last_unmasked = (frame, parts)
+
     def _unmasked(self, frame: RGBDFrame) -> list[tuple]:
         """Per level (cam, gray, dI/du, dI/dv, depth, valid) of ``frame``: everything of a
         preparation that does not depend on the mask.

@@ -224,7 +224,7 @@ class _PrepareAhead:
     """The mask-independent part of the odometry's preparation, made in the reader thread.
 
     DvoOdometry splits a preparation into a part that depends on the frame only (grey and depth
-    pyramids, gradients, validity; ``_unmasked``) and the masked part, and keeps the last frame's
+    pyramids, gradients, validity; ``frame_part``) and the masked part, and keeps the last frame's
     first part for the second estimate of the same frame. The reader thread computes that part
     for frame k+1 with its own odometry object (same config: bit-identical arrays) while frame k
     is tracked; the main thread hands it to the tracker's odometry just before the frame's first
@@ -241,11 +241,11 @@ class _PrepareAhead:
 
     def compute(self, frame):
         """Reader thread: the frame-only part of the preparation of ``frame``."""
-        return self._own._unmasked(frame)
+        return self._own.frame_part(frame)
 
     def install(self, frame, parts) -> None:
         """Main thread: make ``parts`` the tracker odometry's cached preparation of ``frame``."""
-        self.target._last_unmasked = (frame, parts)
+        self.target.adopt_frame_part(frame, parts)
 
 
 class Pipeline:

@@ -399,13 +399,13 @@ def test_prepare_ahead_gives_the_trackers_own_preparation(room):
     assert ahead.available and ahead._own is not tracker.odometry
     frame = seq.frame(5)
     parts = ahead.compute(frame)
-    own = tracker.odometry._unmasked(seq.frame(5))
+    own = tracker.odometry.frame_part(seq.frame(5))
     assert len(parts) == len(own) == cfg.odometry.levels
     for a, b in zip(parts, own):
         for x, y in zip(a[1:], b[1:]):
             assert x.dtype == y.dtype and np.array_equal(x, y)
     ahead.install(frame, parts)
-    assert tracker.odometry._unmasked(frame) is parts
+    assert tracker.odometry.frame_part(frame) is parts
     off = _PrepareAhead(tracker, load_config(None, FAST + ["run.prepare_ahead=false"]), seq.intrinsics)
     assert not off.available
 
