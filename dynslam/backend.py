@@ -94,6 +94,17 @@ class PoseGraph:
         self._log: list[tuple] = []  # public calls, for replay
         self._estimate: dict[int, np.ndarray] = {}
         self._estimate_array = np.zeros((0, 4, 4))
+        # Incremental read-out of the estimate (_read_estimate): a growing buffer whose first N rows
+        # are _estimate_array, the iSAM2 delta of the last read, the keys in id order, whether
+        # an update relinearised since, and the read-only copies estimate() hands out.
+        self._est_buf = np.zeros((0, 4, 4))
+        self._est_rows = 0
+        self._delta_last = np.zeros(0)
+        self._key_vector = None
+        self._keys_read: list[int] = []
+        self._relinearized = True
+        self._published: dict[int, np.ndarray] = {}
+        self.last_read: dict = {}  # of the last read-out: full or not, how many poses were recomputed
         self._ids_sorted: list[int] = []  # gtsam orders Values by key: X(i) sorts as i does
         self._loop_indices: list[int] = []
         self._active = _ActiveLoops()  # loops in iSAM2 and not removed, as arrays for the outlier check
@@ -342,8 +353,15 @@ class PoseGraph:
                             "removed_loops": removed}
         return self.estimate()
 
+    def _isam_update(self, *args):
+        """iSAM2 update; notes whether it relinearised (then _read_estimate reads every pose)."""
+        result = self._isam.update(*args)
+        if result.getVariablesRelinearized() > 0:
+            self._relinearized = True
+        return result
+
     def _add(self, graph, values, indices: list[int], remove: list[int] | None = None) -> None:
-        result = self._isam.update(graph, values, remove or [])
+        result = self._isam_update(graph, values, remove or [])
         for n, slot in zip(indices, result.getNewFactorsIndices()):
             if n not in self._slot and self._factors[n]["kind"] == "loop":
                 self._active.add(n, self._factors[n])
@@ -384,7 +402,7 @@ class PoseGraph:
 
         for _ in range(self.cfg.loop_iterations if iterations is None else iterations):
             # force_relinearize: relinearise now, whatever relinearize_skip says.
-            result = self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], None, None, None, True)
+            result = self._isam_update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], None, None, None, True)
             done += 1
             if result.getVariablesRelinearized() == 0:
                 break
@@ -414,7 +432,7 @@ class PoseGraph:
         if removed:
             import gtsam
 
-            self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [self._slot[n] for n in removed])
+            self._isam_update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [self._slot[n] for n in removed])
             self._removed.update(removed)
             self._active.remove(removed)
         return removed
@@ -445,24 +463,81 @@ class PoseGraph:
         return loops.chi2(self._estimate_array, np.asarray(self._ids_sorted))
 
     def _read_estimate(self) -> None:
-        """Current iSAM2 estimate into self._estimate (id -> 4x4 view of one (N, 4, 4) array)."""
+        """Current iSAM2 estimate into self._estimate (id -> 4x4 view of one (N, 4, 4) array).
+
+        iSAM2's estimate of a keyframe is its linearisation point retracted by its delta
+        (theta_k + delta_k). An update that relinearises nothing leaves every theta as it was
+        and back-substitutes only the cliques it touched (Kaess et al. 2012, Alg. 5), so a pose
+        whose delta is bit for bit unchanged has exactly the same estimate: only the poses with
+        a new delta (and new keyframes) are recomputed (calculateEstimatePose3, the same
+        retraction calculateEstimate applies to all). At 1,000 keyframes reading every pose
+        (calculateEstimate + extraction + the id map) cost ~3 ms, more than the update itself.
+        After a relinearisation, or when most poses moved (a loop), everything is read.
+        """
         import gtsam
 
-        rows = gtsam.utilities.extractPose3(self._isam.calculateEstimate())  # (N, 12), keys in order
-        if rows.shape[0] != len(self._ids_sorted):
-            raise BackendError(f"iSAM2 holds {rows.shape[0]} poses but {len(self._ids_sorted)} keyframes were added")
-        arr = np.zeros((rows.shape[0], 4, 4))
-        arr[:, :3, :3] = rows[:, :9].reshape(-1, 3, 3)
-        arr[:, :3, 3] = rows[:, 9:]
-        arr[:, 3, 3] = 1.0
-        self._estimate_array = arr
-        self._estimate = dict(zip(self._ids_sorted, arr))
+        n = len(self._ids_sorted)
+        k = self._est_rows
+        if self._keys_read != self._ids_sorted[:k]:
+            # A keyframe id inserted among older ones: the rows shifted, start over.
+            self._relinearized, self._key_vector, k = True, None, 0
+            self._estimate, self._published = {}, {}
+        if self._key_vector is None:
+            self._key_vector = gtsam.KeyVector([_key(i) for i in self._ids_sorted])
+        else:
+            self._key_vector.extend([_key(i) for i in self._ids_sorted[len(self._key_vector):]])
+        delta = self._isam.getDelta().vector(self._key_vector)
+        if delta.shape[0] != 6 * n:
+            raise BackendError(f"iSAM2 holds {delta.shape[0] // 6} poses but {n} keyframes were added")
+        if n > self._est_buf.shape[0]:
+            buf = np.zeros((max(64, 2 * n), 4, 4))
+            buf[:k] = self._est_buf[:k]
+            buf[:, 3, 3] = 1.0
+            self._est_buf = buf
+            self._estimate = {}  # views of the old buffer
+        rows = None
+        if not self._relinearized:
+            moved = np.any((delta[: 6 * k] != self._delta_last[: 6 * k]).reshape(k, 6), axis=1)
+            rows = np.concatenate([np.flatnonzero(moved), np.arange(k, n)])
+            if rows.shape[0] > n // 4 + 16:
+                rows = None  # most poses moved (a loop): one full read is cheaper
+        self.last_read = {"full": rows is None, "recomputed": n if rows is None else int(rows.shape[0])}
+        if rows is None:
+            values = gtsam.utilities.extractPose3(self._isam.calculateEstimate())  # (N, 12), keys in order
+            if values.shape[0] != n:
+                raise BackendError(f"iSAM2 holds {values.shape[0]} poses but {n} keyframes were added")
+            old = self._est_buf[:k].copy()
+            self._est_buf[:n, :3, :3] = values[:, :9].reshape(-1, 3, 3)
+            self._est_buf[:n, :3, 3] = values[:, 9:]
+            moved = np.any(self._est_buf[:k] != old, axis=(1, 2))
+            rows = np.concatenate([np.flatnonzero(moved), np.arange(k, n)])
+        else:
+            for r in rows.tolist():
+                self._est_buf[r] = self._isam.calculateEstimatePose3(_key(self._ids_sorted[r])).matrix()
+        self._estimate_array = self._est_buf[:n]
+        if len(self._estimate) != k:
+            self._estimate = dict(zip(self._ids_sorted, self._estimate_array))
+        else:
+            for r in range(k, n):
+                self._estimate[self._ids_sorted[r]] = self._estimate_array[r]
+        for r in rows.tolist():
+            T = self._estimate_array[r].copy()
+            T.setflags(write=False)
+            self._published[self._ids_sorted[r]] = T
+        self._delta_last = delta
+        self._est_rows = n
+        self._keys_read = list(self._ids_sorted)
+        self._relinearized = False
 
     def estimate(self) -> dict[int, np.ndarray]:
-        """The last optimised poses (as returned by the last ``update()``), a copy the caller may keep."""
+        """The last optimised poses (as returned by the last ``update()``), id -> T_world_kf.
+
+        The arrays are read-only copies that the graph never changes afterwards (a moved pose gets
+        a new array), so the caller may keep them; one that wants to modify a pose copies it.
+        """
         if not self._estimate:
             return {}
-        return dict(zip(self._ids_sorted, self._estimate_array.copy()))
+        return dict(self._published)
 
     # ---- inspection ----------------------------------------------------------------------------
 

@@ -282,3 +282,44 @@ def test_reset_edge_after_loss_keeps_its_designed_sigmas():
     g2.load_state_dict(g.state_dict())
     for k, T in est.items():
         np.testing.assert_allclose(g2.estimate()[k], T, atol=1e-12)
+
+
+def test_incremental_read_out_equals_the_full_estimate(scene, rng):
+    """update() reads only the poses whose iSAM2 delta changed; after every update (odometry,
+    loops, local constraints, outlier removal) that equals the full calculateEstimate bit for bit,
+    and the returned arrays are read-only copies that later updates leave as they were."""
+    import gtsam
+
+    gt, meas, info, loops = scene
+    local = sim.simulate_local(gt, rng, 2)
+    wrong = sim.false_loops(gt, rng, 2)
+    by_j = {}
+    for loop in loops + local + wrong:
+        by_j.setdefault(loop.j, []).append(loop)
+    graph = PoseGraph(BackendConfig())
+    graph.add_keyframe(0, gt[0])
+    T = gt[0].copy()
+    kept = {}
+    partial = 0
+    for k in range(1, len(gt)):
+        T = T @ meas[k - 1]
+        graph.add_keyframe(k, T, prev_id=k - 1, T_prev_cur=meas[k - 1], information=info)
+        for loop in by_j.get(k, []):
+            graph.add_loop(loop)
+        est = graph.update()
+        values = gtsam.utilities.extractPose3(graph._isam.calculateEstimate())
+        full = np.tile(np.eye(4), (len(values), 1, 1))
+        full[:, :3, :3] = values[:, :9].reshape(-1, 3, 3)
+        full[:, :3, 3] = values[:, 9:]
+        assert list(est) == list(range(k + 1))
+        assert np.array_equal(np.stack([est[i] for i in range(k + 1)]), full)
+        assert np.array_equal(graph._estimate_array, full)
+        assert not est[k].flags.writeable
+        partial += not graph.last_read["full"]
+        if k % 40 == 0:
+            kept[k] = {i: (T_, T_.copy()) for i, T_ in est.items()}
+    for snapshot in kept.values():
+        assert all(np.array_equal(a, b) for a, b in snapshot.values())
+    assert partial > 0.6 * len(gt), partial  # the rest: loops, relinearisation (every relinearize_skip)
+    final = graph.finish()
+    assert _max_diff(final, graph.batch_solve()) < 3 * graph.cfg.relinearize_threshold
