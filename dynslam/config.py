@@ -188,6 +188,26 @@ class KeyframeConfig:
                                     "masks of up to this many frames tracked against it, warped into it; 0 = off",
                                 min=0)
     first_mask_dilate_px: int = _f(3, "... dilated by this many pixels (the mover's motion between the frames)", min=0)
+    reuse: bool = _f(True, "when a new keyframe is due, first try to track the frame against an earlier keyframe "
+                           "near its pose and switch to it instead (revisits do not grow the map)")
+    reuse_max_distance: float = _f(0.06, "... candidates: earlier keyframes within this distance (m) of the frame's "
+                                         "world pose (optimised poses)", min=0.0)
+    reuse_max_angle_deg: float = _f(5.0, "... and within this angle (deg) of its orientation", min=0.0)
+    reuse_skip_recent: int = _f(4, "... the most recent this many keyframes are never candidates (the odometry "
+                                   "chain and the local constraints tie them already)", min=1)
+    reuse_min_overlap: float = _f(0.75, "... the predicted share of the frame's pixels with depth that fall inside "
+                                        "the candidate's image must reach this", min=0.0, max=1.0)
+    reuse_candidates: int = _f(2, "... the best this many candidates (by predicted overlap) are tracked against, "
+                                  "until one is accepted", min=1)
+    reuse_min_valid_fraction: float = _f(0.6, "a reuse is accepted only when this share of the candidate's pixels "
+                                              "matches (and the keyframe tests, the local-constraint tests of "
+                                              "keyframes.local_* against the frame's own estimate, pass)",
+                                         min=0.0, max=1.0)
+    reuse_max_correction: float = _f(0.05, "... and when the tracked pose is at most this far (m) from the one the "
+                                           "world poses predict", min=0.0)
+    reuse_max_correction_deg: float = _f(3.0, "... and turned at most this much (deg) from it", min=0.0)
+    reuse_store_memory_mb: float = _f(64.0, "the tracker's copies of earlier keyframes' images (for reuse) stay in "
+                                            "memory up to this many MB, the rest in a temporary spill file", min=0.0)
 
 
 @dataclass

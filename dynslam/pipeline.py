@@ -266,6 +266,7 @@ class Pipeline:
         self.keyframe_times: dict[int, float] = {}
         self.keyframe_poses: dict[int, np.ndarray] = {}
         self.next_index = 0
+        self.reuse_count = 0  # frames that switched to an earlier keyframe instead of making one
         self.elapsed_s = 0.0
         self._kf_jobs: deque = deque()  # pending keyframe jobs, oldest first
         self._kf_executor = None
@@ -474,7 +475,8 @@ class Pipeline:
 
     def _status_text(self) -> str:
         # tqdm itself shows frames/s; add what a SLAM user watches.
-        return f"{len(self.keyframe_times)} keyframes, {len(self.loop_log['accepted'])} loops"
+        return (f"{len(self.keyframe_times)} keyframes ({self.reuse_count} reused), "
+                f"{len(self.loop_log['accepted'])} loops")
 
     def _progress_bar(self, n: int):
         if not self.progress:
@@ -540,9 +542,16 @@ class Pipeline:
             out = np.zeros(frame.depth.shape, np.uint8) if mask is None else (mask.astype(np.uint8) * 255)
             write_png(os.path.join(self.out, "masks", frame.name + ".png"), out)
         # 5. keyframe work: graph, loops, map
+        if step.reuse_log:
+            self.loop_log.setdefault("reuse", []).extend(step.reuse_log)
         if step.new_keyframe is not None:
             self._keyframe = step.new_keyframe
             self._on_keyframe(step)
+        elif step.reused is not None:
+            # A new keyframe was due, but the frame is tracked against an earlier one instead
+            # (keyframes.reuse): that keyframe is the reference from now on, nothing new is made.
+            self._keyframe = step.reused
+            self._on_reuse(step)
 
     def _world_pose_guess(self, estimate) -> np.ndarray:
         """World pose of the frame being tracked, from the current keyframe (before commit)."""
@@ -571,6 +580,35 @@ class Pipeline:
         with _Clock(self.timer, "keyframe_wait"):  # tracking waiting for the keyframe thread
             self._sync_keyframe_work(keep=self.cfg.run.keyframe_queue - 1)
         self._kf_jobs.append(self._kf_executor.submit(self._keyframe_job, step))
+
+    def _on_reuse(self, step) -> None:
+        """Hand the back end the constraint of a keyframe reuse (the previous keyframe to the reused
+        one, through the frame: it closes a cycle, so it goes behind the robust loop kernel).
+
+        Queued like a keyframe job, and its poses are taken back at the same kind of fixed point,
+        so runs stay deterministic and ``--resume`` exact.
+        """
+        self.reuse_count += 1
+        if self._kf_executor is None:
+            self._apply_poses(self._reuse_job(step))
+            return
+        with _Clock(self.timer, "keyframe_wait"):
+            self._sync_keyframe_work(keep=self.cfg.run.keyframe_queue - 1)
+        self._kf_jobs.append(self._kf_executor.submit(self._reuse_job, step))
+
+    def _reuse_job(self, step) -> dict:
+        """Back end (and the stages that follow its poses) for one keyframe reuse."""
+        poses = {}
+        if self.graph is not None:
+            with _Clock(self.timer, "backend"):
+                self.graph.add_loop(step.reuse_edge)
+                poses = self._changed_poses(self.graph.update())
+            if self.loops is not None:
+                self.loops.update_poses(poses)
+        if self.map is not None and poses:
+            with _Clock(self.timer, "mapping"):
+                self.map.update_poses(poses)
+        return poses
 
     def _sync_keyframe_work(self, keep: int = 0) -> None:
         """Wait for the oldest pending keyframe jobs, in order, until ``keep`` are left, applying
@@ -734,9 +772,63 @@ class Pipeline:
         from dynslam.smoothing import smooth_run
 
         frames = [r.index for r in self.records if r.keyframe_id >= 0]
-        traj, result = smooth_run(self.raw_trajectory(), frames, self.keyframe_poses, self.tracker.keyframe_frames(),
-                                  self.tracker.measurements(), self.cfg.smoothing)
+        kf_poses, kf_frames, meas = self._smoothing_inputs()
+        traj, result = smooth_run(self.raw_trajectory(), frames, kf_poses, kf_frames, meas, self.cfg.smoothing)
         return None if result is None else (traj, result)
+
+    def _smoothing_inputs(self):
+        """(keyframe poses, keyframe frames, measurements) for the smoother.
+
+        A frame that switched to an earlier keyframe (keyframes.reuse) starts a stretch of frames
+        measured against a keyframe made long before: measurements that span hundreds of frames
+        break the band structure the smoother's sparse solve relies on (3,000 frames of a revisited
+        room: 21 s instead of 0.4). For the smoother, the switching frame stands in for the
+        keyframe over its stretch, as if it were one: it is anchored at its optimised pose
+        (reused keyframe pose @ its measurement) and the stretch's measurements are re-expressed
+        relative to it (T_s_cur = T_c_s^-1 T_c_cur: a fixed left factor, so the right-perturbation
+        information is unchanged). Its own measurement against the keyframe it came from stays its
+        anchor's measurement, like a keyframe's edge.
+        """
+        kf_poses = dict(self.keyframe_poses)
+        kf_frames = self.tracker.keyframe_frames()
+        meas = self.tracker.measurements()
+        if not self.reuse_count or len(meas.frame_index) == 0:
+            return kf_poses, kf_frames, meas
+        from dynslam.geometry import inverse
+        from dynslam.tracking import FrameMeasurements
+
+        # Stretches: maximal runs of processed frames with the same keyframe that do not start at
+        # that keyframe's own frame.
+        stretch_of = {}  # frame index -> (stand-in id, start frame index, T_c_s^-1)
+        next_id = max(kf_poses) + 1
+        prev_kf, current = None, None
+        for r in self.records:
+            if r.keyframe_id < 0:
+                continue
+            if r.keyframe_id != prev_kf:
+                current = None
+                if kf_frames.get(r.keyframe_id) != r.index:
+                    T_c_s = np.asarray(r.T_kf_cur, np.float64)
+                    current = (next_id, r.index, inverse(T_c_s))
+                    kf_poses[next_id] = self.keyframe_poses[r.keyframe_id] @ T_c_s
+                    kf_frames[next_id] = r.index
+                    next_id += 1
+                prev_kf = r.keyframe_id
+            if current is not None:
+                stretch_of[r.index] = (r.keyframe_id,) + current
+        index, ref = meas.frame_index.copy(), meas.ref_keyframe.copy()
+        T = meas.T_ref_cur.copy()
+        keep = np.ones(len(index), bool)
+        for m in range(len(index)):
+            got = stretch_of.get(int(index[m]))
+            if got is None or int(ref[m]) != got[0]:
+                continue
+            if int(index[m]) == got[2]:
+                keep[m] = False  # the switching frame against the reused keyframe: its anchor
+                continue
+            ref[m] = got[1]
+            T[m] = got[3] @ T[m]
+        return kf_poses, kf_frames, FrameMeasurements(index[keep], ref[keep], T[keep], meas.information[keep])
 
     def _write_trajectory_files(self) -> None:
         header = f"dynslam trajectory of {self.seq.folder}: T_world_cam per frame"
@@ -780,6 +872,7 @@ class Pipeline:
             "skipped": sum(1 for r in self.records if r.status == "skipped"),
             "lost": sum(1 for r in self.records if r.status == "lost"),
             "keyframes": len(self.keyframe_times), "loops": len(self.loop_log["accepted"]),
+            "keyframe_reuses": self.reuse_count,
             "fps": timings["fps"], "warnings": self.warnings[:50],
         }
         metrics = self._metrics()
@@ -847,6 +940,7 @@ class Pipeline:
             "sequence": os.path.abspath(self.seq.folder),
             "config": dump_config(self.cfg),
             "next_index": self.next_index,
+            "reuse_count": self.reuse_count,
             "elapsed_s": self.elapsed_s,
             "records": pack_records(self.records),
             "warnings": self.warnings,
@@ -893,6 +987,7 @@ class Pipeline:
         if state["sequence"] != os.path.abspath(self.seq.folder):
             raise InputError(path, f"the checkpoint belongs to sequence {state['sequence']}")
         self.next_index = state["next_index"]
+        self.reuse_count = state.get("reuse_count", 0)
         self.elapsed_s = state["elapsed_s"]
         self.records = unpack_records(state["records"])
         self.warnings = state["warnings"]

@@ -14,8 +14,19 @@ ICRA 2013 Sec. IV-C). When it is not ok the tracker retries with zero velocity, 
 the previous keyframe; if all fail the frame is flagged lost, keeps the last pose, and the
 next frames try again. After keyframes.reset_after_lost lost frames in a row a new keyframe is
 started at the last pose with a weak, unreliable edge (relocalisation by loop closure can then
-tie it back). ``state_dict()`` / ``load_state_dict()`` hold numpy arrays and plain values only,
-so a run can be checkpointed and resumed to identical results.
+tie it back).
+
+Keyframe reuse (keyframes.reuse): when the policy asks for a new keyframe, the tracker first
+looks for an earlier keyframe near the frame's world pose (the optimised keyframe poses), ranks
+the candidates by the predicted overlap, and tracks the frame against the best ones with the
+dense odometry, starting from the pose the world poses predict. A healthy estimate that agrees
+with that prediction makes the old keyframe the current one instead of a new keyframe
+(``TrackStep.reused``), and its constraint to the keyframe the frame came from
+(``TrackStep.reuse_edge``) goes to the back end behind the robust loop kernel: revisiting a
+mapped place does not grow the map. The earlier keyframes' images are kept for this in a
+memory-bounded store that spills to disk. ``state_dict()`` / ``load_state_dict()`` hold numpy
+arrays, plain values and those images as bytes, so a run can be checkpointed and resumed to
+identical results.
 """
 
 from __future__ import annotations
@@ -24,9 +35,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from dynslam.cache import BoundedCache, SpillStore
 from dynslam.config import DynSlamConfig
-from dynslam.errors import TrackingError
-from dynslam.geometry import inverse, rotation_angle, se3_exp, se3_log
+from dynslam.errors import OutputError, TrackingError
+from dynslam.geometry import adjoint, inverse, rotation_angle, se3_exp, se3_log
 from dynslam.keyframes import KeyframeEdge, KeyframePolicy
 from dynslam.masking import _dilate
 from dynslam.odometry import Prepared, _rigid, make_odometry
@@ -34,7 +46,7 @@ from dynslam.types import CameraIntrinsics, Keyframe, LoopConstraint, OdometryEs
 
 __all__ = ["Tracker", "TrackStep", "LocalConstraints", "FrameMeasurements"]
 
-STATE_VERSION = 1
+STATE_VERSION = 2  # 2: the keyframe images kept for reuse (keyframes.reuse)
 
 
 @dataclass(frozen=True)
@@ -51,6 +63,12 @@ class TrackStep:
         should also be aligned to, as (keyframe id, timestamp, Prepared, T_ref_new initial
         guess) tuples, newest first; prepared: the new keyframe's own preparation. Pass the step
         to ``Tracker.local_constraints`` (keyframes.local_constraints; empty after tracking loss).
+    reused: when a new keyframe was due but the frame was tracked against an earlier keyframe
+        instead (keyframes.reuse), that keyframe (its images and mask; T_world_cam as the tracker
+        knows it); ``keyframe_id`` is its id and T_kf_cur the frame in it. reuse_edge: the
+        constraint this gives the back end between the reused keyframe (i) and the keyframe the
+        frame was tracked against before (j), to add with ``add_loop`` (it closes a cycle, so it
+        goes behind the robust kernel). reuse_log: one dict per candidate tried (accepted or why not).
     """
 
     frame_index: int
@@ -64,6 +82,9 @@ class TrackStep:
     estimate: OdometryEstimate
     local_refs: tuple = ()
     prepared: Prepared | None = None
+    reused: Keyframe | None = None
+    reuse_edge: LoopConstraint | None = None
+    reuse_log: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -135,6 +156,16 @@ class Tracker:
                                                         # T_kf_cur) of the last ok estimate()
         self._kf_mask_open = False                      # current keyframe's mask still takes later masks
         self._meas: list[tuple] = []                    # (frame index, ref keyframe id, T_ref_cur, information)
+        # Earlier keyframes' images for reuse (keyframes.reuse): raw bytes in a memory-bounded store
+        # that spills to disk (no codec cost on the tracking thread), kept when a keyframe stops being
+        # the current one; _kf_meta holds what rebuilds its frame and preparation.
+        old_store = getattr(self, "_kf_store", None)
+        if old_store is not None:
+            old_store.close()
+        self._kf_store = SpillStore(self.cfg.keyframes.reuse_store_memory_mb * 1024 * 1024, prefix="dynslam_track_")
+        self._kf_meta: dict[int, tuple] = {}            # id -> (index, timestamp, depth_timestamp, rgb_path,
+                                                        #        depth_path, H, W, T_color_depth or None)
+        self._reuse_slots = BoundedCache(4)             # id -> _KeyframeSlot rebuilt from the store
 
     # ---- public API -----------------------------------------------------------------------
 
@@ -265,8 +296,14 @@ class Tracker:
                            np.asarray(estimate.information, dtype=np.float64).copy()))
         why = self.policy.decide(T_kf_cur, estimate, self._frames_since_kf + 1)
         if why:
-            return self._start_keyframe(frame, mask, estimate, T_world=T_world_cur,
+            reuse_log = ()
+            if self.cfg.keyframes.reuse:
+                step, reuse_log = self._try_reuse(frame, mask, estimate, T_kf_cur, T_world_cur)
+                if step is not None:
+                    return replace(step, reuse_log=reuse_log)
+            step = self._start_keyframe(frame, mask, estimate, T_world=T_world_cur,
                                         edge=(T_kf_cur, estimate.information, True))
+            return replace(step, reuse_log=reuse_log) if reuse_log else step
         if self._kf_mask_open:
             self._adopt_mask(frame, mask, T_kf_cur)
         self._T_kf_last = T_kf_cur.copy()
@@ -384,6 +421,7 @@ class Tracker:
             else:
                 # Across a weak edge the relative poses to the older keyframes are unknown.
                 self._recent = []
+        self._keep(self._current)
         self._current = slot
         # Only the first keyframe has no earlier view for the motion check (see _adopt_mask).
         self._kf_mask_open = edge is None and self.cfg.keyframes.first_mask_frames > 0
@@ -396,6 +434,178 @@ class Tracker:
         keyframe = Keyframe(new_id, frame.index, frame.timestamp, frame, self._kf_poses[new_id].copy(), kf_mask)
         return TrackStep(frame.index, frame.timestamp, self._kf_poses[new_id].copy(), np.eye(4), new_id,
                          keyframe, kf_edge, False, estimate, local_refs, prepared)
+
+    # ---- keyframe reuse (keyframes.reuse) -----------------------------------------------------
+
+    def _keep(self, slot: _KeyframeSlot | None) -> None:
+        """Keep a keyframe that stops being the current one, for reuse (its final mask included)."""
+        if slot is None or not self.cfg.keyframes.reuse or slot.id in self._kf_store:
+            return
+        f = slot.frame
+        rgb = np.ascontiguousarray(f.rgb, dtype=np.uint8)
+        depth = np.ascontiguousarray(f.depth, dtype=np.float32)
+        H, W = depth.shape
+        mask = None if slot.mask is None else np.packbits(np.asarray(slot.mask, dtype=bool)).tobytes()
+        try:
+            self._kf_store.put(slot.id, (rgb.tobytes(), depth.tobytes(), mask))
+        except OSError as exc:
+            raise OutputError(f"{self._kf_store.folder}: cannot keep keyframe images for reuse ({exc.strerror})") from None
+        T_cd = slot.prepared.T_color_depth
+        self._kf_meta[slot.id] = (int(f.index), float(f.timestamp), float(f.depth_timestamp), f.rgb_path,
+                                  f.depth_path, int(H), int(W), None if T_cd is None else np.array(T_cd, np.float64))
+
+    def _kept_slot(self, kf_id: int) -> _KeyframeSlot:
+        """A kept keyframe rebuilt from the store: the same arrays, so the same preparation."""
+        def make():
+            index, ts, depth_ts, rgb_path, depth_path, H, W, T_cd = self._kf_meta[kf_id]
+            rgb_b, depth_b, mask_b = self._kf_store.get(kf_id)
+            rgb = np.frombuffer(rgb_b, dtype=np.uint8).reshape(H, W, 3).copy()
+            depth = np.frombuffer(depth_b, dtype=np.float32).reshape(H, W).copy()
+            mask = (None if mask_b is None else
+                    np.unpackbits(np.frombuffer(mask_b, dtype=np.uint8), count=H * W).reshape(H, W).astype(bool))
+            frame = RGBDFrame(index, ts, rgb, depth, rgb_path, depth_path, depth_ts)
+            return _KeyframeSlot(kf_id, frame, mask, self.odometry.prepare(frame, mask, T_cd))
+
+        return self._reuse_slots.get(int(kf_id), make)
+
+    def _reuse_candidates(self, frame: RGBDFrame, mask, T_world_cur: np.ndarray) -> list[tuple]:
+        """Kept keyframes near the frame's world pose, best predicted overlap first:
+        [(overlap, distance m, angle deg, id)]."""
+        cfg = self.cfg.keyframes
+        limit = self._next_id - cfg.reuse_skip_recent
+        ids = sorted(k for k in self._kf_store.keys() if k < limit and k != self._current.id)
+        if not ids:
+            return []
+        T = np.stack([self._kf_poses[k] for k in ids])
+        dist = np.linalg.norm(T[:, :3, 3] - T_world_cur[:3, 3], axis=1)
+        cos = (np.einsum("kij,ij->k", T[:, :3, :3], T_world_cur[:3, :3]) - 1.0) / 2.0
+        angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        near = np.flatnonzero((dist <= cfg.reuse_max_distance) & (angle <= cfg.reuse_max_angle_deg))
+        if near.size == 0:
+            return []
+        # Predicted overlap: the frame's static pixels with depth (a sparse grid), moved into the
+        # candidate's camera with the world poses, that land inside its image in front of it.
+        H, W = frame.depth.shape
+        step = max(1, W // 40)
+        z = frame.depth[::step, ::step].astype(np.float64)
+        use = z > 0
+        if mask is not None:
+            use &= ~np.asarray(mask, dtype=bool)[::step, ::step]
+        v, u = np.nonzero(use)
+        if u.size == 0:
+            return []
+        cam = self.intrinsics
+        z = z[v, u]
+        uu, vv = u * step, v * step
+        X = np.stack([(uu - cam.cx) / cam.fx * z, (vv - cam.cy) / cam.fy * z, z])
+        out = []
+        for k in near:
+            T_c_cur = inverse(T[k]) @ T_world_cur
+            Y = T_c_cur[:3, :3] @ X + T_c_cur[:3, 3:4]
+            front = Y[2] > 1e-3
+            zc = np.where(front, Y[2], 1.0)
+            uc, vc = cam.fx * Y[0] / zc + cam.cx, cam.fy * Y[1] / zc + cam.cy
+            inside = front & (uc >= 0) & (uc <= W - 1) & (vc >= 0) & (vc <= H - 1)
+            overlap = float(np.count_nonzero(inside)) / u.size
+            if overlap >= cfg.reuse_min_overlap:
+                out.append((overlap, float(dist[k]), float(angle[k]), ids[k]))
+        out.sort(key=lambda c: (-c[0], c[1], c[3]))
+        return out[: cfg.reuse_candidates]
+
+    def _try_reuse(self, frame, mask, estimate, T_kf_cur, T_world_cur) -> tuple:
+        """A new keyframe is due: track the frame against nearby earlier keyframes instead and, if
+        one gives a healthy estimate that agrees with the world poses, switch to it.
+
+        Returns (TrackStep or None, log entries). The estimate must pass the local-constraint tests
+        (``KeyframePolicy.reject_local``: ok, converged, residual, overlap, and an entropy ratio to
+        the frame's own estimate against the current keyframe), match at least
+        reuse_min_valid_fraction of the candidate's pixels, move the predicted pose by at most
+        reuse_max_correction / _deg, and not be due for a new keyframe itself (the keyframe policy
+        on the reused keyframe), so that the switch lasts.
+        """
+        cfg = self.cfg.keyframes
+        candidates = self._reuse_candidates(frame, mask, T_world_cur)
+        if not candidates:
+            return None, ()
+        cur = self._prepare(frame, mask)
+        log = []
+        for overlap, dist, angle, kf_id in candidates:
+            slot = self._kept_slot(kf_id)
+            prediction = inverse(self._kf_poses[kf_id]) @ T_world_cur
+            est = self.odometry.track(slot.prepared, cur, prediction)
+            why = self.policy.reject_local(est, estimate.information)
+            moved = inverse(prediction) @ _rigid(est.T_ref_cur)
+            corr_m = float(np.linalg.norm(moved[:3, 3]))
+            corr_deg = float(np.degrees(rotation_angle(moved[:3, :3])))
+            if not why and est.valid_fraction < cfg.reuse_min_valid_fraction:
+                why = (f"overlap {est.valid_fraction:.2f} < keyframes.reuse_min_valid_fraction "
+                       f"{cfg.reuse_min_valid_fraction}")
+            if not why and corr_m > cfg.reuse_max_correction:
+                why = f"moved the prediction {corr_m:.3f} m > keyframes.reuse_max_correction {cfg.reuse_max_correction}"
+            if not why and corr_deg > cfg.reuse_max_correction_deg:
+                why = (f"turned the prediction {corr_deg:.2f} deg > keyframes.reuse_max_correction_deg "
+                       f"{cfg.reuse_max_correction_deg}")
+            if not why:
+                due = self.policy.decide(_rigid(est.T_ref_cur), est, 1)
+                if due:
+                    why = f"would be due for a new keyframe itself: {due}"
+            edge = None
+            if not why:
+                edge = self._reuse_edge(kf_id, T_kf_cur, estimate.information, _rigid(est.T_ref_cur), est.information)
+                if edge is None:
+                    why = "information not invertible"
+            log.append({"frame": int(frame.index), "from": int(self._current.id), "to": int(kf_id),
+                        "accepted": not why, "reason": why, "predicted_overlap": overlap, "distance_m": dist,
+                        "angle_deg": angle, "residual": float(est.residual),
+                        "valid_fraction": float(est.valid_fraction), "correction_m": corr_m,
+                        "correction_deg": corr_deg})
+            if not why:
+                return self._switch(frame, slot, est, edge), tuple(log)
+        return None, tuple(log)
+
+    def _reuse_edge(self, kf_id, T_p_cur, info_p, T_c_cur, info_c) -> LoopConstraint | None:
+        """The constraint between the reused keyframe c (i) and the current one p (j) through the frame.
+
+        T_c_p = T_c_cur T_p_cur^-1. With right perturbations T_p_cur exp(a), T_c_cur exp(b):
+        T_c_cur exp(b) exp(-a) T_p_cur^-1 = T_c_p exp(Ad(T_p_cur) (b - a)) to first order, so its
+        covariance is Ad(T_p_cur) (Sigma_a + Sigma_b) Ad(T_p_cur)^T (the two estimates share the
+        frame's pixels; treated as independent, as the chain of odometry edges does).
+        """
+        try:
+            cov = np.linalg.inv(np.asarray(info_p, np.float64)) + np.linalg.inv(np.asarray(info_c, np.float64))
+            A = adjoint(T_p_cur)
+            info = np.linalg.inv(A @ cov @ A.T)
+        except np.linalg.LinAlgError:
+            return None
+        info = 0.5 * (info + info.T)
+        if not np.all(np.isfinite(info)):
+            return None
+        p = self._current
+        return LoopConstraint(int(kf_id), int(p.id), _rigid(T_c_cur @ inverse(T_p_cur)), info, 0,
+                              float(self._kf_frames[kf_id][1]), float(self._kf_frames[p.id][1]))
+
+    def _switch(self, frame, slot: _KeyframeSlot, est: OdometryEstimate, edge: LoopConstraint) -> TrackStep:
+        """Make the kept keyframe ``slot`` the current one; ``frame`` is tracked against it."""
+        p = self._current
+        self._keep(p)
+        T_c_cur = _rigid(est.T_ref_cur)
+        # The previous keyframe (fallback) is the one the frame came from, across the measured edge.
+        self._previous = p
+        self._T_prev_cur_kf = inverse(edge.T_i_j)
+        n_local = self.cfg.keyframes.local_constraints
+        self._recent = [s for s in [p] + self._recent if s.id != slot.id][:n_local] if n_local > 0 else []
+        self._current = slot
+        self._kf_mask_open = False
+        T_world_cur = self._kf_poses[slot.id] @ T_c_cur
+        self._T_kf_last = T_c_cur.copy()
+        self._T_world_last = T_world_cur.copy()
+        self._frames_since_kf = 1
+        self._meas.append((int(frame.index), int(slot.id), T_c_cur.copy(),
+                           np.asarray(est.information, dtype=np.float64).copy()))
+        index, ts = self._kf_frames[slot.id]
+        keyframe = Keyframe(slot.id, index, ts, slot.frame, self._kf_poses[slot.id].copy(), slot.mask)
+        return TrackStep(frame.index, frame.timestamp, T_world_cur.copy(), T_c_cur.copy(), slot.id, None, None,
+                         False, est, reused=keyframe, reuse_edge=edge)
 
     def local_constraints(self, step: TrackStep) -> LocalConstraints:
         """Dense alignments of a new keyframe to the earlier keyframes in ``step.local_refs``.
@@ -431,7 +641,9 @@ class Tracker:
     # ---- checkpoints ----------------------------------------------------------------------
 
     def state_dict(self) -> dict:
-        """The tracker state as a flat dict of numpy arrays and plain values (np.savez-able)."""
+        """The tracker state as a flat dict of numpy arrays, plain values and, for the keyframes kept
+        for reuse, their raw images as ``bytes`` (or ``SpilledBytes``, which pickle as bytes): the
+        pipeline's CheckpointStore writes each of those once."""
         ids = sorted(self._kf_poses)
         state = {
             "version": STATE_VERSION,
@@ -455,6 +667,17 @@ class Tracker:
         meas = self.measurements()
         state.update(meas_index=meas.frame_index, meas_ref=meas.ref_keyframe, meas_T=meas.T_ref_cur,
                      meas_info=meas.information)
+        kept = sorted(self._kf_meta)
+        meta = [self._kf_meta[k] for k in kept]
+        state.update(
+            kept_ids=np.array(kept, dtype=np.int64),
+            kept_images=[self._kf_store.state_entry(k) for k in kept],  # bytes / SpilledBytes (checkpoint blobs)
+            kept_index=np.array([m[0] for m in meta], dtype=np.int64),
+            kept_timestamp=np.array([m[1] for m in meta], dtype=np.float64),
+            kept_depth_timestamp=np.array([m[2] for m in meta], dtype=np.float64),
+            kept_rgb_path=[m[3] for m in meta], kept_depth_path=[m[4] for m in meta],
+            kept_shape=np.array([(m[5], m[6]) for m in meta], dtype=np.int64).reshape(-1, 2),
+            kept_T_color_depth=[np.zeros((0, 4, 4)) if m[7] is None else m[7].copy() for m in meta])
         state["recent_count"] = len(self._recent)
         named = [("current", self._current), ("previous", self._previous)]
         named += [(f"recent{k}", slot) for k, slot in enumerate(self._recent)]
@@ -506,6 +729,15 @@ class Tracker:
                 self._meas = [(int(i), int(r), T_m[k].copy(), I_m[k].copy()) for k, (i, r) in
                               enumerate(zip(np.asarray(state["meas_index"]).reshape(-1),
                                             np.asarray(state["meas_ref"]).reshape(-1)))]
+            for k, kf_id in enumerate(np.asarray(state["kept_ids"]).reshape(-1)):
+                kf_id = int(kf_id)
+                self._kf_store.put(kf_id, tuple(state["kept_images"][k]))
+                T_cd = np.asarray(state["kept_T_color_depth"][k], dtype=np.float64)
+                H, W = (int(x) for x in state["kept_shape"][k])
+                self._kf_meta[kf_id] = (int(state["kept_index"][k]), float(state["kept_timestamp"][k]),
+                                        float(state["kept_depth_timestamp"][k]), str(state["kept_rgb_path"][k]),
+                                        str(state["kept_depth_path"][k]), H, W,
+                                        T_cd.reshape(4, 4).copy() if T_cd.size == 16 else None)
             slots = {}
             recent = [f"recent{k}" for k in range(int(state.get("recent_count", 0)))]
             for name in ["current", "previous"] + recent:

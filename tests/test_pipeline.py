@@ -421,3 +421,55 @@ def test_records_pack_for_checkpoints_exactly(rng):
            [(r.index, r.timestamp, r.keyframe_id, r.status, r.ms) for r in records]
     assert all(np.array_equal(a.T_kf_cur, b.T_kf_cur) for a, b in zip(back, records))
     assert unpack_records(pack_records([])) == []
+
+
+@pytest.fixture(scope="module")
+def pingpong_room(room, tmp_path_factory):
+    """The room played forward and back (tools/bench_long.py): the way back revisits every place."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "tools" / "bench_long.py"
+    spec = importlib.util.spec_from_file_location("bench_long_for_tests", path)
+    bench_long = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench_long)
+    return bench_long.make_pingpong_sequence(room, str(tmp_path_factory.mktemp("seq") / "pingpong"), 100)
+
+
+def test_revisits_reuse_keyframes_and_resume_exactly(pingpong_room, tmp_path, monkeypatch):
+    overrides = ["masking.mode=motion", "mapping.enabled=false", "run.checkpoint_every=20",
+                 "keyframes.reuse_skip_recent=2"]
+    off = _run(pingpong_room, str(tmp_path / "off"), overrides + ["keyframes.reuse=false"])
+    full = str(tmp_path / "full")
+    on = _run(pingpong_room, full, overrides)
+    reuse = json.load(open(os.path.join(full, "loops.json")))["reuse"]
+    # The way back (frames 48-99) makes keyframes without reuse; with it, it goes back to the
+    # earlier ones, and the trajectory is as good (ground truth).
+    assert on["keyframe_reuses"] == sum(e["accepted"] for e in reuse) >= 3
+    assert on["keyframes"] <= off["keyframes"] - 3, (on["keyframes"], off["keyframes"])
+    assert on["ate_rmse"] < 0.01 and on["ate_rmse"] <= 1.1 * off["ate_rmse"] + 1e-3, (on["ate_rmse"], off["ate_rmse"])
+    # Interrupted after the first reuse, just after a checkpoint (an interruption between two
+    # checkpoints takes the keyframe thread's results back at another point), resumed: the same result.
+    first = min(e["frame"] for e in reuse if e["accepted"])
+    stop = (first // 20 + 1) * 20
+    assert stop < 100
+    calls = {"n": 0}
+    original = Pipeline._process
+
+    def dying(self, frame, semantic):
+        calls["n"] += 1
+        if calls["n"] == stop + 1:
+            raise KeyboardInterrupt
+        return original(self, frame, semantic)
+
+    part = str(tmp_path / "part")
+    monkeypatch.setattr(Pipeline, "_process", dying)
+    with pytest.raises(KeyboardInterrupt):
+        _run(pingpong_room, part, overrides)
+    monkeypatch.setattr(Pipeline, "_process", original)
+    run_sequence(pingpong_room, part, load_config(None, FAST + overrides), resume=True)
+    a = read_trajectory(os.path.join(full, "trajectory.txt"))
+    b = read_trajectory(os.path.join(part, "trajectory.txt"))
+    np.testing.assert_array_equal(b.poses, a.poses)
+    assert open(os.path.join(full, "keyframes.txt")).read() == open(os.path.join(part, "keyframes.txt")).read()
+    assert json.load(open(os.path.join(part, "loops.json")))["reuse"] == reuse

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import pickle
 
 import numpy as np
 import pytest
@@ -80,11 +81,9 @@ def test_checkpoint_and_resume_give_identical_poses(sequence):
     straight = _track(Tracker(_cfg(), CAM), frames)
     first = Tracker(_cfg(), CAM)
     _track(first, frames[:7])
-    buf = io.BytesIO()
-    np.savez(buf, **first.state_dict())  # numpy arrays and plain values only
-    buf.seek(0)
-    with np.load(buf) as data:
-        state = {k: data[k] for k in data.files}
+    # numpy arrays, plain values and the kept keyframe images as bytes (the pipeline's checkpoint
+    # pickles it, writing large byte strings once)
+    state = pickle.loads(pickle.dumps(first.state_dict()))
     resumed = Tracker(_cfg(), CAM)
     resumed.load_state_dict(state)
     rest = _track(resumed, frames[7:])
@@ -375,3 +374,65 @@ def test_measurements_are_every_committed_relative_pose_and_survive_a_checkpoint
     again = resumed.measurements()
     for name in ("frame_index", "ref_keyframe", "T_ref_cur", "information"):
         np.testing.assert_array_equal(getattr(again, name), getattr(meas, name))
+
+
+def _pingpong(frames, poses):
+    """Forward over the sequence, then back to its start (the way back revisits every place)."""
+    order = list(range(len(frames))) + list(range(len(frames) - 2, -1, -1))
+    return ([RGBDFrame(k, k / 30.0, frames[i].rgb, frames[i].depth) for k, i in enumerate(order)],
+            [poses[i] for i in order])
+
+
+def test_revisit_reuses_the_keyframes_instead_of_making_new_ones(sequence):
+    frames, poses = _pingpong(*sequence)
+    off = _track(Tracker(_cfg(reuse=False), CAM), frames)
+    steps = _track(Tracker(_cfg(reuse_skip_recent=1), CAM), frames)
+    n_forward = len(sequence[0])
+    made_off = [s.frame_index for s in off if s.new_keyframe is not None]
+    made = [s.frame_index for s in steps if s.new_keyframe is not None]
+    reused = [s for s in steps if s.reused is not None]
+    # Without reuse the way back makes as many keyframes again; with it, none, and every due
+    # keyframe on the way back is an earlier one (ids decreasing back to keyframe 0).
+    assert max(made_off) >= n_forward and len(made_off) >= 2 * len([f for f in made if f < n_forward]) - 1
+    assert all(f < n_forward for f in made), made
+    assert len(reused) >= 2 and [s.keyframe_id for s in reused] == sorted({s.keyframe_id for s in reused},
+                                                                            reverse=True)
+    kf_pose = {s.new_keyframe.id: s.new_keyframe.T_world_cam for s in steps if s.new_keyframe is not None}
+    truth = {s.new_keyframe.id: poses[s.frame_index] for s in steps if s.new_keyframe is not None}
+    for s in reused:
+        assert s.reuse_log[-1]["accepted"] and s.reuse_log[-1]["to"] == s.keyframe_id
+        # The edge handed to the back end: reused keyframe (i) to the one before (j), vs ground truth.
+        e = s.reuse_edge
+        assert e.i == s.keyframe_id and e.j == s.reuse_log[-1]["from"]
+        dt, dr = _err(e.T_i_j, inverse(truth[e.i]) @ truth[e.j])
+        assert dt < 3e-3 and dr < 1.5e-3, (e.i, e.j, dt, dr)
+        assert np.linalg.eigvalsh(e.information)[0] > 0
+    for step, T in zip(steps, poses):
+        dt, dr = _err(step.T_world_cam, T)
+        assert dt < 4e-3 and dr < 2e-3, (step.frame_index, dt, dr)
+        np.testing.assert_allclose(step.T_world_cam, kf_pose[step.keyframe_id] @ step.T_kf_cur, atol=1e-9)
+    # The smoother's measurements: a reusing frame is measured against both keyframes.
+    meas = Tracker(_cfg(reuse_skip_recent=1), CAM)
+    _track(meas, frames)
+    m = meas.measurements()
+    for s in reused:
+        refs = set(m.ref_keyframe[m.frame_index == s.frame_index].tolist())
+        assert refs == {s.keyframe_id, s.reuse_log[-1]["from"]}
+
+
+def test_resume_across_keyframe_reuse_gives_identical_poses(sequence):
+    frames, _ = _pingpong(*sequence)
+    straight = _track(Tracker(_cfg(reuse_skip_recent=1), CAM), frames)
+    first_reuse = min(s.frame_index for s in straight if s.reused is not None)
+    cut = first_reuse + 2
+    first = Tracker(_cfg(reuse_skip_recent=1, reuse_store_memory_mb=0.5), CAM)  # some kept images on disk
+    _track(first, frames[:cut])
+    assert len(first._kf_store.disk) > 0
+    state = pickle.loads(pickle.dumps(first.state_dict()))
+    resumed = Tracker(_cfg(reuse_skip_recent=1), CAM)
+    resumed.load_state_dict(state)
+    rest = _track(resumed, frames[cut:])
+    assert any(s.reused is not None for s in rest)
+    for a, b in zip(straight[cut:], rest):
+        np.testing.assert_array_equal(a.T_world_cam, b.T_world_cam)
+        assert a.keyframe_id == b.keyframe_id and (a.reused is None) == (b.reused is None)
