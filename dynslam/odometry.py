@@ -263,11 +263,14 @@ class DvoOdometry(Odometry):
                                         interpolation=cv2.INTER_AREA) > 0.0
                 else:
                     masked = np.zeros((h2, w2), dtype=bool)
-            # Dilate the mask by the 3x3 gradient support, so no gradient or bilinear sample
-            # used in the cost reads a masked pixel.
-            near_mask = cv2.dilate(masked.view(np.uint8), self._kernel).view(bool) if masked.any() else masked
-            usable = valid & ~near_mask
-            levels.append(_Level(cam, gray, np.where(usable, depth, np.float32(0.0)), usable, gx, gy))
+            if masked.any():
+                # Dilate the mask by the 3x3 gradient support, so no gradient or bilinear sample
+                # used in the cost reads a masked pixel.
+                usable = valid & ~cv2.dilate(masked.view(np.uint8), self._kernel).view(bool)
+                levels.append(_Level(cam, gray, np.where(usable, depth, np.float32(0.0)), usable, gx, gy))
+            else:
+                # Nothing masked: the depth is already 0 wherever it is invalid (shared, read-only).
+                levels.append(_Level(cam, gray, depth, valid, gx, gy))
         valid_fraction = float(np.count_nonzero(levels[0].usable)) / levels[0].usable.size
         T_cd = None
         if T_color_depth is not None and not np.allclose(T_color_depth, np.eye(4), rtol=0, atol=1e-12):
@@ -552,6 +555,15 @@ def _sample(stack, u, v, w, h):
     return ok, s0, s2, s3, s1, s4, s5
 
 
+# The robust cost sum_i log(1 + m_i / nu) is taken as the log of the running product of the
+# factors (each >= 1), folded into the sum whenever the product passes this bound (a factor is
+# below 1e13 even for a 1 m residual at the 1e-12 scale floor, so the product stays finite):
+# a few logs per level instead of one per point (the two logs per point and iteration were
+# ~25 % of the kernel). The rounding error, ~1e-16 per factor, is far below the 1e-9
+# relative change that decides whether a step is kept.
+_LOG_FOLD = 1e100
+
+
 def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, have_prev, nu, scale_iters,
                    use_depth, affine, depth_moved, R_dc, t_dc, depth_noise):
     """One IRLS step of the dvo cost (see the module docstring), in three passes.
@@ -694,10 +706,14 @@ def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, h
         det = Sigma[0, 0] * Sigma[1, 1] - Sigma[0, 1] * Sigma[1, 0]
         ia, ib, ic = Sigma[1, 1] / det, -Sigma[0, 1] / det, Sigma[0, 0] / det
         acc = 0.0
+        prod = 1.0
         for k in range(n):
             m = ia * r[k, 0] ** 2 + 2.0 * ib * r[k, 0] * r[k, 1] + ic * r[k, 1] ** 2
-            acc += np.log1p(m / nu)
-        cost_before = acc / n
+            prod *= 1.0 + m / nu
+            if prod > _LOG_FOLD:
+                acc += math.log(prod)
+                prod = 1.0
+        cost_before = (acc + math.log(prod)) / n
     else:
         s00 = 0.0
         s01 = 0.0
@@ -740,11 +756,15 @@ def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, h
         ib = 0.0
         ic = 0.0
     acc = 0.0
+    prod = 1.0
     for k in range(n):
         r0 = r[k, 0]
         r1 = r[k, 1]
         m = ia * r0 * r0 + 2.0 * ib * r0 * r1 + ic * r1 * r1
-        acc += np.log1p(m / nu)
+        prod *= 1.0 + m / nu
+        if prod > _LOG_FOLD:
+            acc += math.log(prod)
+            prod = 1.0
         wk = (nu + 2.0) / (nu + m)
         # W = w Sigma^-1; H += J^T W J, g += J^T W r
         wa = wk * ia
@@ -763,7 +783,7 @@ def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, h
     for i in range(6):
         for j in range(i):
             H[i, j] = H[j, i]
-    return H, g, cost_before, acc / n, n, Sigma
+    return H, g, cost_before, (acc + math.log(prod)) / n, n, Sigma
 
 
 # ---- one pyramid level of Gauss-Newton, compiled (no Python between iterations) ---------------
