@@ -453,13 +453,16 @@ class Pipeline:
         """
         executor.shutdown(wait=True, cancel_futures=True)
         try:
+            deferred = None
             try:
-                self._sync_keyframe_work()
+                # Finished but NOT applied: an uninterrupted run takes them back only at their fixed
+                # points, so the checkpoint keeps them for the resumed run to apply there too.
+                deferred = self._sync_keyframe_work(apply=False)
             except Exception:  # a keyframe job failed half-way: its stages cannot be checkpointed
                 self._kf_jobs.clear()
             self._shutdown_keyframe_thread()
-            if self.next_index > 0 and clean and not self._job_failed:
-                self._write_checkpoint()
+            if self.next_index > 0 and clean and not self._job_failed and deferred is not None:
+                self._write_checkpoint(deferred=deferred)
         except KeyboardInterrupt:
             log.warning("interrupted again while saving: the last checkpoint written is kept")
             for job in self._kf_jobs:
@@ -610,9 +613,10 @@ class Pipeline:
                 self.map.update_poses(poses)
         return poses
 
-    def _sync_keyframe_work(self, keep: int = 0) -> None:
+    def _sync_keyframe_work(self, keep: int = 0, apply: bool = True) -> list:
         """Wait for the oldest pending keyframe jobs, in order, until ``keep`` are left, applying
-        their optimised poses."""
+        their optimised poses (``apply`` False: returning them, in order, unapplied)."""
+        results = []
         while len(self._kf_jobs) > keep:
             job = self._kf_jobs[0]
             try:
@@ -627,7 +631,11 @@ class Pipeline:
                 self._kf_jobs.clear()
                 raise
             self._kf_jobs.popleft()
-            self._apply_poses(poses)
+            if apply:
+                self._apply_poses(poses)
+            else:
+                results.append(poses)
+        return results
 
     def _apply_poses(self, poses: dict) -> None:
         self.keyframe_poses.update(poses)
@@ -958,12 +966,18 @@ class Pipeline:
         return {"tracker": self.tracker, "masker": self.masker, "graph": self.graph, "loops": self.loops,
                 "map": self.map}
 
-    def _write_checkpoint(self) -> None:
-        self._sync_keyframe_work()
+    def _write_checkpoint(self, deferred: list | None = None) -> None:
+        """Checkpoint after the keyframe jobs: at the scheduled points their poses are applied
+        first (uninterrupted and resumed runs both do that there); after an interruption between
+        them, ``deferred`` are the finished jobs' poses not yet applied, kept for the resumed run."""
+        if deferred is None:
+            self._sync_keyframe_work()
         with _Clock(self.timer, "checkpoint"):
             # Keyframe images already in an earlier checkpoint are not written again (see
             # dynslam.io.checkpoint), so the cost stays flat over a long run.
-            self._checkpoints.write(self._state())
+            state = self._state()
+            state["deferred_poses"] = list(deferred or [])
+            self._checkpoints.write(state)
             self._write_trajectory_files()
 
     def _remove_checkpoint(self) -> None:
@@ -1000,6 +1014,14 @@ class Pipeline:
         for name, stage in self._stages().items():
             if stage is not None:
                 stage.load_state_dict(state[name])
+        # Keyframe jobs that had finished when the run was interrupted, not yet applied: they
+        # are taken back at the same points as in an uninterrupted run.
+        from concurrent.futures import Future
+
+        for poses in state.get("deferred_poses", []):
+            done = Future()
+            done.set_result(poses)
+            self._kf_jobs.append(done)
         del state
         self._checkpoints.release_unreferenced()
 

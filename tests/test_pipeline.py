@@ -448,11 +448,11 @@ def test_revisits_reuse_keyframes_and_resume_exactly(pingpong_room, tmp_path, mo
     assert on["keyframe_reuses"] == sum(e["accepted"] for e in reuse) >= 3
     assert on["keyframes"] <= off["keyframes"] - 3, (on["keyframes"], off["keyframes"])
     assert on["ate_rmse"] < 0.01 and on["ate_rmse"] <= 1.1 * off["ate_rmse"] + 1e-3, (on["ate_rmse"], off["ate_rmse"])
-    # Interrupted after the first reuse, just after a checkpoint (an interruption between two
-    # checkpoints takes the keyframe thread's results back at another point), resumed: the same result.
+    # Interrupted after the first reuse, between two checkpoints (the keyframe jobs that finished
+    # but were not yet taken back are kept for the resumed run), resumed: the same result.
     first = min(e["frame"] for e in reuse if e["accepted"])
-    stop = (first // 20 + 1) * 20
-    assert stop < 100
+    stop = first + 7 if (first + 7) % 20 else first + 8
+    assert stop < 95
     calls = {"n": 0}
     original = Pipeline._process
 
