@@ -313,10 +313,12 @@ def markdown(result: dict, window: int, args) -> str:
     peak_gb = result["peak_rss_bytes"] / GB
     rows = [
         ("frames (processed / lost / skipped)", f"{s['frames']} ({s['processed']} / {s['lost']} / {s['skipped']})", ""),
-        ("keyframes / loops", f"{s['keyframes']} / {s['loops'] if s['loops'] >= 0 else 'n/a'}", ""),
+        ("keyframes / loops / keyframe reuses", f"{s['keyframes']} / {s['loops'] if s['loops'] >= 0 else 'n/a'} / "
+         f"{s.get('keyframe_reuses', 'n/a')}", ""),
         ("wall time (s), frames/s", f"{result['wall_s']:.0f}, {s['frames'] / result['wall_s']:.2f}", ""),
-        ("peak RSS (GB; sampled / ru_maxrss)", f"{result['peak_rss_sampled_bytes'] / GB:.2f} / {peak_gb:.2f}",
-         f"<= 2 GB: {'yes' if peak_gb <= 2.0 else 'NO'}"),
+        ("peak RSS (GiB; sampled / ru_maxrss; bytes)",
+         f"{result['peak_rss_sampled_bytes'] / GB:.2f} / {peak_gb:.2f}; {result['peak_rss_bytes']:.3g}",
+         f"<= 2 GB (2e9 bytes): {'yes' if result['peak_rss_bytes'] <= 2e9 else 'NO'}"),
         ("RSS after the first window -> end (GB)", _rss_growth(result, window), ""),
         (f"end-to-end ms/frame, first {window} -> last {window}", f"{first:.1f} -> {last:.1f} (x{ratio:.2f})",
          f"<= 1.2x: {'yes' if ratio <= 1.2 else 'NO'}"),
