@@ -99,6 +99,10 @@ class MaskingConfig:
     motion_history: list[int] = _f([5, 15, 40], "besides the keyframe, the motion check compares against the frames "
                                                 "this many frames back (a mover that overlaps its place in the keyframe "
                                                 "has often left it in an older frame); [] = keyframe only")
+    motion_view_fit: float = _f(0.6, "an older view (motion_history) whose share of pixels agreeing in depth is below "
+                                     "this fraction of the keyframe's is misplaced (the world poses jumped between "
+                                     "it and the keyframe) and is left out of the motion check (0 = use every view)",
+                                min=0.0, max=1.0)
     motion_refine_tolerance: float = _f(0.1, "a boundary pixel of a moving region belongs to it when its full-resolution "
                                              "depth is within this (m) of the region's local depth", min=0.0)
     motion_grow_max: float = _f(20.0, "a moving seed grown over its depth region may grow at most this many "
@@ -241,6 +245,11 @@ class LoopConfig:
                                        min=0.0)
     refine_max_rotation_deg: float = _f(5.0, "dense refinement may turn the RANSAC pose at most this much",
                                         min=0.0)
+    refine_max_chi2: float = _f(300.0, "... and move it at most this far in the RANSAC pose's own uncertainty (chi2 of "
+                                "the change under the 3D-3D inliers' information): a dense alignment that slid into "
+                                "another minimum fails. True loops: median ~4 as chi2(6), with a heavy tail (RANSAC a "
+                                "few cm off, refinement right: up to ~90 on synth rooms, ~200 on fr1_rpy); a slid one "
+                                "2437 (BENCHMARKS.md, issue 6; 0 = no test)", min=0.0)
     consistency_window: int = _f(2, "a loop is accepted when a loop from one of the next this many keyframes "
                                  "agrees with it (0 = accept verified loops at once)", min=0)
     consistency_translation: float = _f(0.10, "two loops agree when their cycle closes within this (m)", min=0.0)

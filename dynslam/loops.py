@@ -14,7 +14,8 @@ Per keyframe (``LoopDetector.add_keyframe``), in order:
 4. Verification: descriptor matches (Lowe ratio test), 3D-3D RANSAC over Umeyama's closed form
    (dynslam.geometry.umeyama; minimal samples of 3), a minimum inlier count and ratio, then
    refinement with the dense odometry when the pipeline passes ``refine`` (the refined pose must
-   stay near the RANSAC pose).
+   stay near the RANSAC pose, and within its uncertainty: chi2 of the change under the RANSAC
+   pose's 3D-3D information at most ``refine_max_chi2``).
 5. Consistency: a verified loop is accepted only when a loop found from one of the next
    keyframes agrees with it through the odometry (the cycle T_i_j vs T_i_i' T_i'_j' T_j'_j closes
    within ``consistency_translation`` / ``consistency_rotation_deg``); a single lucky match on a
@@ -36,7 +37,7 @@ import numpy as np
 from dynslam.cache import BoundedCache, SpillStore
 from dynslam.config import LoopConfig
 from dynslam.errors import DynSlamError
-from dynslam.geometry import hat, inverse, make_transform, rotation_angle
+from dynslam.geometry import hat, inverse, make_transform, rotation_angle, se3_log
 from dynslam.types import CameraIntrinsics, Keyframe, LoopConstraint, OdometryEstimate, RGBDFrame
 
 STATE_VERSION = 2  # 2: keyframe images apart from their metadata (SpillStore)
@@ -58,13 +59,14 @@ class LoopResult:
     accepted: list[LoopConstraint] = field(default_factory=list)
     rejected: list[tuple[tuple[int, int], str]] = field(default_factory=list)
     timestamps: dict[int, float] = field(default_factory=dict)
+    details: dict[tuple[int, int], dict] = field(default_factory=dict)  # (i, j) -> extra values of accepted loops
 
     def accepted_dicts(self) -> list[dict]:
         from dynslam.geometry import matrix_to_quat_xyzw
 
         return [{"keyframe_i": c.i, "keyframe_j": c.j, "timestamp_i": c.timestamp_i, "timestamp_j": c.timestamp_j,
                  "t_i_j": c.T_i_j[:3, 3].tolist(), "q_i_j_xyzw": matrix_to_quat_xyzw(c.T_i_j[:3, :3]).tolist(),
-                 "inliers": int(c.inliers)} for c in self.accepted]
+                 "inliers": int(c.inliers), **self.details.get((c.i, c.j), {})} for c in self.accepted]
 
     def rejected_dicts(self) -> list[dict]:
         return [{"keyframe_i": int(i), "keyframe_j": int(j), "timestamp_i": self.timestamps.get(i, float("nan")),
@@ -289,23 +291,57 @@ class Vocabulary:
 
 
 class InvertedIndex:
-    """word -> (keyframe ids, weights), growing arrays with amortised doubling."""
+    """word -> (keyframe rows, weights), all words in one flat buffer.
+
+    Word w's postings fill the slots start[w] .. start[w] + n[w] (in insertion order) of a
+    region of cap[w] slots. Adding a keyframe and scoring a query are then a few array
+    operations over its words, not a python loop per word (at 1,000 keyframes the per-word
+    loops were ~1/3 of the loop query's CPU). When a word's region is full, the layout is
+    rebuilt with room for every word to double (at least ``min_slots``): rebuilds get rarer as
+    the index grows, each costs one pass over the postings.
+    """
+
+    min_slots = 16
 
     def __init__(self, n_words: int):
-        self._ids = [np.zeros(0, np.int32) for _ in range(n_words)]
-        self._w = [np.zeros(0) for _ in range(n_words)]
         self._n = np.zeros(n_words, np.int64)
+        self._cap = np.zeros(n_words, np.int64)
+        self._start = np.zeros(n_words, np.int64)
+        self._ids = np.zeros(0, np.int32)
+        self._w = np.zeros(0)
+        self.rebuilds = 0
 
     def add(self, kf: int, words: np.ndarray, weights: np.ndarray) -> None:
-        for word, weight in zip(words.tolist(), weights.tolist()):
-            n = self._n[word]
-            if n == self._ids[word].shape[0]:
-                cap = max(8, 2 * n)
-                self._ids[word] = np.resize(self._ids[word], cap)
-                self._w[word] = np.resize(self._w[word], cap)
-            self._ids[word][n] = kf
-            self._w[word][n] = weight
-            self._n[word] = n + 1
+        """Postings of keyframe row ``kf``: ``words`` (unique, as Vocabulary.bow gives them), ``weights``."""
+        words = np.asarray(words, np.int64)
+        if words.shape[0] == 0:
+            return
+        if np.unique(words).shape[0] != words.shape[0]:
+            raise LoopError(f"keyframe {kf}: a word appears twice in its bag of words")
+        if np.any(self._n[words] >= self._cap[words]):
+            self._rebuild()
+        pos = self._start[words] + self._n[words]
+        self._ids[pos] = kf
+        self._w[pos] = weights
+        self._n[words] += 1
+
+    def _rebuild(self) -> None:
+        n = self._n
+        cap = np.maximum(2 * n, self.min_slots)
+        start = np.cumsum(cap) - cap
+        ids = np.zeros(int(cap.sum()), np.int32)
+        w = np.zeros(ids.shape[0])
+        src, dst = self._slots(self._start, n), self._slots(start, n)
+        ids[dst] = self._ids[src]
+        w[dst] = self._w[src]
+        self._start, self._cap, self._ids, self._w = start, cap, ids, w
+        self.rebuilds += 1
+
+    @staticmethod
+    def _slots(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+        """Concatenated ranges starts[k] .. starts[k] + lengths[k], in order."""
+        total = int(lengths.sum())
+        return np.repeat(starts - (np.cumsum(lengths) - lengths), lengths) + np.arange(total)
 
     def scores(self, words: np.ndarray, weights: np.ndarray, n_keyframes: int) -> np.ndarray:
         """(n_keyframes,) L1 score of the query against every keyframe; only shared words are visited.
@@ -314,14 +350,15 @@ class InvertedIndex:
         """
         if words.shape[0] == 0:
             return np.zeros(n_keyframes)
+        words = np.asarray(words, np.int64)
         lengths = self._n[words]
         keep = lengths > 0
         if not keep.any():
             return np.zeros(n_keyframes)
-        ids = np.concatenate([self._ids[w][:n] for w, n in zip(words[keep].tolist(), lengths[keep].tolist())])
-        ws = np.concatenate([self._w[w][:n] for w, n in zip(words[keep].tolist(), lengths[keep].tolist())])
-        q = np.repeat(weights[keep], lengths[keep])
-        return np.bincount(ids, weights=np.minimum(q, ws), minlength=n_keyframes)
+        lengths = lengths[keep]
+        slots = self._slots(self._start[words[keep]], lengths)
+        q = np.repeat(weights[keep], lengths)
+        return np.bincount(self._ids[slots], weights=np.minimum(q, self._w[slots]), minlength=n_keyframes)
 
 
 # ---- geometry ----------------------------------------------------------------------------------
@@ -476,6 +513,9 @@ class LoopDetector:
         self._poses: dict[int, np.ndarray] = {}
         self._times: dict[int, float] = {}
         self._path: dict[int, float] = {}  # distance travelled from the first keyframe (m), as estimated
+        # The same poses and paths by row (insertion order), for the proximity candidates.
+        self._pose_rows = np.zeros((0, 4, 4))
+        self._path_rows = np.zeros(0)
         self._keyframes: dict[int, _PackedKeyframe] = {}  # for dense refinement; images in self._images
         if getattr(self, "_images", None) is not None:
             self._images.close()
@@ -485,6 +525,7 @@ class LoopDetector:
         self._accepted: set[tuple[int, int]] = set()
         self._closed: list[tuple[int, int]] = []  # accepted loops recent enough to mark a closed place
         self.last_timing: dict = {}
+        self._last_refine_chi2: float | None = None  # of the last _verify (None: not refined)
         self.bow_ms = 0.0
         self.bow_cpu_ms = 0.0
 
@@ -534,6 +575,17 @@ class LoopDetector:
         for k in self._ids:
             self._index_keyframe(k)
 
+    def _put_row(self, k: int) -> None:
+        """Keyframe k's pose and path into the row arrays (grown by doubling)."""
+        r = self._row[k]
+        if r >= self._pose_rows.shape[0]:
+            cap = max(64, 2 * r)
+            poses, path = np.zeros((cap, 4, 4)), np.zeros(cap)
+            poses[:r], path[:r] = self._pose_rows[:r], self._path_rows[:r]
+            self._pose_rows, self._path_rows = poses, path
+        self._pose_rows[r] = self._poses[k]
+        self._path_rows[r] = self._path[k]
+
     def _index_keyframe(self, k: int) -> None:
         words, weights = self.vocabulary.bow(self._features[k].desc)
         self._bows[k] = (words, weights)
@@ -552,6 +604,7 @@ class LoopDetector:
         for k, T in poses.items():
             if k in self._poses:
                 self._poses[k] = np.asarray(T, dtype=np.float64).copy()
+                self._pose_rows[self._row[k]] = self._poses[k]
 
     # ---- per keyframe --------------------------------------------------------------------------
 
@@ -582,6 +635,7 @@ class LoopDetector:
         prev = self._ids[-2] if len(self._ids) > 1 else None
         self._path[kid] = 0.0 if prev is None else self._path[prev] + float(
             np.linalg.norm(self._poses[kid][:3, 3] - self._poses[prev][:3, 3]))
+        self._put_row(kid)
         if keyframe is not None:
             self._keyframes[kid], images = _PackedKeyframe.pack(keyframe)
             self._images.put(kid, images)
@@ -620,14 +674,14 @@ class LoopDetector:
             if loop is None:
                 result.rejected.append(((i, kid), reason))
             else:
-                verified.append(loop)
+                verified.append((loop, self._last_refine_chi2))
         self.last_timing = {"retrieval_ms": (t1 - t0) * 1e3, "verification_ms": (time.perf_counter() - t1) * 1e3,
                             "retrieval_cpu_ms": (c1 - c0) * 1e3,
                             "verification_cpu_ms": (time.process_time() - c1) * 1e3, "candidates": len(candidates),
                             "verified_candidates": tried}
         new_hyp = []
-        for loop in verified:
-            h = {"i": loop.i, "j": loop.j, "T": loop.T_i_j, "loop": loop, "confirmed": False}
+        for loop, chi2 in verified:
+            h = {"i": loop.i, "j": loop.j, "T": loop.T_i_j, "loop": loop, "confirmed": False, "refine_chi2": chi2}
             if self.cfg.consistency_window == 0:
                 self._accept(h, result)
                 continue
@@ -648,6 +702,8 @@ class LoopDetector:
         self._accepted.add(key)
         self._closed.append(key)
         result.accepted.append(h["loop"])
+        if h.get("refine_chi2") is not None:
+            result.details[key] = {"refine_chi2": float(h["refine_chi2"])}
 
     def _closed_by(self, i: int, j: int) -> tuple[int, int] | None:
         """A recently accepted loop (i', j') that already closes the place of candidate i, or None.
@@ -719,10 +775,10 @@ class LoopDetector:
         if cfg.proximity_candidates <= 0 or limit <= 0:
             return []
         ids = self._ids[:limit]
-        P = np.stack([self._poses[k] for k in ids])
+        P = self._pose_rows[:limit]
         T = self._poses[kid]
         dist = np.linalg.norm(P[:, :3, 3] - T[:3, 3], axis=1)
-        path = np.abs(self._path[kid] - np.array([self._path[k] for k in ids]))
+        path = np.abs(self._path[kid] - self._path_rows[:limit])
         cos = P[:, :3, 2] @ T[:3, 2]
         ok = (dist <= cfg.max_drift_ratio * path + cfg.max_drift_offset) & (
             cos >= np.cos(np.radians(cfg.proximity_max_angle_deg)))
@@ -734,10 +790,11 @@ class LoopDetector:
         depth = float(np.median(pts[:, 2])) if pts.shape[0] else 0.0
         rank = dist + depth * np.arccos(np.clip(cos, -1.0, 1.0))
         out: list[tuple[int, float]] = []
-        for r in np.argsort(rank, kind="stable"):
-            if not ok[r] or len(out) >= cfg.proximity_candidates:
-                continue
-            k = ids[int(r)]
+        order = np.argsort(rank, kind="stable")
+        for r in order[ok[order]].tolist():
+            if len(out) >= cfg.proximity_candidates:
+                break
+            k = ids[r]
             if k in taken or any(abs(self._row[k] - self._row[c]) <= cfg.island_size for c in taken):
                 continue
             out.append((k, 0.0))
@@ -750,6 +807,7 @@ class LoopDetector:
         Returns (LoopConstraint, '') or (None, reason).
         """
         cfg = self.cfg
+        self._last_refine_chi2 = None
         fi = self._features[i]
         fj = self._features[j] if feats_j is None else feats_j
         if fi.desc.shape[0] < cfg.min_inliers or fj.desc.shape[0] < cfg.min_inliers:
@@ -783,6 +841,20 @@ class LoopDetector:
                     or np.degrees(rotation_angle(delta[:3, :3])) > cfg.refine_max_rotation_deg):
                 return None, (f"dense refinement moved the pose {np.linalg.norm(delta[:3, 3]):.3f} m / "
                               f"{np.degrees(rotation_angle(delta[:3, :3])):.1f} deg from the RANSAC pose")
+            # The two estimates are independent (ORB points vs pixels), the dense one the finer, so
+            # what refinement changes must lie within the RANSAC pose's own uncertainty (its 3D-3D
+            # information). A dense alignment that slid into another minimum moves it further: on
+            # synth room --loop seed 2 (1800 frames) loop 0-96 had RANSAC 6 mm / 0.17 deg from the
+            # truth, refined 63 mm / 4.5 deg (inside refine_max_*), chi2 2437; the true loop 0-95
+            # beside it 0.4; true loops whose RANSAC pose was a few cm off reach ~90 on synth rooms
+            # and ~200 on fr1_rpy (BENCHMARKS.md, issue 6).
+            e = se3_log(delta)
+            chi2 = float(e @ info @ e)
+            self._last_refine_chi2 = chi2
+            if cfg.refine_max_chi2 > 0.0 and chi2 > cfg.refine_max_chi2:
+                dt, dr = np.linalg.norm(delta[:3, 3]), np.degrees(rotation_angle(delta[:3, :3]))
+                return None, (f"dense refinement disagrees with RANSAC: chi2 {chi2:.1f} > {cfg.refine_max_chi2:g} "
+                              f"({dt:.3f} m / {dr:.2f} deg)")
             T, info = est.T_ref_cur, est.information
             # The refined pose must stay within the drift budget too (the RANSAC pose was checked).
             why = self._drift_check(i, j, T)
@@ -853,19 +925,20 @@ class LoopDetector:
         return ""
 
     def _match(self, di: np.ndarray, dj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Mutual nearest neighbours that pass Lowe's ratio test and the distance limit."""
-        matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
-        bi, bj = di.view(np.uint8), dj.view(np.uint8)
-        knn = matcher.knnMatch(bj, bi, k=2)
-        mi, mj = [], []
-        for pair in knn:
-            if len(pair) < 2:
-                continue
-            a, b = pair
-            if a.distance <= self.cfg.max_descriptor_distance and a.distance < self.cfg.ratio_test * b.distance:
-                mi.append(a.trainIdx)
-                mj.append(a.queryIdx)
-        mi, mj = np.array(mi, dtype=np.int64), np.array(mj, dtype=np.int64)
+        """Nearest neighbours that pass Lowe's ratio test and the distance limit, one per keypoint of i.
+
+        The two nearest descriptors of i for every descriptor of j come from cv2.batchDistance,
+        the kernel cv2.BFMatcher.knnMatch runs (same neighbours, same tie order), as arrays:
+        knnMatch's DMatch objects cost ~1 ms of python per verification on top.
+        """
+        bi, bj = np.ascontiguousarray(di).view(np.uint8), np.ascontiguousarray(dj).view(np.uint8)
+        if bi.shape[0] < 2 or bj.shape[0] == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        dist, nn = cv2.batchDistance(bj, bi, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=2)
+        a, b = dist[:, 0], dist[:, 1]
+        good = (nn[:, 1] >= 0) & (a <= self.cfg.max_descriptor_distance) & (a < self.cfg.ratio_test * b)
+        mj = np.flatnonzero(good).astype(np.int64)
+        mi = nn[good, 0].astype(np.int64)
         # One match per keypoint of i: keep the first (queries are unique already).
         _, first = np.unique(mi, return_index=True)
         first.sort()
@@ -923,6 +996,8 @@ class LoopDetector:
         self._poses = dict(state["poses"])
         self._times = dict(state["times"])
         self._path = dict(state["path"])
+        for k in self._ids:
+            self._put_row(k)
         self._keyframes = dict(state["keyframes"])
         for k in self._keyframes:
             self._images.put(k, state["images"][k])

@@ -57,6 +57,27 @@ def test_inverted_index_scores_equal_brute_force_l1(rng):
     assert np.allclose(index.scores(qw, qv, len(descs)), brute, atol=1e-12)
     assert brute[1] == pytest.approx(1.0)
     assert brute[3] > max(brute[[0, 2, 4, 5]]) + 0.2  # keyframe 3 shares half of its descriptors
+    # Many keyframes: the flat layout is rebuilt as words fill up, and scores stay those of the
+    # dense vectors; every keyframe scores 1 against itself.
+    more = [descs[k % 6].copy() for k in range(40)]
+    for k, d in enumerate(more):
+        d[rng.random(d.shape[0]) < 0.3] = rng.integers(0, 2**63, size=4, dtype=np.uint64)
+    index = InvertedIndex(vocab.size)
+    dense = np.zeros((len(more), vocab.size))
+    for k, d in enumerate(more):
+        words, w = vocab.bow(d)
+        index.add(k, words, w)
+        dense[k, words] = w
+    assert index.rebuilds >= 2
+    for k in (0, 17, 39):
+        qw, qv = vocab.bow(more[k])
+        q = np.zeros(vocab.size)
+        q[qw] = qv
+        got = index.scores(qw, qv, len(more))
+        assert np.allclose(got, 1.0 - 0.5 * np.abs(dense - q).sum(axis=1), atol=1e-12)
+        assert got[k] == pytest.approx(1.0)
+    with pytest.raises(LoopError, match="twice"):
+        index.add(40, np.array([3, 3]), np.array([0.5, 0.5]))
 
 
 def test_ransac_recovers_transform_with_outliers(rng):
@@ -137,6 +158,42 @@ def test_refine_is_used_and_can_reject(rpy_keyframes):
     import json
 
     json.dumps([r.to_dict() for r in results])
+
+
+def test_refinement_must_agree_with_ransac_within_its_uncertainty(rpy_keyframes):
+    """A dense alignment that slides 6 cm / 4.4 deg away (inside refine_max_*: the case of loop 0-96
+    on synth room --loop seed 2 at 1800 frames) is rejected; the same pairs pass when it moves the
+    pose by 2 mm / 0.1 deg, and their chi2 is reported; with the test off the slid loops pass."""
+    from dataclasses import replace
+
+    _, kfs = rpy_keyframes
+    slide = se3_exp([0.0, np.radians(4.4), 0.0, 0.06, 0.0, 0.0])
+    nudge = se3_exp([np.radians(0.1), 0.0, 0.0, 0.0, 0.002, 0.0])
+
+    def by(step):
+        return lambda kf_i, kf_j, T_init: OdometryEstimate(T_init @ step, np.eye(6) * 1e4, ok=True)
+
+    det = LoopDetector(LoopConfig(skip_recent=8), _cam(rpy_keyframes))
+    results = [det.add_keyframe(kf, refine=by(slide)) for kf in kfs]
+    assert not any(r.accepted for r in results)
+    slid = [(i, j) for r in results for (i, j), why in r.rejected if "disagrees with RANSAC" in why]
+    assert len(slid) >= 10, [why for r in results for _, why in r.rejected]
+    for i, j in slid:
+        loop, why = det._verify(i, j, by(nudge))
+        assert loop is not None, why
+        assert 0.0 < det._last_refine_chi2 < 1.0
+    det.cfg = replace(det.cfg, refine_max_chi2=0.0)
+    # (fr1_rpy's RANSAC poses are off by up to a few degrees, so slid ones may leave the drift budget.)
+    off = [det._verify(i, j, by(slide)) for i, j in slid]
+    assert not any("disagrees" in why for _, why in off)
+    assert sum(loop is not None for loop, _ in off) >= 0.7 * len(slid), [why for _, why in off if why]
+    # Accepted loops carry the chi2 into loops.json.
+    from dynslam.loops import LoopResult
+
+    h = {"i": slid[0][0], "j": slid[0][1], "loop": det._verify(*slid[0], by(nudge))[0], "refine_chi2": 0.25}
+    result = LoopResult()
+    det._accept(h, result)
+    assert result.accepted_dicts()[0]["refine_chi2"] == 0.25
 
 
 def test_features_avoid_masked_pixels(rpy_keyframes):

@@ -430,31 +430,55 @@ def _run_pipeline(seq: str, out: str, sets: list[str]) -> dict:
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode != 0:
         raise RuntimeError(f"dynslam run {seq} failed: {r.stderr.strip().splitlines()[-1:]}")
-    out_d = {}
-    for name in ("metrics", "loops", "timings"):
-        with open(os.path.join(out, name + ".json"), encoding="utf-8") as fh:
-            out_d[name] = json.load(fh)
+    out_d = _read_run(out)
     out_d["wall_s"] = time.perf_counter() - t0
     return out_d
 
 
-def _false_loops(seq_path: str, loops: list[dict], max_t: float = 0.2, max_r_deg: float = 10.0) -> int:
-    """Accepted loops farther than max_t / max_r_deg from the ground-truth relative pose."""
+def _read_run(out: str) -> dict:
+    """metrics, loops and timings (.json) of a finished run folder."""
+    import json
+
+    out_d = {}
+    for name in ("metrics", "loops", "timings"):
+        with open(os.path.join(out, name + ".json"), encoding="utf-8") as fh:
+            out_d[name] = json.load(fh)
+    return out_d
+
+
+def _complete(out: str) -> bool:
+    import json
+
+    try:
+        with open(os.path.join(out, "run.json"), encoding="utf-8") as fh:
+            return json.load(fh).get("status") == "complete"
+    except (OSError, ValueError):
+        return False
+
+
+def _loop_errors(seq_path: str, loops: list[dict]) -> np.ndarray:
+    """(N, 2) error (m, deg) of each accepted loop against the ground-truth relative pose."""
     from dynslam.geometry import quat_xyzw_to_matrix, rotation_angle
     from dynslam.io.tum import TumSequence
 
     seq = TumSequence(seq_path)
     gt, _ = seq.groundtruth_at()
     ts = np.asarray(seq.timestamps, float)
-    bad = 0
+    out = []
     for a in loops:
         i, j = int(np.argmin(np.abs(ts - a["timestamp_i"]))), int(np.argmin(np.abs(ts - a["timestamp_j"])))
         T = np.eye(4)
         T[:3, :3] = quat_xyzw_to_matrix(np.array(a["q_i_j_xyzw"]))
         T[:3, 3] = a["t_i_j"]
         e = inverse(inverse(gt[i]) @ gt[j]) @ T
-        bad += int(np.linalg.norm(e[:3, 3]) > max_t or np.degrees(rotation_angle(e[:3, :3])) > max_r_deg)
-    return bad
+        out.append((float(np.linalg.norm(e[:3, 3])), float(np.degrees(rotation_angle(e[:3, :3])))))
+    return np.array(out).reshape(-1, 2)
+
+
+def _false_loops(seq_path: str, loops: list[dict], max_t: float = 0.2, max_r_deg: float = 10.0) -> int:
+    """Accepted loops farther than max_t / max_r_deg from the ground-truth relative pose."""
+    e = _loop_errors(seq_path, loops)
+    return int(np.sum((e[:, 0] > max_t) | (e[:, 1] > max_r_deg)))
 
 
 def _edge_chi2(run_dir: str, seq_path: str) -> dict:
@@ -539,12 +563,17 @@ def part_run(args) -> None:
     print("| sequence | ATE loops on (m) | ATE loops off (m) | on / off | loops accepted | false loops | "
           "local constraints | loops ms per keyframe (wall) | backend ms per call (wall; ~2 calls per keyframe) | keyframes | "
           "chi2 vs ground truth: odometry edges mean / median | local constraints mean / median | "
-          "floor: ATE with keyframes at ground truth (m) | floor / off |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "floor: ATE with keyframes at ground truth (m) | floor / off | raw (before smoothing): on / off (m) | "
+          "raw on / off | largest loop error (m / deg) | loops > 2 cm or 1 deg |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for seq in args.sequences:
         name = os.path.basename(os.path.normpath(seq))
         on = _run_pipeline(seq, os.path.join(work, name + "_on"), list(args.set))
-        off = _run_pipeline(seq, os.path.join(work, name + "_off"), list(args.set) + ["loops.enabled=false"])
+        off_dir = os.path.join(work, name + "_off")
+        if args.reuse_off and _complete(off_dir):
+            off = _read_run(off_dir)  # loops off: loop-detector changes cannot change this run
+        else:
+            off = _run_pipeline(seq, off_dir, list(args.set) + ["loops.enabled=false"])
         a_on, a_off = on["metrics"]["ate"]["rmse"], off["metrics"]["ate"]["rmse"]
         acc = on["loops"]["accepted"]
         local = on["loops"].get("local", [])
@@ -553,11 +582,18 @@ def part_run(args) -> None:
         kf = st.get("loops", {}).get("count", 0)
         c = _edge_chi2(os.path.join(work, name + "_off"), seq)
         floor = _floor_ate(os.path.join(work, name + "_off"), seq)
+        # metrics.json holds the smoothed trajectory's ATE; the raw one (trajectory_raw.txt) beside it.
+        r_on, r_off = (r["metrics"].get("smoothing", {}).get("raw_ate_rmse", r["metrics"]["ate"]["rmse"])
+                       for r in (on, off))
+        err = _loop_errors(seq, acc)
+        worst = f"{err[:, 0].max():.4f} / {err[:, 1].max():.2f}" if err.size else "-"
+        n_off = int(np.sum((err[:, 0] > 0.02) | (err[:, 1] > 1.0)))
         print(f"| {name} | {a_on:.4f} | {a_off:.4f} | {a_on / a_off:.2f} | {len(acc)} | {_false_loops(seq, acc)} | "
               f"{n_local} | {st.get('loops', {}).get('mean_ms', float('nan')):.1f} | "
               f"{st.get('backend', {}).get('mean_ms', float('nan')):.1f} | {kf} | "
               f"{c['odometry'][0]:.3g} / {c['odometry'][1]:.3g} | {c['local'][0]:.3g} / {c['local'][1]:.3g} | "
-              f"{floor:.4f} | {floor / a_off:.2f} |", flush=True)
+              f"{floor:.4f} | {floor / a_off:.2f} | {r_on:.4f} / {r_off:.4f} | {r_on / r_off:.2f} | "
+              f"{worst} | {n_off} |", flush=True)
     print(f"\nload average at end {os.getloadavg()[0]:.1f}")
 
 
@@ -573,6 +609,9 @@ def main(argv=None) -> int:
     parser.add_argument("--work", default=None, help="run part: folder for the run folders (default: a temp folder)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="run part: config override for both runs (repeatable)")
+    parser.add_argument("--reuse-off", action="store_true",
+                        help="run part: keep a complete loops-off run already in --work (the loop detector "
+                             "does not take part in it)")
     parser.add_argument("--every", type=int, default=10, help="synth part: every Nth frame is a keyframe")
     parser.add_argument("--bias", type=float, default=0.003,
                         help="synth part: yaw bias of the simulated odometry per keyframe (rad)")
