@@ -22,8 +22,8 @@ Semantic masks (per dynamic box, ``_box_mask``). The detector costs ~5 ms per fr
 stage budget is 12 ms, so it runs on every ``detect_every``-th frame only (by frame index, so
 ``semantic`` stays pure; the motion check's tracks keep the movers masked in between), and GrabCut (Rother et al., "GrabCut", SIGGRAPH 2004; ~4 ms even on a
 quarter-resolution crop) cannot run on every box of every frame. Each box is segmented by depth
-instead: the object's depth is the mode of the depth histogram in the box centre, the object is
-the region within ``depth_band`` of it that is connected to the centre without crossing a depth
+instead: the object's depth is the nearest clear peak of the box's depth histogram, the object is
+the region within ``depth_band`` of it inside the box, connected without crossing a depth
 edge (``depth_region``; holes from missing depth closed), which is what separates a person from
 the room behind (~1.5 ms CPU per box). On every ``grabcut_every``-th frame (by frame index, so
 ``semantic`` stays pure), and whenever the box has too little valid depth, GrabCut refines it on a
@@ -50,6 +50,8 @@ left it; four things give the whole mover (all at ``motion_scale``):
    ``combine`` recorded); a mover that overlaps its place in the keyframe has often left it in
    an older frame. A pixel that agrees in depth and intensity with a view that saw its place
    unmasked, and is flagged by none, is verified static (gaps closed, ``motion_static_close``).
+   An older view whose share of agreeing depths is far below the keyframe's is misplaced (the
+   world poses jumped in between) and is not used (``motion_view_fit``).
 2. seeds: flagged components (sized, clearly above threshold, depth-consistent), the last frame's
    regions warped by the camera motion (the tracks), and the semantic mask, minus static pixels.
 3. growth: each seed grows over connected pixels of its depth band that cross no depth edge, are
@@ -152,14 +154,18 @@ def depth_edges(depth: np.ndarray, d_obj: float) -> np.ndarray:
 
 
 def depth_region(depth: np.ndarray, seed: np.ndarray, d_obj: float, band: float,
-                 allowed: np.ndarray | None = None) -> np.ndarray:
+                 allowed: np.ndarray | None = None, trim_seed: bool = False) -> np.ndarray:
     """The object around ``seed``: pixels within ``band`` of ``d_obj``, connected to the seed
     without crossing a depth edge (and inside ``allowed``). Edge pixels are given back at the end,
-    small gaps closed, holes of missing depth filled."""
+    small gaps closed, holes of missing depth filled. ``trim_seed``: the seed's own edge pixels
+    (and those outside ``allowed``) do not connect either (for a seed spread over a whole box,
+    which would otherwise bridge every depth edge it spans)."""
     near = np.abs(depth - d_obj) < band
     cand = near & ~depth_edges(depth, d_obj)
     if allowed is not None:
         cand &= allowed
+    if trim_seed:
+        seed = seed & cand
     cand |= seed
     n, labels = cv2.connectedComponents(cand.view(np.uint8), connectivity=8)
     hit = np.unique(labels[seed & cand])
@@ -265,24 +271,30 @@ class Masker:
         bx0, by0 = int(max(0, x0 - ex)) - wx0, int(max(0, y0 - ey)) - wy0
         bx1, by1 = int(min(W, x1 + ex)) - wx0, int(min(H, y1 + ey)) - wy0
         in_box[by0:by1, bx0:bx1] = True
-        # Object depth: histogram mode (10 cm bins) of the valid depth in the box centre, where the
-        # object, not the room around it, fills most pixels.
-        cx0, cx1 = int(x0 + 0.3 * bw) - wx0, int(x1 - 0.3 * bw) - wx0
-        cy0, cy1 = int(y0 + 0.2 * bh) - wy0, int(y1 - 0.3 * bh) - wy0
-        centre = depth[max(cy0, 0):max(cy1, cy0 + 1), max(cx0, 0):max(cx1, cx0 + 1)]
-        valid_c = centre[centre > 0]
+        # Object depth: the NEAREST clear peak (>= 30 % of the highest) of the depth histogram (10 cm
+        # bins) over the detector's box. A box holds its object and what is behind it, and a person
+        # is often off-centre in it or cut by the border: the mode of the box centre picked the
+        # room behind the person in 9-10 % of the boxes on a person of synth people (s1-s9), the
+        # nearest peak in 3-4 %. The object is the depth region of that depth within the box
+        # (pieces smaller than 30 % of the largest are other things at that depth).
+        ib = np.zeros(depth.shape, bool)
+        ib[max(0, int(y0) - wy0):max(0, int(np.ceil(y1)) - wy0), max(0, int(x0) - wx0):max(0, int(np.ceil(x1)) - wx0)] = True
+        vals = depth[ib & (depth > 0)]
         fg = None
         d_obj = None
-        if valid_c.size >= max(10, 0.2 * centre.size):
-            hist, edges = np.histogram(valid_c, bins=np.arange(0.0, float(valid_c.max()) + 0.2, 0.1))
+        if vals.size >= max(10, 0.2 * np.count_nonzero(ib)):
+            hist, edges = np.histogram(vals, bins=np.arange(0.0, float(vals.max()) + 0.2, 0.1))
             hist = np.convolve(hist, [1, 2, 1], mode="same")
-            k = int(np.argmax(hist))
-            near = valid_c[(valid_c >= edges[k] - 0.1) & (valid_c < edges[k + 1] + 0.1)]
+            left, right = np.r_[0, hist[:-1]], np.r_[hist[1:], 0]
+            k = int(np.nonzero((hist > 0) & (hist >= left) & (hist >= right) & (hist >= 0.3 * hist.max()))[0][0])
+            near = vals[(vals >= edges[k] - 0.1) & (vals < edges[k + 1] + 0.1)]
             d_obj = float(np.median(near))
-            cen = np.zeros(depth.shape, bool)
-            cen[max(cy0, 0):max(cy1, cy0 + 1), max(cx0, 0):max(cx1, cx0 + 1)] = True
-            seed = cen & (np.abs(depth - d_obj) < 0.5 * cfg.depth_band)
-            fg = depth_region(depth, seed, d_obj, cfg.depth_band, allowed=in_box)
+            seed = ib & (np.abs(depth - d_obj) < 0.5 * cfg.depth_band)
+            fg = depth_region(depth, seed, d_obj, cfg.depth_band, allowed=in_box, trim_seed=True)
+            n, labels, stats, _ = cv2.connectedComponentsWithStats(fg.view(np.uint8), connectivity=8)
+            if n > 2:
+                area = stats[1:, cv2.CC_STAT_AREA]
+                fg = np.isin(labels, np.nonzero(area >= 0.3 * area.max())[0] + 1)
         if fg is None or refine:
             fg = self._grabcut(frame.rgb[wy0:wy1, wx0:wx1], depth, in_box, fg, d_obj)
         out[wy0:wy1, wx0:wx1] = fg
@@ -489,10 +501,23 @@ class Masker:
         if known_mask is not None:
             known_small = self._small(known_mask.view(np.uint8), nearest=True).astype(bool)
         movers = track_seed if known_small is None else (track_seed | known_small)
+        fit_keyframe = None
         for z_v, g_v, mask_v, T_v_cur in views:
             r, thr, valid, masked, u, v = self._front_residual(z, z_v, T_v_cur, mask_v, xy,
                                                                movers if movers.any() else None)
             free = valid & ~masked
+            # A view is only as good as its placement. The keyframe comes with the tracker's own
+            # estimate; an older view is placed through the world poses, which jump where the
+            # estimate of a frame in between was off and later corrected (synth people s1, frame
+            # 54: 12 cm, 3 deg). Then most static pixels of that view disagree (a bias along the
+            # rays, which the robust scale does not see) and it flags the whole desk. Such a view
+            # is left out: its share of depth-agreeing pixels is far below the keyframe's.
+            n_free = np.count_nonzero(free)
+            fit = np.count_nonzero(free & (np.abs(r) < 0.5 * thr)) / n_free if n_free else 0.0
+            if fit_keyframe is None:
+                fit_keyframe = fit
+            elif fit < cfg.motion_view_fit * fit_keyframe:
+                continue
             dI = np.abs(g - g_v[v, u]) if g_v is not None else np.full((h, w), np.inf, np.float32)
             hit = r > thr
             if cfg.motion_intensity_threshold > 0 and g_v is not None:

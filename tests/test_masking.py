@@ -461,3 +461,44 @@ def test_unconfirmed_region_waits_pending_frames_for_its_second_sighting(data):
         region, _, confirmed = masker._regions(z, static, colour, box, none, box if pending else none, age2)
         assert (region == box).all()
         assert (confirmed == box).all() if confirmed_on_3 else not confirmed.any()
+
+
+def test_box_mask_finds_a_person_off_centre_in_the_box(data):
+    # A detector box often holds the person at one side and the room beside it (a person cut by
+    # the border, a loose box): the object is the nearest clear depth peak of the box, not the
+    # mode of its centre (which here is the desk behind).
+    seq, _, person, _ = data
+    masker = make_masker(seq, mode="motion", grabcut_every=0)
+    recalls, precisions = [], []
+    for k, x, y, h, d in PLACEMENTS[:4]:
+        frame, true = paste(seq[k], person, x, y, h, d)
+        ys, xs = np.nonzero(true)
+        w = xs.max() - xs.min()
+        box = (xs.min() - 3.0, ys.min() - 3.0, min(xs.max() + 1.5 * w, 639.0), ys.max() + 4.0)
+        r, p = recall_precision(masker._box_mask(frame, box, refine=False), true)
+        recalls.append(r)
+        precisions.append(p)
+    # (the box-centre mode found 1-4 % of the person in three of these four; the precision lost
+    # is the desk beside the person at the same depth, inside the loose box)
+    assert min(recalls) > 0.95, recalls
+    assert np.mean(precisions) > 0.55, precisions
+
+
+def test_misplaced_older_view_is_left_out(data):
+    # The older views are placed through the world poses; when those jumped between a view and
+    # the keyframe (a frame's estimate off and corrected later), the view disagrees with the
+    # static scene everywhere and must not flag it.
+    seq, poses, _, _ = data
+    k, ref_k = 160, 157
+    T_off = np.eye(4)
+    T_off[:3, 3] = (0.03, -0.02, 0.10)  # 10 cm along the view's rays, a few cm sideways
+    flagged = {}
+    for fit in (0.0, 0.6):
+        masker = make_masker(seq, mode="motion", motion_view_fit=fit)
+        for j in (k - 40, k - 15, k - 5, ref_k):
+            T = poses[j] @ T_off if j == k - 40 else poses[j]
+            masker.combine(j, None, None, T, depth=seq[j].depth)
+        moving = masker.motion(seq[ref_k], None, seq[k], inverse(poses[ref_k]) @ poses[k])
+        flagged[fit] = moving.mean()
+    assert flagged[0.0] > 0.01, flagged  # the misplaced view flags the static scene (1.5 %)
+    assert flagged[0.6] < 0.003, flagged  # left out: what is left (0.2 %) is the keyframe's
