@@ -520,10 +520,17 @@ class PoseGraph:
         else:
             for r in range(k, n):
                 self._estimate[self._ids_sorted[r]] = self._estimate_array[r]
-        for r in rows.tolist():
-            T = self._estimate_array[r].copy()
-            T.setflags(write=False)
-            self._published[self._ids_sorted[r]] = T
+        if rows.shape[0] > n // 4 + 16:
+            # Most poses moved (a loop): one read-only copy of all, handed out as views (a python
+            # copy per pose cost ~3 ms at 1,000 keyframes).
+            block = self._estimate_array.copy()
+            block.setflags(write=False)
+            self._published = dict(zip(self._ids_sorted, block))
+        else:
+            for r in rows.tolist():
+                T = self._estimate_array[r].copy()
+                T.setflags(write=False)
+                self._published[self._ids_sorted[r]] = T
         self._delta_last = delta
         self._est_rows = n
         self._keys_read = list(self._ids_sorted)
