@@ -787,16 +787,20 @@ class Pipeline:
     def _smoothing_inputs(self):
         """(keyframe poses, keyframe frames, measurements) for the smoother.
 
-        A frame that switched to an earlier keyframe (keyframes.reuse) starts a stretch of frames
-        measured against a keyframe made long before: measurements that span hundreds of frames
-        break the band structure the smoother's sparse solve relies on (3,000 frames of a revisited
-        room: 21 s instead of 0.4). For the smoother, the switching frame stands in for the
-        keyframe over its stretch, as if it were one: it is anchored at its optimised pose
-        (reused keyframe pose @ its measurement) and the stretch's measurements are re-expressed
+        After a frame switched to an earlier keyframe (keyframes.reuse), the frames that follow
+        are measured against a keyframe made long before, and so are the next switching frame and
+        the next new keyframe: measurements that span thousands of frames break the band structure
+        the smoother's sparse solve relies on (3,000 frames of a revisited room: 21 s instead of
+        0.4; 10,000 frames: minutes and +0.6 GiB). For the smoother, each such stretch of frames
+        gets a stand-in keyframe at its first frame s, as if that frame were a keyframe: anchored at
+        its optimised pose (reused keyframe pose @ its measurement), and every measurement against
+        the reused keyframe from within the stretch (up to the frame that leaves it) is re-expressed
         relative to it (T_s_cur = T_c_s^-1 T_c_cur: a fixed left factor, so the right-perturbation
-        information is unchanged). Its own measurement against the keyframe it came from stays its
-        anchor's measurement, like a keyframe's edge.
+        information is unchanged). The switching frame's own measurement against the keyframe it
+        came from stays its anchor's measurement, like a keyframe's edge.
         """
+        import bisect
+
         kf_poses = dict(self.keyframe_poses)
         kf_frames = self.tracker.keyframe_frames()
         meas = self.tracker.measurements()
@@ -806,36 +810,41 @@ class Pipeline:
         from dynslam.tracking import FrameMeasurements
 
         # Stretches: maximal runs of processed frames with the same keyframe that do not start at
-        # that keyframe's own frame.
-        stretch_of = {}  # frame index -> (stand-in id, start frame index, T_c_s^-1)
+        # that keyframe's own frame; per keyframe, their first frames in order.
+        starts: dict[int, list] = {}  # keyframe id -> [first frame index, ...]
+        stand_in: dict[int, list] = {}  # keyframe id -> [(stand-in id, T_c_s^-1), ...]
         next_id = max(kf_poses) + 1
-        prev_kf, current = None, None
+        prev_kf = None
         for r in self.records:
-            if r.keyframe_id < 0:
+            if r.keyframe_id < 0 or r.keyframe_id == prev_kf:
                 continue
-            if r.keyframe_id != prev_kf:
-                current = None
-                if kf_frames.get(r.keyframe_id) != r.index:
-                    T_c_s = np.asarray(r.T_kf_cur, np.float64)
-                    current = (next_id, r.index, inverse(T_c_s))
-                    kf_poses[next_id] = self.keyframe_poses[r.keyframe_id] @ T_c_s
-                    kf_frames[next_id] = r.index
-                    next_id += 1
-                prev_kf = r.keyframe_id
-            if current is not None:
-                stretch_of[r.index] = (r.keyframe_id,) + current
+            prev_kf = r.keyframe_id
+            if kf_frames.get(r.keyframe_id) == r.index:
+                continue
+            T_c_s = np.asarray(r.T_kf_cur, np.float64)
+            kf_poses[next_id] = self.keyframe_poses[r.keyframe_id] @ T_c_s
+            kf_frames[next_id] = r.index
+            starts.setdefault(r.keyframe_id, []).append(r.index)
+            stand_in.setdefault(r.keyframe_id, []).append((next_id, inverse(T_c_s)))
+            next_id += 1
         index, ref = meas.frame_index.copy(), meas.ref_keyframe.copy()
         T = meas.T_ref_cur.copy()
         keep = np.ones(len(index), bool)
         for m in range(len(index)):
-            got = stretch_of.get(int(index[m]))
-            if got is None or int(ref[m]) != got[0]:
+            k, f = int(ref[m]), int(index[m])
+            if k not in starts:
                 continue
-            if int(index[m]) == got[2]:
+            # A frame measured against keyframe k is in k's latest stretch that began at or before
+            # it (k's own first run comes before all its stretches).
+            pos = bisect.bisect_right(starts[k], f) - 1
+            if pos < 0:
+                continue
+            if starts[k][pos] == f:
                 keep[m] = False  # the switching frame against the reused keyframe: its anchor
                 continue
-            ref[m] = got[1]
-            T[m] = got[3] @ T[m]
+            sid, T_inv = stand_in[k][pos]
+            ref[m] = sid
+            T[m] = T_inv @ T[m]
         return kf_poses, kf_frames, FrameMeasurements(index[keep], ref[keep], T[keep], meas.information[keep])
 
     def _write_trajectory_files(self) -> None:
