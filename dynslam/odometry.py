@@ -558,9 +558,9 @@ def _sample(stack, u, v, w, h):
 # The robust cost sum_i log(1 + m_i / nu) is taken as the log of the running product of the
 # factors (each >= 1), folded into the sum whenever the product passes this bound (a factor is
 # below 1e13 even for a 1 m residual at the 1e-12 scale floor, so the product stays finite):
-# a few logs per level instead of one per point (the two logs per point and iteration were
-# ~25 % of the kernel). The rounding error, ~1e-16 per factor, is far below the 1e-9
-# relative change that decides whether a step is kept.
+# a few logs per call instead of one per point and pass (these logs were ~25 % of the kernel).
+# The rounding error, ~1e-16 per factor, is far below the 1e-9 relative change that decides
+# whether a step is kept (fr1_rpy and synth trajectories came out byte-identical).
 _LOG_FOLD = 1e100
 
 
