@@ -160,39 +160,44 @@ def test_refine_is_used_and_can_reject(rpy_keyframes):
     json.dumps([r.to_dict() for r in results])
 
 
-def test_refinement_must_agree_with_ransac_within_its_uncertainty(rpy_keyframes):
+def test_refinement_must_agree_with_ransac_within_its_uncertainty(rpy_keyframes, rpy_run):
     """A dense alignment that slides 6 cm / 4.4 deg away (inside refine_max_*: the case of loop 0-96
-    on synth room --loop seed 2 at 1800 frames) is rejected; the same pairs pass when it moves the
-    pose by 2 mm / 0.1 deg, and their chi2 is reported; with the test off the slid loops pass."""
+    on synth room --loop seed 2) is rejected; the same pairs pass when it moves the pose by 2 mm /
+    0.1 deg, with a small chi2 reported in loops.json; with the test off the slid loops pass."""
     from dataclasses import replace
 
-    _, kfs = rpy_keyframes
+    from dynslam.loops import LoopResult
+
+    det, results = rpy_run
     slide = se3_exp([0.0, np.radians(4.4), 0.0, 0.06, 0.0, 0.0])
     nudge = se3_exp([np.radians(0.1), 0.0, 0.0, 0.0, 0.002, 0.0])
 
     def by(step):
         return lambda kf_i, kf_j, T_init: OdometryEstimate(T_init @ step, np.eye(6) * 1e4, ok=True)
 
-    det = LoopDetector(LoopConfig(skip_recent=8), _cam(rpy_keyframes))
-    results = [det.add_keyframe(kf, refine=by(slide)) for kf in kfs]
-    assert not any(r.accepted for r in results)
-    slid = [(i, j) for r in results for (i, j), why in r.rejected if "disagrees with RANSAC" in why]
-    assert len(slid) >= 10, [why for r in results for _, why in r.rejected]
-    for i, j in slid:
+    pairs = sorted({(loop.i, loop.j) for r in results for loop in r.accepted})
+    assert len(pairs) >= 10
+    for i, j in pairs:
+        loop, why = det._verify(i, j, by(slide))
+        assert loop is None and "disagrees with RANSAC" in why, why
+        assert det._last_refine_chi2 > det.cfg.refine_max_chi2
         loop, why = det._verify(i, j, by(nudge))
         assert loop is not None, why
         assert 0.0 < det._last_refine_chi2 < 1.0
-    det.cfg = replace(det.cfg, refine_max_chi2=0.0)
-    # (fr1_rpy's RANSAC poses are off by up to a few degrees, so slid ones may leave the drift budget.)
-    off = [det._verify(i, j, by(slide)) for i, j in slid]
+    cfg = det.cfg
+    try:
+        det.cfg = replace(cfg, refine_max_chi2=0.0)
+        # (fr1_rpy's RANSAC poses are off by up to a few degrees, so slid ones may leave the drift budget.)
+        off = [det._verify(i, j, by(slide)) for i, j in pairs]
+    finally:
+        det.cfg = cfg
     assert not any("disagrees" in why for _, why in off)
-    assert sum(loop is not None for loop, _ in off) >= 0.7 * len(slid), [why for _, why in off if why]
-    # Accepted loops carry the chi2 into loops.json.
-    from dynslam.loops import LoopResult
-
-    h = {"i": slid[0][0], "j": slid[0][1], "loop": det._verify(*slid[0], by(nudge))[0], "refine_chi2": 0.25}
+    assert sum(loop is not None for loop, _ in off) >= 0.7 * len(pairs), [why for _, why in off if why]
+    # An accepted loop carries its chi2 into loops.json.
+    fresh = LoopDetector(LoopConfig(), _cam(rpy_keyframes))
+    loop, _ = det._verify(*pairs[0], by(nudge))
     result = LoopResult()
-    det._accept(h, result)
+    fresh._accept({"i": loop.i, "j": loop.j, "loop": loop, "refine_chi2": 0.25}, result)
     assert result.accepted_dicts()[0]["refine_chi2"] == 0.25
 
 
