@@ -209,7 +209,8 @@ class KeyframeConfig:
                                          min=0.0, max=1.0)
     reuse_max_correction: float = _f(0.05, "... and when the tracked pose is at most this far (m) from the one the "
                                            "world poses predict", min=0.0)
-    reuse_max_correction_deg: float = _f(3.0, "... and turned at most this much (deg) from it", min=0.0)
+    reuse_max_correction_deg: float = _f(1.0, "... and turned at most this much (deg) from it (a larger turn is "
+                                              "left to loop closure, which verifies geometrically)", min=0.0)
     reuse_store_memory_mb: float = _f(64.0, "the tracker's copies of earlier keyframes' images (for reuse) stay in "
                                             "memory up to this many MB, the rest in a temporary spill file", min=0.0)
 
