@@ -470,12 +470,10 @@ def changed_pixels(depth_i: np.ndarray, depth_j: np.ndarray, T_i_j: np.ndarray, 
         return np.zeros((H, W), bool)
     z = dj[v, u].astype(np.float64)
     u, v = u * s, v * s  # full-resolution pixel of each grid point
-    X = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z])
-    Y = T_i_j[:3, :3] @ X + T_i_j[:3, 3:4]
-    front = Y[2] > 1e-6
-    Y = Y[:, front]
-    ui = np.rint((cam.fx * Y[0] / Y[2] + cam.cx) / s).astype(np.int64)
-    vi = np.rint((cam.fy * Y[1] / Y[2] + cam.cy) / s).astype(np.int64)
+    Y = T_i_j[:3, :3] @ cam.backproject(u, v, z) + T_i_j[:3, 3:4]
+    Y = Y[:, Y[2] > 1e-6]
+    ui, vi = cam.project(Y)
+    ui, vi = np.rint(ui / s).astype(np.int64), np.rint(vi / s).astype(np.int64)
     inside = (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
     warped = np.full(h * w, np.inf)
     np.minimum.at(warped, vi[inside] * w + ui[inside], Y[2, inside])

@@ -379,11 +379,9 @@ class Tracker:
             return
         z = frame.depth[v, u].astype(np.float64)
         cam = self.intrinsics
-        X = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z])
-        Y = T_kf_cur[:3, :3] @ X + T_kf_cur[:3, 3:4]
-        front = Y[2] > 1e-6
-        uk = np.rint(cam.fx * Y[0, front] / Y[2, front] + cam.cx).astype(np.int64)
-        vk = np.rint(cam.fy * Y[1, front] / Y[2, front] + cam.cy).astype(np.int64)
+        Y = T_kf_cur[:3, :3] @ cam.backproject(u, v, z) + T_kf_cur[:3, 3:4]
+        uk, vk = cam.project(Y[:, Y[2] > 1e-6])
+        uk, vk = np.rint(uk).astype(np.int64), np.rint(vk).astype(np.int64)
         inside = (uk >= 0) & (uk < W) & (vk >= 0) & (vk < H)
         warped = np.zeros((H, W), bool)
         warped[vk[inside], uk[inside]] = True
@@ -497,15 +495,13 @@ class Tracker:
         cam = self.intrinsics
         z = z[v, u]
         uu, vv = u * step, v * step
-        X = np.stack([(uu - cam.cx) / cam.fx * z, (vv - cam.cy) / cam.fy * z, z])
+        X = cam.backproject(uu, vv, z)
         out = []
         for k in near:
             T_c_cur = inverse(T[k]) @ T_world_cur
             Y = T_c_cur[:3, :3] @ X + T_c_cur[:3, 3:4]
-            front = Y[2] > 1e-3
-            zc = np.where(front, Y[2], 1.0)
-            uc, vc = cam.fx * Y[0] / zc + cam.cx, cam.fy * Y[1] / zc + cam.cy
-            inside = front & (uc >= 0) & (uc <= W - 1) & (vc >= 0) & (vc <= H - 1)
+            uc, vc = cam.project(Y[:, Y[2] > 1e-3])
+            inside = (uc >= 0) & (uc <= W - 1) & (vc >= 0) & (vc <= H - 1)
             overlap = float(np.count_nonzero(inside)) / u.size
             if overlap >= cfg.reuse_min_overlap:
                 out.append((overlap, float(dist[k]), float(angle[k]), ids[k]))

@@ -55,6 +55,14 @@ class CameraIntrinsics:
             height=int(round(self.height * scale)),
         )
 
+    def backproject(self, u, v, z) -> np.ndarray:
+        """(3, N) camera-frame points of the pixels (u, v) at depth z (metres)."""
+        return np.stack([(u - self.cx) / self.fx * z, (v - self.cy) / self.fy * z, z])
+
+    def project(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel coordinates (u, v), unrounded, of camera-frame points P (3, N) with P[2] > 0."""
+        return self.fx * P[0] / P[2] + self.cx, self.fy * P[1] / P[2] + self.cy
+
     def to_dict(self) -> dict:
         return {
             "fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy,
