@@ -605,9 +605,7 @@ class Pipeline:
         if self.graph is not None:
             with _Clock(self.timer, "backend"):
                 self.graph.add_loop(step.reuse_edge)
-                poses = self._changed_poses(self.graph.update())
-            if self.loops is not None:
-                self.loops.update_poses(poses)
+            poses = self._optimise()
         if self.map is not None and poses:
             with _Clock(self.timer, "mapping"):
                 self.map.update_poses(poses)
@@ -678,15 +676,21 @@ class Pipeline:
                     self.graph.add_loop(loop)
                 self.loop_log["accepted"].extend(result.accepted_dicts())
                 self.loop_log["rejected"].extend(result.rejected_dicts())
-            with _Clock(self.timer, "backend"):
-                poses = self._changed_poses(self.graph.update())
-            if self.loops is not None:
-                self.loops.update_poses(poses)
+            poses = self._optimise()
         if self.map is not None:
             with _Clock(self.timer, "mapping"):
                 self.map.add_keyframe(replace(kf, T_world_cam=poses[kf.id]))
                 if self.graph is not None:
                     self.map.update_poses(poses)
+        return poses
+
+    def _optimise(self) -> dict:
+        """Update the pose graph with what was added; hand the poses that changed to the loop
+        detector and return them."""
+        with _Clock(self.timer, "backend"):
+            poses = self._changed_poses(self.graph.update())
+        if self.loops is not None:
+            self.loops.update_poses(poses)
         return poses
 
     def _changed_poses(self, poses: dict) -> dict:
