@@ -38,11 +38,8 @@ def rpy_keyframes():
     return seq, kfs
 
 
-def test_inverted_index_scores_equal_brute_force_l1(rng):
-    descs = [rng.integers(0, 2**63, size=(200, 4), dtype=np.uint64) for _ in range(6)]
-    # Make keyframes share descriptors so scores are not all zero.
-    descs[3][:100] = descs[1][:100]
-    vocab = Vocabulary.train(descs, branching=10, depth=3, iterations=4, rng=rng)
+def _indexed(vocab, descs):
+    """An InvertedIndex of the keyframes' descriptors and their dense BoW vectors (rows)."""
     index = InvertedIndex(vocab.size)
     dense = np.zeros((len(descs), vocab.size))
     for k, d in enumerate(descs):
@@ -50,10 +47,24 @@ def test_inverted_index_scores_equal_brute_force_l1(rng):
         index.add(k, words, w)
         dense[k, words] = w
         assert w.sum() == pytest.approx(1.0)
+    return index, dense
+
+
+def _brute_scores(dense, words, weights):
+    """L1 scores of a query against the dense vectors (Galvez-Lopez 2012, eq. 2)."""
+    q = np.zeros(dense.shape[1])
+    q[words] = weights
+    return 1.0 - 0.5 * np.abs(dense - q).sum(axis=1)
+
+
+def test_inverted_index_scores_equal_brute_force_l1(rng):
+    descs = [rng.integers(0, 2**63, size=(200, 4), dtype=np.uint64) for _ in range(6)]
+    # Make keyframes share descriptors so scores are not all zero.
+    descs[3][:100] = descs[1][:100]
+    vocab = Vocabulary.train(descs, branching=10, depth=3, iterations=4, rng=rng)
+    index, dense = _indexed(vocab, descs)
     qw, qv = vocab.bow(descs[1])
-    q = np.zeros(vocab.size)
-    q[qw] = qv
-    brute = 1.0 - 0.5 * np.abs(dense - q).sum(axis=1)  # Galvez-Lopez 2012, eq. 2
+    brute = _brute_scores(dense, qw, qv)
     assert np.allclose(index.scores(qw, qv, len(descs)), brute, atol=1e-12)
     assert brute[1] == pytest.approx(1.0)
     assert brute[3] > max(brute[[0, 2, 4, 5]]) + 0.2  # keyframe 3 shares half of its descriptors
@@ -62,19 +73,12 @@ def test_inverted_index_scores_equal_brute_force_l1(rng):
     more = [descs[k % 6].copy() for k in range(40)]
     for k, d in enumerate(more):
         d[rng.random(d.shape[0]) < 0.3] = rng.integers(0, 2**63, size=4, dtype=np.uint64)
-    index = InvertedIndex(vocab.size)
-    dense = np.zeros((len(more), vocab.size))
-    for k, d in enumerate(more):
-        words, w = vocab.bow(d)
-        index.add(k, words, w)
-        dense[k, words] = w
+    index, dense = _indexed(vocab, more)
     assert index.rebuilds >= 2
     for k in (0, 17, 39):
         qw, qv = vocab.bow(more[k])
-        q = np.zeros(vocab.size)
-        q[qw] = qv
         got = index.scores(qw, qv, len(more))
-        assert np.allclose(got, 1.0 - 0.5 * np.abs(dense - q).sum(axis=1), atol=1e-12)
+        assert np.allclose(got, _brute_scores(dense, qw, qv), atol=1e-12)
         assert got[k] == pytest.approx(1.0)
     with pytest.raises(LoopError, match="twice"):
         index.add(40, np.array([3, 3]), np.array([0.5, 0.5]))

@@ -76,17 +76,30 @@ PLACEMENTS = [(12, 250, 150, 230, 0.75), (57, 320, 130, 210, 0.7), (101, 180, 14
               (165, 300, 170, 200, 0.75), (211, 240, 120, 230, 0.7)]
 
 
+def tight_box(xs, ys):
+    """A detector-like box a few pixels around the true mask's pixels."""
+    return (xs.min() - 3.0, ys.min() - 3.0, xs.max() + 4.0, ys.max() + 4.0)
+
+
+def box_mask_scores(masker, seq, person, placements, box_of=tight_box, no_depth=False):
+    """(recalls, precisions) of masker._box_mask (no GrabCut refinement) against the true masks
+    of the person pasted at ``placements``; the box is ``box_of(xs, ys)`` of the true pixels."""
+    recalls, precisions = [], []
+    for k, x, y, h, d in placements:
+        frame, true = paste(seq[k], person, x, y, h, d)
+        if no_depth:
+            frame = RGBDFrame(frame.index, frame.timestamp, frame.rgb, np.zeros_like(frame.depth))
+        ys, xs = np.nonzero(true)
+        r, p = recall_precision(masker._box_mask(frame, box_of(xs, ys), refine=False), true)
+        recalls.append(r)
+        precisions.append(p)
+    return recalls, precisions
+
+
 def test_depth_box_masks_against_true_masks(data):
     seq, _, person, _ = data
     masker = make_masker(seq, mode="motion", grabcut_every=0)
-    recalls, precisions = [], []
-    for k, x, y, h, d in PLACEMENTS:
-        frame, true = paste(seq[k], person, x, y, h, d)
-        ys, xs = np.nonzero(true)
-        box = (xs.min() - 3.0, ys.min() - 3.0, xs.max() + 4.0, ys.max() + 4.0)
-        r, p = recall_precision(masker._box_mask(frame, box, refine=False), true)
-        recalls.append(r)
-        precisions.append(p)
+    recalls, precisions = box_mask_scores(masker, seq, person, PLACEMENTS)
     assert min(recalls) > 0.97
     assert np.mean(precisions) > 0.7 and min(precisions) > 0.4
 
@@ -94,15 +107,7 @@ def test_depth_box_masks_against_true_masks(data):
 def test_grabcut_without_depth_still_finds_the_person(data):
     seq, _, person, _ = data
     masker = make_masker(seq, mode="motion", grabcut_scale=0.5)
-    recalls, precisions = [], []
-    for k, x, y, h, d in PLACEMENTS[:3]:
-        frame, true = paste(seq[k], person, x, y, h, d)
-        frame = RGBDFrame(frame.index, frame.timestamp, frame.rgb, np.zeros_like(frame.depth))  # no depth
-        ys, xs = np.nonzero(true)
-        box = (xs.min() - 3.0, ys.min() - 3.0, xs.max() + 4.0, ys.max() + 4.0)
-        r, p = recall_precision(masker._box_mask(frame, box, refine=False), true)
-        recalls.append(r)
-        precisions.append(p)
+    recalls, precisions = box_mask_scores(masker, seq, person, PLACEMENTS[:3], no_depth=True)
     # Colour alone is weaker than depth: the dark trousers look like a dark floor.
     assert np.mean(recalls) > 0.75 and np.mean(precisions) > 0.75
 
@@ -469,15 +474,12 @@ def test_box_mask_finds_a_person_off_centre_in_the_box(data):
     # mode of its centre (which here is the desk behind).
     seq, _, person, _ = data
     masker = make_masker(seq, mode="motion", grabcut_every=0)
-    recalls, precisions = [], []
-    for k, x, y, h, d in PLACEMENTS[:4]:
-        frame, true = paste(seq[k], person, x, y, h, d)
-        ys, xs = np.nonzero(true)
+
+    def loose_box(xs, ys):  # the room beside the person, 1.5 person-widths of it
         w = xs.max() - xs.min()
-        box = (xs.min() - 3.0, ys.min() - 3.0, min(xs.max() + 1.5 * w, 639.0), ys.max() + 4.0)
-        r, p = recall_precision(masker._box_mask(frame, box, refine=False), true)
-        recalls.append(r)
-        precisions.append(p)
+        return (xs.min() - 3.0, ys.min() - 3.0, min(xs.max() + 1.5 * w, 639.0), ys.max() + 4.0)
+
+    recalls, precisions = box_mask_scores(masker, seq, person, PLACEMENTS[:4], box_of=loose_box)
     # (the box-centre mode found 1-4 % of the person in three of these four; the precision lost
     # is the desk beside the person at the same depth, inside the loose box)
     assert min(recalls) > 0.95, recalls
