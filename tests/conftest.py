@@ -25,14 +25,18 @@ def _in_ci() -> bool:
     return os.environ.get("CI", "").lower() in ("1", "true", "yes")
 
 
+def fail_or_skip(message: str) -> None:
+    """Something a test needs is missing: a failure under CI, a skip with the reason elsewhere."""
+    if _in_ci():
+        pytest.fail(message)
+    pytest.skip(message)
+
+
 def shared_path(*parts: str) -> Path:
     """Path inside the shared data; missing data fails under CI and skips elsewhere."""
     path = SHARED_DATA.joinpath(*parts)
     if not path.exists():
-        message = f"shared data not found: {path} (set DYNSLAM_SHARED_DATA)"
-        if _in_ci():
-            pytest.fail(message)
-        pytest.skip(message)
+        fail_or_skip(f"shared data not found: {path} (set DYNSLAM_SHARED_DATA)")
     return path
 
 

@@ -9,7 +9,6 @@ per-step drift gives that drift as RPE, file round trips, and every documented e
 from __future__ import annotations
 
 import copy
-import os
 
 import numpy as np
 import pytest
@@ -41,10 +40,9 @@ def _evo():
         from evo import main_ape, main_rpe
         from evo.tools import file_interface
     except ImportError:  # pragma: no cover - depends on the environment
-        message = "evo is not installed (pip install -e '.[test]')"
-        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
-            pytest.fail(message)
-        pytest.skip(message)
+        from conftest import fail_or_skip
+
+        fail_or_skip("evo is not installed (pip install -e '.[test]')")
     return metrics, sync, main_ape, main_rpe, file_interface
 
 
