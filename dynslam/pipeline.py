@@ -168,6 +168,35 @@ def _return_free_memory() -> None:
         pass
 
 
+def thread_usage() -> dict:
+    """Clocks of the calling thread, in seconds: wall (perf_counter), CPU (thread_time) and, on Linux,
+    the time it was runnable but waited for a core (run queue, /proc/self/task/TID/schedstat).
+
+    The difference of two readings in the same thread gives its CPU, its wait for a core, and the
+    rest of its wall time: blocked (on a queue, a lock, the GIL, I/O) or idle.
+    """
+    out = {"wall": time.perf_counter(), "cpu": time.thread_time(), "runqueue": float("nan")}
+    try:
+        with open(f"/proc/self/task/{threading.get_native_id()}/schedstat", encoding="ascii") as fh:
+            out["runqueue"] = int(fh.read().split()[1]) * 1e-9
+    except (OSError, ValueError, IndexError):
+        pass
+    return out
+
+
+def usage_between(start: dict, end: dict) -> dict:
+    """Seconds a thread spent between two thread_usage() readings: wall, cpu, runqueue, blocked."""
+    wall, cpu, queue = end["wall"] - start["wall"], end["cpu"] - start["cpu"], end["runqueue"] - start["runqueue"]
+    blocked = wall - cpu - (queue if np.isfinite(queue) else 0.0)
+    return {"wall_s": wall, "cpu_s": cpu, "runqueue_s": queue, "blocked_s": blocked}
+
+
+def _worker_start(nice: int, started: dict, name: str) -> None:
+    """Initializer of a pipeline worker thread: its first clock reading, then its priority."""
+    started[name] = thread_usage()
+    _lower_thread_priority(nice)
+
+
 def _lower_thread_priority(nice: int) -> None:
     """Raise the calling thread's nice value by ``nice`` (Linux: per thread; elsewhere a no-op).
 
@@ -278,6 +307,7 @@ class Pipeline:
         self.ate_result = None
         self.store_stats: dict = {}  # keyframe image stores at the end: name -> (memory, disk bytes, entries)
         self._smoothed = None  # (Trajectory, SmoothResult) once smoothing ran at the end (smoothing.enabled)
+        self.thread_times: dict = {}  # thread -> usage_between over the loop (wall, cpu, runqueue, blocked s)
         configure_threads(cfg.run.threads)
         self._build_stages()
         self._ahead = _PrepareAhead(self.tracker, cfg, self.cam)
@@ -378,10 +408,12 @@ class Pipeline:
         bar = self._progress_bar(n)
         start = time.perf_counter() - self.elapsed_s
         nice = self.cfg.run.worker_nice
+        started = {"main": thread_usage()}  # each thread's clocks when it starts (see thread_usage)
+        process_start = time.process_time()
         executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dynslam-read",
-                                      initializer=_lower_thread_priority, initargs=(nice,))
+                                      initializer=_worker_start, initargs=(nice, started, "reader"))
         self._kf_executor = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="dynslam-keyframes",
-                                                initializer=_lower_thread_priority, initargs=(nice,))
+                                                initializer=_worker_start, initargs=(nice, started, "keyframes"))
                              if self.cfg.run.async_keyframes else None)
         # The reader works up to run.read_ahead frames ahead, so a burst on the main thread or a
         # keyframe job that takes the reader's core for a while does not leave tracking waiting.
@@ -399,7 +431,8 @@ class Pipeline:
             try:
                 top_up()
                 while reads:
-                    got = reads.popleft().result()
+                    with _Clock(self.timer, "read_wait"):  # tracking waiting for the reader thread
+                        got = reads.popleft().result()
                     top_up()
                     t_frame, c_frame = time.perf_counter(), time.thread_time()
                     self.timer.add("read", *got.read_ms)
@@ -434,9 +467,19 @@ class Pipeline:
             finally:
                 if bar is not None:
                     bar.close()
+        ended = {"main": thread_usage()}
+        process_end = time.process_time()
+        if "reader" in started:
+            ended["reader"] = executor.submit(thread_usage).result()
         executor.shutdown(wait=True)
         self._sync_keyframe_work()
+        if self._kf_executor is not None and "keyframes" in started:
+            ended["keyframes"] = self._kf_executor.submit(thread_usage).result()
         self._shutdown_keyframe_thread()
+        # Per thread over the loop (this process only, after a resume): CPU, wait for a core, blocked.
+        self.thread_times = {name: usage_between(started[name], ended[name]) for name in ended}
+        self.thread_times["process"] = {"wall_s": ended["main"]["wall"] - started["main"]["wall"],
+                                        "cpu_s": process_end - process_start}  # all threads, the same span
         self.elapsed_s = time.perf_counter() - start
         summary = self._finish(n)
         write_marker(self.out, "complete", next_frame=self.next_index, summary=summary)
@@ -538,7 +581,8 @@ class Pipeline:
                 sem = semantic.mask if semantic is not None else None
                 T_guess = self._world_pose_guess(estimate)
                 mask = self.masker.combine(frame.index, sem, motion_mask, T_guess, depth=frame.depth)
-        step = self.tracker.commit(frame, mask, estimate)
+        with _Clock(self.timer, "commit"):  # keyframe policy, reuse tries, a new keyframe's preparation
+            step = self.tracker.commit(frame, mask, estimate)
         status = "lost" if step.lost else ("keyframe" if step.new_keyframe is not None else "ok")
         self.records.append(FrameResult(frame.index, frame.timestamp, step.keyframe_id, step.T_kf_cur, status))
         if self.save_masks:
@@ -870,7 +914,8 @@ class Pipeline:
         self._release_for_finish()
         if self.graph is not None:
             # iSAM2 postpones some relinearisation between loops (relinearize_skip): settle it.
-            with _Clock(self.timer, "backend"):
+            # Its own stage: it runs once, on the main thread (the "backend" stage is the keyframe thread's).
+            with _Clock(self.timer, "backend_finish"):
                 self._apply_poses(self.graph.finish())
         if self.map is not None:
             with _Clock(self.timer, "mapping_finalize"):
@@ -886,7 +931,8 @@ class Pipeline:
         write_json(os.path.join(self.out, "loops.json"), self.loop_log)
         processed = sum(1 for r in self.records if r.keyframe_id >= 0)
         timings = {"stages": self.timer.summary(), "frames": len(self.records), "processed_frames": processed,
-                   "wall_s": self.elapsed_s, "fps": len(self.records) / max(self.elapsed_s, 1e-9)}
+                   "wall_s": self.elapsed_s, "fps": len(self.records) / max(self.elapsed_s, 1e-9),
+                   "threads": self.thread_times}
         write_json(os.path.join(self.out, "timings.json"), timings)
         summary = {
             "frames": len(self.records), "processed": processed,

@@ -55,6 +55,16 @@ def test_groundtruth_poses_give_zero_ate_and_valid_outputs(room, tmp_path):
     assert "odometry" in timings["stages"]
     assert all(0.0 <= st["cpu_mean_ms"] for st in timings["stages"].values() if "cpu_mean_ms" in st)
     assert "cpu_mean_ms" in timings["stages"]["frame_total"] and "cpu_mean_ms" in timings["stages"]["read"]
+    # Each thread's own clocks over the loop: its CPU covers the stages timed in it, within its wall time.
+    threads, st = timings["threads"], timings["stages"]
+    assert set(threads) == {"main", "reader", "keyframes", "process"}
+    for name, parts in (("main", ("frame_total", "read_wait")), ("reader", ("read",)),
+                        ("keyframes", ("mapping",))):
+        t = threads[name]
+        in_stages = sum(st[n]["cpu_mean_ms"] * st[n]["count"] for n in parts) / 1000.0
+        assert in_stages <= t["cpu_s"] + 1e-3 and t["cpu_s"] <= t["wall_s"] + 1e-3
+        assert t["blocked_s"] >= -1e-3 and (np.isnan(t["runqueue_s"]) or t["runqueue_s"] >= 0.0)
+    assert threads["process"]["cpu_s"] >= sum(threads[n]["cpu_s"] for n in ("main", "reader", "keyframes")) - 1e-3
     assert len(os.listdir(os.path.join(out, "masks"))) == 48
     import open3d as o3d
 

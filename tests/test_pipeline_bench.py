@@ -37,6 +37,29 @@ def test_thread_cpu_sums_each_threads_stages_per_frame():
     assert rows["loops"][5] == pytest.approx(10.0) and rows["loops"][2] == pytest.approx(40.0)
 
 
+def test_thread_table_splits_each_threads_measured_cpu_into_its_stages_and_the_rest():
+    bp = _bench_pipeline()
+    st = lambda mean, cpu, count: {"mean_ms": mean, "cpu_mean_ms": cpu, "count": count}  # noqa: E731
+    stages = {"frame_total": st(60.0, 30.0, 100), "odometry": st(40.0, 20.0, 100), "commit": st(3.0, 2.0, 100),
+              "read_wait": st(5.0, 0.1, 100), "checkpoint": st(100.0, 40.0, 1),
+              "read": st(20.0, 12.0, 100), "detect+semantic_mask": st(15.0, 9.0, 100),
+              "loops": st(200.0, 50.0, 20), "backend": st(2.0, 1.0, 40)}
+    th = lambda wall, cpu, queue: {"wall_s": wall, "cpu_s": cpu, "runqueue_s": queue,  # noqa: E731
+                                   "blocked_s": wall - cpu - queue}
+    threads = {"main": th(8.0, 3.1, 1.0), "reader": th(8.0, 2.2, 0.5), "keyframes": th(7.9, 1.05, 0.2)}
+    rows = {r["thread"]: r for r in bp.thread_table(stages, threads, 100, process_cpu_ms=70.0)}
+    main = rows["main"]
+    assert main["cpu"] == pytest.approx(31.0) and main["stages"] == pytest.approx(20.0 + 2.0 + 0.1 + 0.4)
+    assert main["rest"] == pytest.approx(31.0 - 22.5)
+    assert main["frame_glue"] == pytest.approx(30.0 - 22.0)  # frame_total minus the stages inside it
+    assert main["loop_glue"] == pytest.approx(31.0 - 30.0 - 0.1 - 0.4)
+    assert main["runqueue"] == pytest.approx(10.0) and main["blocked"] == pytest.approx(80.0 - 31.0 - 10.0)
+    assert rows["reader"]["rest"] == pytest.approx(22.0 - 21.0)
+    assert rows["keyframes"]["stages"] == pytest.approx(10.0 + 0.4) and rows["keyframes"]["cpu"] == pytest.approx(10.5)
+    assert rows["other"]["cpu"] == pytest.approx(70.0 - 31.0 - 22.0 - 10.5)
+    assert len(bp.thread_markdown(list(rows.values()))) == 2 + 4
+
+
 def test_steady_fps_leaves_out_the_first_frames_and_the_finish():
     """Steady-state frames/s counts only the per-frame loop after the warm-up frames: a slow
     first frame (models, numba) changes nothing; the finish is not in frame_ms at all."""

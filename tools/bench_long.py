@@ -172,7 +172,8 @@ def run_measured(seq_path: str, out_dir: str, cfg, max_frames: int | None = None
     built before it starts), frame_total_ms (the pipeline's per-frame processing time), samples (N x 4: s, frames, rss bytes, load),
     peak_rss_bytes (max of sampled RSS and ru_maxrss), wall_s (run only: the loop and the finish),
     startup_s / startup_cpu_s (opening the sequence and building the stages: models, Open3D import),
-    stages (timings.json stages).
+    stages (timings.json stages), threads (the pipeline's per-thread clocks over the loop, as in
+    timings.json: wall_s, cpu_s, runqueue_s, blocked_s per thread, and the process's cpu_s).
     """
     from dynslam.pipeline import Pipeline, StageTimer, open_sequence
 
@@ -216,7 +217,8 @@ def run_measured(seq_path: str, out_dir: str, cfg, max_frames: int | None = None
             "frame_total_ms": np.asarray(pipeline.timer.samples.get("frame_total", []), float),
             "samples": samples, "peak_rss_bytes": int(max(samples[:, 2].max(initial=0), ru_max)),
             "peak_rss_sampled_bytes": int(samples[:, 2].max(initial=0)), "wall_s": wall, "stages": stages,
-            "stores": stores, "startup_s": startup[0], "startup_cpu_s": startup[1]}
+            "stores": stores, "startup_s": startup[0], "startup_cpu_s": startup[1],
+            "threads": dict(getattr(pipeline, "thread_times", {}))}
 
 
 def _process_cpu_s() -> float:

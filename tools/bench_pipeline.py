@@ -46,9 +46,13 @@ def semantic_overrides(root: str) -> list[str]:
     return [f"detection.model={model}"]
 
 
-# Which thread runs each stage (dynslam.pipeline): the rest run on the main thread, inside frame_total.
+# Which thread runs each stage (dynslam.pipeline, run.async_keyframes on, the default).
 READER_STAGES = ("read", "detect+semantic_mask", "prepare_ahead")
 KEYFRAME_STAGES = ("backend", "loops", "mapping", "relocalise", "local_constraints")
+# Main thread: inside frame_total, then the loop's own steps outside it.
+MAIN_FRAME_STAGES = ("odometry", "motion_check", "odometry_refine", "mask_combine", "commit", "keyframe_wait")
+MAIN_LOOP_STAGES = ("frame_total", "read_wait", "checkpoint")
+FINISH_STAGES = ("backend_finish", "mapping_finalize", "smoothing")
 
 
 def stage_shares(stages: dict, frames: int) -> list[tuple[str, float, float, int, float, float]]:
@@ -85,7 +89,57 @@ def thread_cpu(stages: dict, frames: int) -> dict:
     if "checkpoint" in stages:
         main += cpu(("checkpoint",))
     return {"main": main, "reader": cpu(READER_STAGES), "keyframes": cpu(KEYFRAME_STAGES),
-            "end": cpu(("mapping_finalize",))}
+            "end": cpu(FINISH_STAGES)}
+
+
+def thread_table(stages: dict, threads: dict, frames: int, process_cpu_ms: float | None = None) -> list[dict]:
+    """Per pipeline thread, ms per frame over the loop: measured CPU (the thread's own clock,
+    timings.json "threads"), the CPU of the stages timed inside it, the rest (measured - stages:
+    Python glue, queue hand-offs, timer bookkeeping), the time it waited for a core (run queue), and
+    the time it was blocked or idle (wall - CPU - run queue: waiting on the other threads, the GIL,
+    I/O). The main thread's stages are the ones inside frame_total plus those around it (read_wait,
+    checkpoint); frame_total's own rest is its glue. A last row, "other", is the process CPU not in
+    the three threads (library threads, the benchmark's sampler), when ``process_cpu_ms`` is given.
+    """
+    def cpu(names):
+        return {n: stages[n].get("cpu_mean_ms", 0.0) * stages[n]["count"] / max(frames, 1)
+                for n in names if n in stages}
+
+    per_thread = {"main": cpu(MAIN_FRAME_STAGES + ("read_wait", "checkpoint")),
+                  "reader": cpu(READER_STAGES), "keyframes": cpu(KEYFRAME_STAGES)}
+    rows = []
+    for name, parts in per_thread.items():
+        t = threads.get(name)
+        measured = t["cpu_s"] * 1000.0 / max(frames, 1) if t else float("nan")
+        in_stages = sum(parts.values())
+        row = {"thread": name, "cpu": measured, "stages": in_stages, "rest": measured - in_stages, "parts": parts,
+               "runqueue": (t["runqueue_s"] * 1000.0 / max(frames, 1)) if t else float("nan"),
+               "blocked": (t["blocked_s"] * 1000.0 / max(frames, 1)) if t else float("nan"),
+               "wall": (t["wall_s"] * 1000.0 / max(frames, 1)) if t else float("nan")}
+        if name == "main" and "frame_total" in stages:
+            ft = cpu(("frame_total",))["frame_total"]
+            row["frame_total"] = ft
+            row["frame_glue"] = ft - sum(parts.get(n, 0.0) for n in MAIN_FRAME_STAGES)
+            row["loop_glue"] = measured - ft - parts.get("read_wait", 0.0) - parts.get("checkpoint", 0.0)
+        rows.append(row)
+    if process_cpu_ms is not None:
+        known = sum(r["cpu"] for r in rows if np.isfinite(r["cpu"]))
+        rows.append({"thread": "other", "cpu": process_cpu_ms - known, "stages": 0.0, "rest": process_cpu_ms - known,
+                     "parts": {}, "runqueue": float("nan"), "blocked": float("nan"), "wall": float("nan")})
+    return rows
+
+
+def thread_markdown(rows: list[dict]) -> list[str]:
+    """The thread_table as markdown (ms per frame)."""
+    out = ["| thread | CPU (measured) | in stages | stages (CPU) | rest (not in a stage) | waiting for a core | "
+           "blocked / idle | wall |", "|---|---:|---:|---|---:|---:|---:|---:|"]
+    for r in rows:
+        parts = ", ".join(f"{k} {v:.1f}" for k, v in sorted(r["parts"].items(), key=lambda kv: -kv[1]))
+        if "frame_glue" in r:
+            parts += f"; frame_total {r['frame_total']:.1f} of which glue {r['frame_glue']:.1f}; loop glue {r['loop_glue']:.1f}"
+        out.append(f"| {r['thread']} | {r['cpu']:.1f} | {r['stages']:.1f} | {parts or '-'} | {r['rest']:.1f} | "
+                   f"{r['runqueue']:.1f} | {r['blocked']:.1f} | {r['wall']:.1f} |")
+    return out
 
 
 def run_dynslam(seq: str, out_dir: str, cfg, max_frames: int | None) -> dict:
@@ -223,6 +277,16 @@ def markdown_tables(rows, stage_tables, peer_method: str = "point2plane") -> str
         for name, mean, per_frame, count, share, cpu in stage_shares(d["stages"], n):
             out.append(f"| {name} | {mean:.1f} | {per_frame:.1f} | {cpu:.1f} | {count} | {share:.0%} |")
         t = thread_cpu(d["stages"], n)
+        threads = d.get("threads") or {}
+        if threads:  # the threads' own clocks (the pipeline's timings.json "threads")
+            proc = threads.get("process")
+            rows_t = thread_table(d["stages"], threads, n, proc["cpu_s"] * 1000.0 / max(n, 1) if proc else None)
+            for r in rows_t:
+                if r["thread"] in t and np.isfinite(r["cpu"]):
+                    t[r["thread"]] = r["cpu"]
+            out += ["", f"dynslam threads, seed {seed}, ms per frame over the loop (CPU from each thread's own clock; "
+                        "waiting for a core = run queue, /proc schedstat; blocked / idle = wall - CPU - run queue):", ""]
+            out += thread_markdown(rows_t)
         busiest = max(("main", "reader", "keyframes"), key=lambda k: t[k])
         total = t["main"] + t["reader"] + t["keyframes"]
         out += ["", f"CPU ms per frame by thread, seed {seed}: main {t['main']:.1f}, reader {t['reader']:.1f}, "
