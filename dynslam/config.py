@@ -163,6 +163,9 @@ class OdometryConfig:
                                 "its first estimate instead of the prediction (the prior stays on the prediction)")
     warm_start_levels: int = _f(1, "dvo: pyramid levels (finest first) run from such a warm start (0 = all); one "
                                    "that does not converge is redone from the prediction", min=0, max=8)
+    rolling_shutter_ms: float = _f(0.0, "dvo: rolling shutter readout time top to bottom row (ms; 0 = global "
+                                        "shutter): each row is warped from its own pose, interpolated with the "
+                                        "frames' velocities", min=0.0)
 
 
 @dataclass
