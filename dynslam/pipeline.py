@@ -468,7 +468,6 @@ class Pipeline:
                 if bar is not None:
                     bar.close()
         ended = {"main": thread_usage()}
-        process_end = time.process_time()
         if "reader" in started:
             ended["reader"] = executor.submit(thread_usage).result()
         executor.shutdown(wait=True)
@@ -476,10 +475,11 @@ class Pipeline:
         if self._kf_executor is not None and "keyframes" in started:
             ended["keyframes"] = self._kf_executor.submit(thread_usage).result()
         self._shutdown_keyframe_thread()
-        # Per thread over the loop (this process only, after a resume): CPU, wait for a core, blocked.
+        # Per thread over the loop (this process only, after a resume): CPU, wait for a core, blocked;
+        # the process's CPU (all threads) from the loop's start to the last thread's end.
         self.thread_times = {name: usage_between(started[name], ended[name]) for name in ended}
-        self.thread_times["process"] = {"wall_s": ended["main"]["wall"] - started["main"]["wall"],
-                                        "cpu_s": process_end - process_start}  # all threads, the same span
+        self.thread_times["process"] = {"wall_s": time.perf_counter() - started["main"]["wall"],
+                                        "cpu_s": time.process_time() - process_start}
         self.elapsed_s = time.perf_counter() - start
         summary = self._finish(n)
         write_marker(self.out, "complete", next_frame=self.next_index, summary=summary)
