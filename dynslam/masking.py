@@ -140,6 +140,24 @@ def _fill_small_holes(mask: np.ndarray, max_area: int) -> np.ndarray:
     return mask | (fill[labels] & ~mask)
 
 
+def _labels_in(labels: np.ndarray, n: int, ids: np.ndarray) -> np.ndarray:
+    """Pixels whose label is one of ``ids`` (labels of a connected-components pass with ``n``
+    labels), by table look-up (np.isin sorts, which costs more than the components)."""
+    lut = np.zeros(n, bool)
+    lut[ids] = True
+    return lut[labels]
+
+
+def _median(a: np.ndarray):
+    """np.median of a 1-D array (the same value), by partition: np.median's overhead dominates on
+    the small arrays of the motion check."""
+    k = a.size // 2
+    if a.size % 2:
+        return np.partition(a, k)[k]
+    p = np.partition(a, (k - 1, k))
+    return (p[k - 1] + p[k]) / 2
+
+
 def depth_edges(depth: np.ndarray, d_obj: float) -> np.ndarray:
     """Pixels whose 3x3 neighbourhood spans a depth jump (object boundaries), HxW bool.
 
@@ -172,7 +190,7 @@ def depth_region(depth: np.ndarray, seed: np.ndarray, d_obj: float, band: float,
     hit = hit[hit > 0]
     if hit.size == 0:
         return np.zeros(depth.shape, bool)
-    region = np.isin(labels, hit).view(np.uint8)
+    region = _labels_in(labels, n, hit).view(np.uint8)
     region = cv2.morphologyEx(region, cv2.MORPH_CLOSE, _disk(3))
     region = cv2.dilate(region, _disk(1)).astype(bool)
     # Never reach behind the object: the closing must not add the room seen through gaps.
@@ -294,7 +312,7 @@ class Masker:
             n, labels, stats, _ = cv2.connectedComponentsWithStats(fg.view(np.uint8), connectivity=8)
             if n > 2:
                 area = stats[1:, cv2.CC_STAT_AREA]
-                fg = np.isin(labels, np.nonzero(area >= 0.3 * area.max())[0] + 1)
+                fg = _labels_in(labels, n, np.nonzero(area >= 0.3 * area.max())[0] + 1)
         if fg is None or refine:
             fg = self._grabcut(frame.rgb[wy0:wy1, wx0:wx1], depth, in_box, fg, d_obj)
         out[wy0:wy1, wx0:wx1] = fg
@@ -362,43 +380,50 @@ class Masker:
         return z_near
 
     def _front_residual(self, z: np.ndarray, z_near: np.ndarray, T_dst_src: np.ndarray,
-                        exclude_dst: np.ndarray | None, xy: tuple[np.ndarray, np.ndarray] | None = None,
+                        exclude_dst: np.ndarray | None, xyz: np.ndarray | None = None,
                         movers_src: np.ndarray | None = None):
         """How far each source pixel's point lies in FRONT of the destination view's surface.
 
         z: source depth, z_near: the destination's ``_near_depth``, both at the motion resolution;
-        xy: the source points' X and Y (``_rays_small`` * z) when already computed; movers_src: source
-        pixels already known to move (tracks, detections). Returns (residual, threshold, valid,
-        masked, u, v): residual = destination depth - the point's depth there (positive = in front),
-        the per-pixel threshold, which pixels could be compared, which of those land on
-        ``exclude_dst`` (the view's own mask), and where they land in the destination image. The
-        robust scale comes from the unmasked comparisons of pixels not known to move only.
+        xyz: the source points (3, h*w) float32 (``_points``) when already computed; movers_src:
+        source pixels already known to move (tracks, detections). Returns (residual, threshold,
+        valid, masked, idx): residual = destination depth - the point's depth there (positive = in
+        front), the per-pixel threshold, which pixels could be compared, which of those land on
+        ``exclude_dst`` (the view's own mask), and where they land in the destination image (flat
+        index, 0 where not valid). The robust scale comes from the unmasked comparisons of pixels
+        not known to move only.
         """
         cfg = self.cfg
         c = self._small_cam
         h, w = self._small_shape
-        valid = z > 0
-        # Back-project, move into the destination camera, project (pinhole, K of this resolution).
-        T = np.asarray(T_dst_src, dtype=np.float32)
-        X, Y = xy if xy is not None else (self._rays_small[..., 0] * z, self._rays_small[..., 1] * z)
-        Xr = T[0, 0] * X + T[0, 1] * Y + T[0, 2] * z + T[0, 3]
-        Yr = T[1, 0] * X + T[1, 1] * Y + T[1, 2] * z + T[1, 3]
-        Zr = T[2, 0] * X + T[2, 1] * Y + T[2, 2] * z + T[2, 3]
-        valid &= Zr > 0.05
-        Zs = np.where(valid, Zr, 1.0)
-        u = np.rint(c.fx * Xr / Zs + c.cx).astype(np.int32)
-        v = np.rint(c.fy * Yr / Zs + c.cy).astype(np.int32)
-        valid &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        u = np.where(valid, u, 0)
-        v = np.where(valid, v, 0)
-        d_meas = z_near[v, u]
-        valid &= np.isfinite(d_meas)  # no destination depth near there: nothing to compare
-        masked = valid & exclude_dst[v, u] if exclude_dst is not None else np.zeros((h, w), bool)
-        r = np.where(valid, np.where(valid, d_meas, 0.0) - Zr, 0.0)
+        if xyz is None:
+            xyz = self._points(z)
+        # Move into the destination camera and project, in one product: K [R | t] applied to the
+        # points gives (u Z, v Z, Z) (pinhole, K of this resolution).
+        T = np.asarray(T_dst_src, dtype=np.float64)
+        K = np.array([[c.fx, 0.0, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]])
+        A = (K @ T[:3, :3]).astype(np.float32)
+        b = (K @ T[:3, 3]).astype(np.float32)
+        Q = A @ xyz
+        Q += b[:, None]
+        Zr = Q[2].reshape(h, w)
+        valid = (z > 0) & (Zr > 0.05)
+        Zs = np.where(valid, Zr, np.float32(1.0)).ravel()
+        u = np.rint(Q[0] / Zs).astype(np.int32)
+        v = np.rint(Q[1] / Zs).astype(np.int32)
+        # Inside the image: as unsigned, negative coordinates are huge.
+        valid &= ((u.view(np.uint32) < w) & (v.view(np.uint32) < h)).reshape(h, w)
+        idx = v * w + u
+        idx[~valid.ravel()] = 0
+        d_meas = z_near.ravel()[idx].reshape(h, w)
+        valid &= d_meas < np.inf  # no destination depth near there: nothing to compare
+        idx[~valid.ravel()] = 0
+        masked = (valid & exclude_dst.ravel()[idx].reshape(h, w)) if exclude_dst is not None else np.zeros((h, w), bool)
+        r = np.where(valid, d_meas - Zr, np.float32(0.0))
         thr = cfg.motion_depth_threshold + cfg.motion_depth_quadratic * Zr * Zr
         free = valid & ~masked
         if movers_src is not None:
-            free = free & ~movers_src
+            free &= ~movers_src
         if cfg.motion_mad_factor > 0 and np.count_nonzero(free) > 100:
             # Residuals must stay large RELATIVE to the frame's: when the first pose estimate is
             # off, static pixels have large residuals too, and the threshold rises with them
@@ -409,9 +434,18 @@ class Masker:
             # person was lost for 8 frames under a first pose 3 mm / 0.4 deg off).
             rv = r[::2, ::2][free[::2, ::2]]
             if rv.size > 25:
-                scale = 1.4826 * float(np.median(np.abs(rv - np.median(rv))))
+                scale = 1.4826 * float(_median(np.abs(rv - _median(rv))))
                 thr = np.maximum(thr, cfg.motion_mad_factor * scale)
-        return r, thr, valid, masked, u, v
+        return r, thr, valid, masked, idx.reshape(h, w)
+
+    def _points(self, z: np.ndarray) -> np.ndarray:
+        """The pixels' 3-D points (3, h*w) float32 at the motion resolution (``_rays_small`` * z)."""
+        h, w = z.shape
+        P = np.empty((3, h * w), np.float32)
+        P[0] = (self._rays_small[..., 0] * z).ravel()
+        P[1] = (self._rays_small[..., 1] * z).ravel()
+        P[2] = z.ravel()
+        return P
 
     def _gray_small(self, rgb: np.ndarray, small: bool = False) -> np.ndarray:
         # Area-averaged colour, then BT.601 luma like RGBDFrame.gray, 0..1 (rgb already at the
@@ -495,7 +529,7 @@ class Masker:
         flagged = np.zeros((h, w), bool)
         agree = np.zeros((h, w), bool)
         score = np.zeros((h, w), np.float32)  # residual / threshold, the largest over the views
-        xy = (self._rays_small[..., 0] * z, self._rays_small[..., 1] * z)
+        xyz = self._points(z)
         track_seed, track_age = self._track_prior(z, T_world_cur)
         known_small = None
         if known_mask is not None:
@@ -503,8 +537,8 @@ class Masker:
         movers = track_seed if known_small is None else (track_seed | known_small)
         fit_keyframe = None
         for z_v, g_v, mask_v, T_v_cur in views:
-            r, thr, valid, masked, u, v = self._front_residual(z, z_v, T_v_cur, mask_v, xy,
-                                                               movers if movers.any() else None)
+            r, thr, valid, masked, idx = self._front_residual(z, z_v, T_v_cur, mask_v, xyz,
+                                                              movers if movers.any() else None)
             free = valid & ~masked
             # A view is only as good as its placement. The keyframe comes with the tracker's own
             # estimate; an older view is placed through the world poses, which jump where the
@@ -512,24 +546,27 @@ class Masker:
             # 54: 12 cm, 3 deg). Then most static pixels of that view disagree (a bias along the
             # rays, which the robust scale does not see) and it flags the whole desk. Such a view
             # is left out: its share of depth-agreeing pixels is far below the keyframe's.
+            half = 0.5 * thr
+            close = free & (np.abs(r) < half)
             n_free = np.count_nonzero(free)
-            fit = np.count_nonzero(free & (np.abs(r) < 0.5 * thr)) / n_free if n_free else 0.0
+            fit = np.count_nonzero(close) / n_free if n_free else 0.0
             if fit_keyframe is None:
                 fit_keyframe = fit
             elif fit < cfg.motion_view_fit * fit_keyframe:
                 continue
-            dI = np.abs(g - g_v[v, u]) if g_v is not None else np.full((h, w), np.inf, np.float32)
             hit = r > thr
-            if cfg.motion_intensity_threshold > 0 and g_v is not None:
-                hit |= (r > 0.5 * thr) & (dI > cfg.motion_intensity_threshold)
+            if g_v is not None:
+                dI = np.abs(g - g_v.ravel()[idx])
+                if cfg.motion_intensity_threshold > 0:
+                    hit |= (r > half) & (dI > cfg.motion_intensity_threshold)
+                # Verified static: depth AND colour agree with an earlier view that saw this place
+                # unmasked. A region does not grow over these (a person's feet touch the floor at
+                # the same depth, but the floor matches the earlier views). Agreeing with a masked
+                # place proves nothing: a mover overlapping its own old place agrees with itself.
+                agree |= close & (dI < cfg.motion_static_intensity)
             flagged |= hit & free
             ratio = np.divide(r, thr, out=np.zeros((h, w), np.float32), where=free)
-            score = np.maximum(score, ratio)
-            # Verified static: depth AND colour agree with an earlier view that saw this place
-            # unmasked. A region does not grow over these (a person's feet touch the floor at the
-            # same depth, but the floor matches the earlier views). Agreeing with a masked place
-            # proves nothing: a mover overlapping its own old place agrees with itself.
-            agree |= free & (np.abs(r) < 0.5 * thr) & (dI < cfg.motion_static_intensity)
+            np.maximum(score, ratio, out=score)
         static = agree & ~flagged
         # Close the small gaps (blurred texture, depth noise) in the static surfaces: a region
         # grows over connected pixels, so it would leak through any gap into the desk behind.
@@ -546,10 +583,10 @@ class Masker:
             if area < 0.2 * stats[k, cv2.CC_STAT_WIDTH] * stats[k, cv2.CC_STAT_HEIGHT]:
                 continue  # a thin diagonal band: the trace of a pose error along a depth edge
             sel = labels == k
-            if np.median(score[sel]) < 1.5:
+            if _median(score[sel]) < 1.5:
                 continue  # barely above the threshold: noise or a small pose error
             zs = z[sel]
-            if np.mean(np.abs(zs - np.median(zs)) < cfg.depth_band) < 0.6:
+            if np.count_nonzero(np.abs(zs - _median(zs)) < cfg.depth_band) < 0.6 * zs.size:
                 continue  # not one object: a smear across depth edges
             motion_seed |= sel
         free = (z > 0) & ~static
@@ -571,10 +608,7 @@ class Masker:
         # For combine (the final mask, the frame as a later view, the tracks).
         self._stash = {"index": int(cur_frame.index), "z": z, "gray": g, "region": region, "age": age,
                        "confirmed": confirmed, "final": final}
-        out = full.copy()
-        if known_mask is not None:
-            out &= ~known_mask
-        return out
+        return full & ~known_mask if known_mask is not None else full.copy()
 
     def _colour_gate(self, rgb_small: np.ndarray, evidence: np.ndarray, static: np.ndarray) -> np.ndarray:
         """How much likelier each pixel's colour is under the movers' colour histogram than under the
@@ -661,7 +695,7 @@ class Masker:
         cand = (near & ~edges & passable) | seed
         n, labels = cv2.connectedComponents(cand.view(np.uint8), connectivity=8)
         hit = np.unique(labels[seed])
-        region = np.isin(labels, hit[hit > 0])
+        region = _labels_in(labels, n, hit[hit > 0])
         region = cv2.morphologyEx(region.view(np.uint8), cv2.MORPH_CLOSE, _disk(2)).astype(bool)
         region = (region & (near | (z <= 0)) & (passable | (z <= 0))) | seed
         x, y, bw, bh = cv2.boundingRect(region.view(np.uint8))
@@ -689,7 +723,7 @@ class Masker:
             seed = labels == k
             if region[seed].all():
                 continue  # already inside a grown region
-            d_med = float(np.median(z[seed]))
+            d_med = float(_median(z[seed]))
             grown = self._grow(z, seed, d_med, static, colour, edges)
             if grown.sum() > cfg.motion_grow_max * max(int(seed.sum()), 1):
                 grown = seed  # grew into a floor or a wall at the same depth: trust the seed only
@@ -733,30 +767,30 @@ class Masker:
             return full
         h, w = region.shape
         s = W / w
-        ys, xs = np.nonzero(region)
+        bx, by, bw, bh = cv2.boundingRect(region.view(np.uint8))
         m = 2
-        y0, y1 = max(0, ys.min() - m), min(h, ys.max() + 1 + m)
-        x0, x1 = max(0, xs.min() - m), min(w, xs.max() + 1 + m)
+        y0, y1 = max(0, by - m), min(h, by + bh + m)
+        x0, x1 = max(0, bx - m), min(w, bx + bw + m)
         Y0, Y1, X0, X1 = int(y0 * s), min(H, int(round(y1 * s))), int(x0 * s), min(W, int(round(x1 * s)))
-        sub = cv2.resize(region[y0:y1, x0:x1].view(np.uint8), (X1 - X0, Y1 - Y0),
-                         interpolation=cv2.INTER_NEAREST).astype(bool)
+        size = (X1 - X0, Y1 - Y0)
+        reg = region[y0:y1, x0:x1].view(np.uint8)
+        sub = cv2.resize(reg, size, interpolation=cv2.INTER_NEAREST)
         # The region's local depth: normalised convolution of its valid depth (3x3 at small scale).
-        wgt = (region[y0:y1, x0:x1] & (z[y0:y1, x0:x1] > 0)).astype(np.float32)
-        num = cv2.blur(z[y0:y1, x0:x1] * wgt, (3, 3))
+        zc = z[y0:y1, x0:x1]
+        wgt = (reg & (zc > 0)).astype(np.float32)
+        num = cv2.blur(zc * wgt, (3, 3))
         den = cv2.blur(wgt, (3, 3))
         zloc = np.where(den > 1e-3, num / np.maximum(den, 1e-3), 0.0).astype(np.float32)
         # The boundary band: one pixel either side of the boundary at the motion resolution,
-        # decided pixel by pixel from the full-resolution depth (only there: it is ~10 % of the box).
-        reg = region[y0:y1, x0:x1].view(np.uint8)
+        # decided pixel by pixel from the full-resolution depth (only there: it is ~10 % of the
+        # box), against the local depth of the small pixel it came from (mapped as the band is).
         ring_s = cv2.dilate(reg, _disk(1)) & (1 - cv2.erode(reg, _disk(1)))
-        ring = cv2.resize(ring_s, (X1 - X0, Y1 - Y0), interpolation=cv2.INTER_NEAREST).astype(bool)
-        ys, xs = np.nonzero(ring)
-        d = depth[Y0 + ys, X0 + xs]
-        # The small pixel each full-resolution pixel came from (as INTER_NEAREST maps them).
-        zl = zloc[np.minimum((ys * (y1 - y0)) // (Y1 - Y0), y1 - y0 - 1),
-                  np.minimum((xs * (x1 - x0)) // (X1 - X0), x1 - x0 - 1)]
-        fits = (d > 0) & (zl > 0) & (np.abs(d - zl) < self.cfg.motion_refine_tolerance)
-        sub[ys, xs] = fits | ((d <= 0) & sub[ys, xs])
+        ring = cv2.resize(ring_s, size, interpolation=cv2.INTER_NEAREST).view(bool)
+        zl = cv2.resize(zloc, size, interpolation=cv2.INTER_NEAREST)
+        d = depth[Y0:Y1, X0:X1]
+        hole = d <= 0
+        fits = ~hole & (zl > 0) & (np.abs(d - zl) < self.cfg.motion_refine_tolerance)
+        sub = np.where(ring, fits | (hole & sub.view(bool)), sub.view(bool))
         full[Y0:Y1, X0:X1] = sub
         return full
 
@@ -785,7 +819,6 @@ class Masker:
         gap = 1 if self._last_index is None else max(1, int(frame_index) - self._last_index)
         self._last_index = int(frame_index)
         T_world_cam = np.asarray(T_world_cam, dtype=np.float64)
-        z_small = self._small(depth, nearest=True) if depth is not None else None
         stash, self._stash = self._stash, None
         if stash is not None and stash["index"] == int(frame_index):
             # motion() ran on this frame: its confirmed regions (semantic seeds, tracks, moving
@@ -794,6 +827,7 @@ class Masker:
             self._remember(int(frame_index), stash["z"], stash["gray"], stash["region"], stash["age"], T_world_cam)
             self._tracks = self._new_tracks(stash["confirmed"], stash["z"], T_world_cam, True)
             return final
+        z_small = self._small(depth, nearest=True) if depth is not None else None
         out = self._carry(sem, mot, gap, T_world_cam, z_small)
         if z_small is not None:
             region = self._small(out.view(np.uint8), nearest=True).astype(bool)
@@ -838,7 +872,7 @@ class Masker:
                 support |= _dilate(warped, 1 + age)
             n, labels = cv2.connectedComponents(mot_small.view(np.uint8), connectivity=8)
             good = np.unique(labels[support & mot_small])
-            mot_ok = np.isin(labels, good[good > 0])
+            mot_ok = _labels_in(labels, n, good[good > 0])
             up = cv2.resize(mot_ok.view(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
             mot = mot & _dilate(up, int(np.ceil(W / mot_ok.shape[1])))
         obs = sem | mot
@@ -876,7 +910,7 @@ class Masker:
             if z_small is not None:
                 zs = z_small[vs, us]
                 good = zs > 0
-                fill = float(np.median(zs[good])) if good.any() else 0.0
+                fill = float(_median(zs[good])) if good.any() else 0.0
                 zs = np.where(good, zs, fill)
             else:
                 zs = np.zeros(vs.size, np.float32)
@@ -911,7 +945,7 @@ class Masker:
             np.minimum.at(zbuf, (v, u), zq)
             # Close the holes forward splatting leaves when the region comes nearer.
             closed = cv2.morphologyEx(out.view(np.uint8), cv2.MORPH_CLOSE, _disk(1)).astype(bool)
-            zmed = float(np.median(zq)) if zq.size else np.inf
+            zmed = float(_median(zq)) if zq.size else np.inf
             zbuf = np.where(closed & ~out, zmed, zbuf)
             out = closed
         return out, zbuf
