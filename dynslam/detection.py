@@ -142,22 +142,26 @@ def decode_fastestv2(out: np.ndarray, input_size: tuple[int, int], threshold: fl
     for (stride, gw, gh), anchors in zip(grids, FASTESTV2_ANCHORS):
         block = out[row0:row0 + gw * gh]
         row0 += gw * gh
-        # Rows run over the grid row-major (y outer, x inner), as the export flattens (H, W).
-        gy, gx = np.divmod(np.arange(gw * gh), gw)
         cls_scores = block[:, 15:]
+        # The best class of a cell is the same for its three anchors (score = class * objectness):
+        # found once, and only the cells above the threshold are decoded.
+        cls = np.argmax(cls_scores, axis=1)
+        cls_best = cls_scores[np.arange(cls_scores.shape[0]), cls]
         for a, (aw, ah) in enumerate(anchors):
-            obj = block[:, 12 + a]
-            keep, best, cls = _best_class(cls_scores * obj[:, None], threshold)
+            best = cls_best * block[:, 12 + a]
+            keep = np.nonzero(best >= threshold)[0]
             if keep.size == 0:
                 continue
+            # Rows run over the grid row-major (y outer, x inner), as the export flattens (H, W).
+            gy, gx = np.divmod(keep, gw)
             v = block[keep, 4 * a:4 * a + 4]
-            cx = (v[:, 0] * 2.0 - 0.5 + gx[keep]) * stride
-            cy = (v[:, 1] * 2.0 - 0.5 + gy[keep]) * stride
+            cx = (v[:, 0] * 2.0 - 0.5 + gx) * stride
+            cy = (v[:, 1] * 2.0 - 0.5 + gy) * stride
             bw = (v[:, 2] * 2.0) ** 2 * aw
             bh = (v[:, 3] * 2.0) ** 2 * ah
             boxes.append(_cxcywh_to_xyxy(np.stack([cx, cy, bw, bh], axis=1)))
-            scores.append(best)
-            classes.append(cls)
+            scores.append(best[keep])
+            classes.append(cls[keep])
     return _concat(boxes, scores, classes)
 
 
