@@ -69,7 +69,7 @@ class MaskingConfig:
     grabcut_every: int = _f(10, "refine box masks with GrabCut on every Nth frame (0 = never, 1 = always); "
                                 "other frames use depth segmentation", min=0)
     grabcut_scale: float = _f(0.3, "GrabCut runs on the box crop resized by this factor", min=0.05, max=1.0)
-    grabcut_iterations: int = _f(1, "GrabCut iterations (it starts from the depth prior: a second one changed 0.06 % of the masked pixels, BENCHMARKS.md)", min=1)
+    grabcut_iterations: int = _f(1, "GrabCut iterations (it starts from the depth prior: a second one moved recall and precision by <= 0.0006 on synth people, BENCHMARKS.md)", min=1)
     motion_scale: float = _f(0.2, "the motion check compares depths at this fraction of the resolution",
                              min=0.05, max=1.0)
     motion_depth_threshold: float = _f(0.04, "a current point this far (m) in front of the reference depth "
