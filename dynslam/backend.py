@@ -374,19 +374,40 @@ class PoseGraph:
         With X = X_hat exp(d) (right perturbation), X_i^-1 X_j ~ T_ij exp(-Ad(T_ij^-1) d_i + d_j),
         so the relative covariance is J S J^T with J = [-Ad(T_ij^-1), I] and S the joint marginal.
         """
+        f = self._factors[n]
+        Ti = values.atPose3(_key(f["i"])).matrix()
+        Tj = values.atPose3(_key(f["j"])).matrix()
+        return self._relative_chi2(f["i"], f["j"], f["T"], f["cov"], Ti, Tj)
+
+    def _relative_chi2(self, i: int, j: int, T_meas: np.ndarray, cov_meas: np.ndarray, Ti: np.ndarray,
+                       Tj: np.ndarray) -> float:
         from dynslam.geometry import adjoint
 
-        f = self._factors[n]
-        ki, kj = _key(f["i"]), _key(f["j"])
-        Ti = values.atPose3(ki).matrix()
-        Tj = values.atPose3(kj).matrix()
+        ki, kj = _key(i), _key(j)
         T_ij = inverse(Ti) @ Tj
         jm = self._isam.jointMarginalCovariance([ki, kj])
         S = np.block([[jm.at(ki, ki), jm.at(ki, kj)], [jm.at(kj, ki), jm.at(kj, kj)]])
         J = np.hstack([-adjoint(inverse(T_ij)), np.eye(6)])
-        cov = f["cov"] + J @ S @ J.T
-        e = se3_log(inverse(f["T"]) @ T_ij)
+        cov = cov_meas + J @ S @ J.T
+        e = se3_log(inverse(T_meas) @ T_ij)
         return float(e @ np.linalg.solve(cov, e))
+
+    def loop_prediction_chi2(self, loop: LoopConstraint) -> float:
+        """Squared Mahalanobis distance of a loop that is not in the graph from the current estimate.
+
+        The covariance is the loop's own (as ``add_loop`` would use it: scaled information plus the
+        floors) plus the graph's covariance of the relative pose X_i^-1 X_j (the joint marginal of
+        the two keyframes), as the gate of ``update`` uses it: how plausible the loop is given
+        everything else the graph knows. Nothing is added or logged; both keyframes must have been
+        optimised (given to ``update``).
+        """
+        i, j = int(loop.i), int(loop.j)
+        for k in (i, j):
+            if k not in self._estimate or k in self._pending_ids:
+                raise BackendError(f"loop {i}-{j}: keyframe {k} has not been optimised yet")
+        T = _check_transform(loop.T_i_j, f"loop {i}-{j}")
+        cov = self._covariance(loop.information, self.cfg.loop_information_scale, f"loop {i}-{j}")
+        return self._relative_chi2(i, j, T, cov, self._estimate[i], self._estimate[j])
 
     def _iterate(self, iterations: int | None = None) -> int:
         """Extra iSAM2 steps (no new factors) until they change nothing.

@@ -258,6 +258,13 @@ class LoopConfig:
                                  "agrees with it (0 = accept verified loops at once)", min=0)
     consistency_translation: float = _f(0.10, "two loops agree when their cycle closes within this (m)", min=0.0)
     consistency_rotation_deg: float = _f(5.0, "... and within this rotation (deg)", min=0.0)
+    final_loops: bool = _f(True, "at the end of the run, verified loops still waiting for a confirming loop are "
+                           "decided by the stricter test below (else dropped)")
+    final_min_inliers: int = _f(60, "... such a lone loop needs this many RANSAC inliers (and a dense refinement) ...",
+                                min=3)
+    final_max_chi2: float = _f(16.8, "... and its squared Mahalanobis distance from the pose graph's prediction "
+                               "(graph covariance of the relative pose + the loop's) at most this (chi2(6) 99 %; "
+                               "the run's loops are gated at backend.loop_gate_chi2)", min=0.0)
     proximity_candidates: int = _f(2, "also verify this many keyframes nearest the current pose estimate "
                                    "(within the drift budget, looking the same way)", min=0)
     proximity_max_angle_deg: float = _f(45.0, "a proximity candidate's viewing direction differs by at most this",

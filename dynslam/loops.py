@@ -692,6 +692,56 @@ class LoopDetector:
         self._hypotheses.extend(new_hyp)
         return result
 
+    def finish(self, predict=None) -> LoopResult:
+        """Decide the loops still waiting for confirmation when the sequence ends.
+
+        A verified loop is accepted when a loop from one of the next ``consistency_window``
+        keyframes agrees with it; one found from the last keyframes can no longer get that. Where
+        a lap is closed only there (synth room --loop seed 0: keyframe 97 of 98 sees keyframe 0,
+        keyframe 96 did with 25 RANSAC inliers < 30), the run then ended without its loop. Each such
+        lone loop has passed RANSAC, the drift budget and the dense refinement with its chi2 test
+        (``_verify``); in place of the second loop it must pass a stricter test:
+        - at least ``final_min_inliers`` RANSAC inliers, and the dense refinement must have run;
+        - ``predict(loop)``, the squared Mahalanobis distance of the loop from the pose graph's
+          estimate with the graph's covariance of the relative pose plus the loop's
+          (``PoseGraph.loop_prediction_chi2``), at most ``final_max_chi2``: the odometry and
+          local constraints of the whole run must find the loop plausible;
+        - no other lone loop left at the end (they disagree, or they would have confirmed each
+          other): conflicting evidence rejects both.
+        Called once, after the last keyframe; nothing is left waiting afterwards.
+        """
+        result = LoopResult()
+        result.timestamps = self._times
+        pending = [h for h in self._hypotheses if not h["confirmed"] and (h["i"], h["j"]) not in self._accepted]
+        self._hypotheses = []
+        if not self.cfg.enabled or not self.cfg.final_loops:
+            return result
+        cfg = self.cfg
+        for h in pending:
+            key = (h["i"], h["j"])
+            others = [o for o in pending if o is not h and o["j"] != h["j"] and not self._consistent(o, h)]
+            loop = h["loop"]
+            if others:
+                o = others[0]
+                why = f"end of run: lone loop, disagrees with the lone loop {o['i']}-{o['j']}"
+            elif h.get("refine_chi2") is None:
+                why = "end of run: lone loop without dense refinement"
+            elif loop.inliers < cfg.final_min_inliers:
+                why = f"end of run: lone loop, {loop.inliers} RANSAC inliers < {cfg.final_min_inliers}"
+            elif predict is None:
+                why = "end of run: lone loop, no pose graph to check it against"
+            else:
+                chi2 = float(predict(loop))
+                h["graph_chi2"] = chi2
+                why = "" if chi2 <= cfg.final_max_chi2 else (
+                    f"end of run: lone loop, chi2 {chi2:.1f} from the pose graph's prediction > {cfg.final_max_chi2:g}")
+            if why:
+                result.rejected.append((key, why))
+                continue
+            self._accept(h, result)
+            result.details.setdefault(key, {}).update({"end_of_run": True, "graph_chi2": h["graph_chi2"]})
+        return result
+
     def _accept(self, h: dict, result: LoopResult) -> None:
         h["confirmed"] = True
         key = (h["i"], h["j"])

@@ -909,6 +909,15 @@ class Pipeline:
                 fh.write(f"{r.index},{r.timestamp:.6f},{r.keyframe_id},{r.status},{r.ms:.3f}\n")
 
     def _finish(self, n: int) -> dict:
+        if self.loops is not None and self.graph is not None:
+            # Loops found from the last keyframes can no longer be confirmed by a later one: the
+            # detector decides them with a stricter test against the graph (LoopDetector.finish).
+            with _Clock(self.timer, "loops_finish"):
+                result = self.loops.finish(self.graph.loop_prediction_chi2)
+            for loop in result.accepted:
+                self.graph.add_loop(loop)
+            self.loop_log["accepted"].extend(result.accepted_dicts())
+            self.loop_log["rejected"].extend(result.rejected_dicts())
         # First: a long run's memory peaks at its end, before the finish's release (10,000
         # frames: 1.97 GiB ru_maxrss, 1.27 GiB right after the release).
         self._release_for_finish()

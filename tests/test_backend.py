@@ -323,3 +323,29 @@ def test_incremental_read_out_equals_the_full_estimate(scene, rng):
     assert partial > 0.6 * len(gt), partial  # the rest: loops, relinearisation (every relinearize_skip)
     final = graph.finish()
     assert _max_diff(final, graph.batch_solve()) < 3 * graph.cfg.relinearize_threshold
+
+
+def test_loop_prediction_chi2_is_the_gates_value_and_changes_nothing(scene):
+    """PoseGraph.loop_prediction_chi2 (the end-of-run test of a lone loop, LoopDetector.finish) is
+    the Mahalanobis distance the gate of update() computes for the same loop, and leaves the graph
+    as it was; a loop to a keyframe not optimised yet is an error."""
+    gt, meas, info, _ = scene
+    graph, est = sim.build_graph(BackendConfig(), gt, meas, info, [])
+    wrong = LoopConstraint(5, 60, np.eye(4), np.diag([1e5] * 3 + [1e4] * 3), 90)
+    true = LoopConstraint(3, 150, inverse(gt[3]) @ gt[150], np.diag([1e7] * 3 + [1e6] * 3), 200)
+    n_log = len(graph.state_dict()["log"])
+    chi2 = {id(c): graph.loop_prediction_chi2(c) for c in (wrong, true)}
+    assert len(graph.state_dict()["log"]) == n_log and not graph.loops()
+    assert _max_diff(graph.estimate(), {k: est[k] for k in range(len(gt))}) == 0.0
+    # The wrong loop claims keyframe 60 is where keyframe 5 is, 3.5 m away; the true one corrects
+    # 0.47 m of drift, well within what the graph's odometry allows over 147 keyframes.
+    assert chi2[id(wrong)] > 20.0 and chi2[id(true)] < 0.2
+    for c in (wrong, true):
+        g, _ = sim.build_graph(BackendConfig(warm_start_chi2=0.0), gt, meas, info, [])
+        g.add_loop(c)
+        g.update()
+        gate = g.loops()[0]["gate_chi2"]
+        assert gate == pytest.approx(chi2[id(c)], rel=1e-6)
+    graph.add_keyframe(160, gt[0])
+    with pytest.raises(BackendError, match="not been optimised"):
+        graph.loop_prediction_chi2(LoopConstraint(0, 160, np.eye(4), None, 50))

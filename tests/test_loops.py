@@ -422,3 +422,100 @@ def test_change_mask_finds_a_mover_that_left(rpy_keyframes):
         off.add_keyframe(moved)
         off.add_keyframe(replace(kj, id=1))
         assert [k.id for k in off._change_masked(0, 1, T)] == [0, 1]
+
+
+
+def _end_of_lap(error=None, inlier_share=1.0):
+    """A lap closed only by its last keyframe, on synthetic features: keyframes 0-29 on a circle of
+    radius 1 m look out at a textured cylinder wall (radius 3 m) with a narrow field of view, so
+    that only keyframe 29 (half a step before keyframe 0's place) sees keyframe 0's wall again; and
+    a pose graph of the exact odometry. ``error`` moves keyframe 39's view (its loop then verifies
+    off the truth by it); ``inlier_share`` keeps that share of keyframe 39's landmarks.
+    Returns (detector, graph, true T_0_29)."""
+    from dynslam.backend import PoseGraph
+    from dynslam.config import BackendConfig
+    from dynslam.loops import _Features
+    from dynslam.types import CameraIntrinsics, RGBDFrame
+
+    rng = np.random.default_rng(7)
+    cam = CameraIntrinsics(600.0, 600.0, 160.0, 120.0, 320, 240)
+    n_pts = 12000
+    ang = rng.uniform(0, 2 * np.pi, n_pts)
+    world = np.column_stack([3.0 * np.cos(ang), 3.0 * np.sin(ang), rng.uniform(-0.6, 0.6, n_pts)])
+    desc = rng.integers(0, 2**63, size=(n_pts, 4), dtype=np.uint64)
+
+    def pose(a):  # on the circle, optical axis (z) pointing outwards, y down
+        z, y = np.array([np.cos(a), np.sin(a), 0.0]), np.array([0.0, 0.0, -1.0])
+        T = np.eye(4)
+        T[:3, :3] = np.column_stack([np.cross(y, z), y, z])
+        T[:3, 3] = [np.cos(a), np.sin(a), 0.0]
+        return T
+
+    def feats(T_view, keep):
+        p = transform_points(inverse(T_view), world)
+        z = np.where(p[:, 2] > 0.1, p[:, 2], 1.0)
+        u, v = cam.fx * p[:, 0] / z + cam.cx, cam.fy * p[:, 1] / z + cam.cy
+        ok = (p[:, 2] > 0.1) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height) & keep
+        return _Features(desc[ok], p[ok], np.column_stack([u[ok], v[ok]]).astype(np.float32))
+
+    # The dense refinement agrees with RANSAC; its information gives ~0.8 deg / 2.5 cm after the
+    # back end's scale, as refined loops of synth rooms have.
+    info = np.diag([5e6] * 3 + [1.6e6] * 3)
+
+    def refine(kf_i, kf_j, T):
+        return OdometryEstimate(T, info, ok=True)
+
+    blank = (np.zeros((cam.height, cam.width, 3), np.uint8), np.zeros((cam.height, cam.width), np.float32))
+    step = np.radians(12.0)
+    poses = [pose(k * step) for k in range(29)] + [pose(-step / 2)]
+    det = LoopDetector(LoopConfig(), cam)
+    graph = PoseGraph(BackendConfig())
+    for k, T in enumerate(poses):
+        last = k == len(poses) - 1
+        view = T @ error if last and error is not None else T
+        keep = rng.random(n_pts) < inlier_share if last else np.ones(n_pts, bool)
+        kf = Keyframe(k, k, float(k), RGBDFrame(k, float(k), *blank), T)
+        det.add_features(k, feats(view, keep), T, float(k), kf, refine)
+        if k == 0:
+            graph.add_keyframe(0, T)
+        else:
+            graph.add_keyframe(k, T, prev_id=k - 1, T_prev_cur=inverse(poses[k - 1]) @ T, information=np.eye(6) * 1e7)
+        graph.update()
+    return det, graph, inverse(poses[0]) @ poses[-1]
+
+
+def test_end_of_run_decides_a_lone_loop_with_the_graph():
+    """A lap closed only by the last keyframe (synth room --loop seed 0's case): the loop it
+    verified waits for a confirmation that cannot come, and is accepted at the end of the run when
+    the pose graph finds it plausible; a loop verified 0.5 m / 2 deg off the truth (inside the
+    drift budget, with every landmark an inlier) is rejected by the graph's prediction; one with
+    few inliers by the stricter count; nothing is left waiting afterwards."""
+    from dataclasses import replace
+
+    det, graph, T_true = _end_of_lap()
+    waiting = [(h["i"], h["j"]) for h in det._hypotheses if not h["confirmed"]]
+    assert waiting == [(0, 29)] and not det._accepted
+    r = det.finish(graph.loop_prediction_chi2)
+    assert [(c.i, c.j) for c in r.accepted] == [(0, 29)] and not r.rejected
+    t_err, r_err = _error(r.accepted[0].T_i_j, T_true)
+    assert t_err < 1e-6 and r_err < 1e-4
+    d = r.accepted_dicts()[0]
+    assert d["end_of_run"] and 0.0 <= d["graph_chi2"] < 1.0
+    assert not det._hypotheses and not det.finish(graph.loop_prediction_chi2).accepted  # decided once
+    # The graph's uncertainty of the lap's relative pose: ~10 cm (4 deg over 29 edges at the
+    # floors); 0.5 m off (inside the drift budget of 0.91 m) is far outside it.
+    wrong = se3_exp([0.0, np.radians(2.0), 0.0, 0.0, 0.0, 0.5])
+    det, graph, T_true = _end_of_lap(error=wrong)
+    assert [(h["i"], h["j"]) for h in det._hypotheses] == [(0, 29)]  # verified: RANSAC and drift budget passed
+    t_err, _ = _error(det._hypotheses[0]["T"], T_true)
+    assert 0.45 < t_err < 0.55
+    r = det.finish(graph.loop_prediction_chi2)
+    assert not r.accepted and "from the pose graph's prediction" in r.rejected[0][1], r.rejected
+    # Few inliers: rejected before the graph is asked; switched off: nothing is decided.
+    det, graph, _ = _end_of_lap(inlier_share=0.2)
+    assert det._hypotheses and det._hypotheses[0]["loop"].inliers < det.cfg.final_min_inliers
+    r = det.finish(lambda loop: pytest.fail("the graph must not be asked"))
+    assert not r.accepted and "RANSAC inliers <" in r.rejected[0][1]
+    det, graph, _ = _end_of_lap()
+    det.cfg = replace(det.cfg, final_loops=False)
+    assert det.finish(graph.loop_prediction_chi2).to_dict() == {"accepted": [], "rejected": []}
