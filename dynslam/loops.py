@@ -29,6 +29,7 @@ consistency step). All randomness is seeded from the keyframe ids, so a resumed 
 from __future__ import annotations
 
 import time
+import zlib
 from dataclasses import dataclass, field
 
 import cv2
@@ -40,7 +41,7 @@ from dynslam.errors import DynSlamError
 from dynslam.geometry import hat, inverse, make_transform, rotation_angle, se3_log
 from dynslam.types import CameraIntrinsics, Keyframe, LoopConstraint, OdometryEstimate, RGBDFrame
 
-STATE_VERSION = 2  # 2: keyframe images apart from their metadata (SpillStore)
+STATE_VERSION = 3  # 2: keyframe images apart from their metadata (SpillStore); 3: depth as zlib, not PNG
 
 
 class LoopError(DynSlamError):
@@ -144,8 +145,11 @@ class _PackedKeyframe:
     Every keyframe of a long run is kept, so full frames would grow memory by ~2.5 MB each. The
     images are compressed (~0.25-0.4 MB instead of 2.5 MB at 640x480) and held in a
     ``dynslam.cache.SpillStore`` (in memory up to ``loops.store_memory_mb``, then on disk): depth
-    losslessly as 16-bit PNG in 1/5000 m units (TUM's own), colour as JPEG (quality 95: the dense
-    refinement is robust to its sub-level errors), the mask bit-packed.
+    losslessly as 16-bit values in 1/5000 m units (TUM's own) deflated by zlib at level 1, colour
+    as JPEG (quality 95: the dense refinement is robust to its sub-level errors), the mask
+    bit-packed. Every keyframe is packed; the depth was a level-1 PNG before, the same values
+    (so the same results) for 10.6 instead of 6.0 ms CPU per 640x480 frame and a larger file
+    (132 vs 120 KiB on synth people, 62 vs 44 KiB on a 320x240 synth room).
     """
 
     id: int
@@ -156,22 +160,22 @@ class _PackedKeyframe:
 
     @classmethod
     def pack(cls, kf: Keyframe) -> tuple["_PackedKeyframe", tuple]:
-        """(metadata, (rgb_jpeg, depth_png, mask_bits or None)) of ``kf``."""
+        """(metadata, (rgb_jpeg, depth_zlib, mask_bits or None)) of ``kf``."""
         f = kf.frame
         depth_u16 = np.clip(np.round(f.depth * 5000.0), 0, 65535).astype(np.uint16)
         ok1, rgb = cv2.imencode(".jpg", f.rgb, [cv2.IMWRITE_JPEG_QUALITY, 95])
-        ok2, depth = cv2.imencode(".png", depth_u16, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-        if not (ok1 and ok2):
+        depth = zlib.compress(np.ascontiguousarray(depth_u16, dtype="<u2").tobytes(), 1)
+        if not ok1:
             raise LoopError(f"keyframe {kf.id}: could not compress its images")
         bits = None if kf.mask is None else np.packbits(kf.mask.astype(bool)).tobytes()
         meta = cls(int(kf.id), int(kf.frame_index), float(kf.timestamp), np.array(kf.T_world_cam, dtype=np.float64),
                    tuple(f.depth.shape))
-        return meta, (rgb.tobytes(), depth.tobytes(), bits)
+        return meta, (rgb.tobytes(), depth, bits)
 
     def unpack(self, images: tuple) -> Keyframe:
-        rgb_jpeg, depth_png, mask_bits = images
+        rgb_jpeg, depth_zlib, mask_bits = images
         rgb = cv2.imdecode(np.frombuffer(rgb_jpeg, np.uint8), cv2.IMREAD_COLOR)
-        depth = cv2.imdecode(np.frombuffer(depth_png, np.uint8), cv2.IMREAD_UNCHANGED).astype(np.float32) / 5000.0
+        depth = np.frombuffer(zlib.decompress(depth_zlib), "<u2").reshape(self.shape).astype(np.float32) / 5000.0
         mask = None
         if mask_bits is not None:
             n = self.shape[0] * self.shape[1]
