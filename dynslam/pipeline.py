@@ -373,10 +373,11 @@ class Pipeline:
         try:
             # A frame without any depth reading is not bad input but a tracking problem (sensor
             # blinded, covered): it goes through the tracker and is flagged lost, keeping a pose.
-            frame = self.seq.frame(index, allow_empty_depth=True)
+            # Readings outside input.min_depth..max_depth are no readings (0), made so while decoding.
+            frame = self.seq.frame(index, allow_empty_depth=True,
+                                   depth_range=(self.cfg.input.min_depth, self.cfg.input.max_depth))
         except InputError as exc:
             return _Read(index, error=exc, read_ms=_since(t0, c0))
-        frame = self._clip_depth(frame)
         out = _Read(index, frame=frame, read_ms=_since(t0, c0))
         if self.masker is not None and self.cfg.masking.mode in ("semantic", "semantic+motion"):
             t1, c1 = time.perf_counter(), time.thread_time()
@@ -387,16 +388,6 @@ class Pipeline:
             out.prepared = self._ahead.compute(frame)
             out.prepare_ms = _since(t2, c2)
         return out
-
-    def _clip_depth(self, frame):
-        from dataclasses import replace
-
-        d = frame.depth
-        # NaN and +-inf fail both comparisons, so they count as out of range too (one pass less).
-        bad = ~((d >= self.cfg.input.min_depth) & (d <= self.cfg.input.max_depth))
-        if bad.any():
-            frame = replace(frame, depth=np.where(bad, np.float32(0.0), d.astype(np.float32, copy=False)))
-        return frame
 
     # ---- the loop -----------------------------------------------------------------------------
 

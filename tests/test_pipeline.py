@@ -320,19 +320,24 @@ def test_only_changed_keyframe_poses_are_handed_on(rng):
     assert sorted(out) == [2, 5] and out[2] is again[2]
 
 
-def test_depth_outside_the_input_range_is_cleared():
-    from types import SimpleNamespace
+@pytest.mark.parametrize("factor, lo, hi", [(5000.0, 0.2, 5.0), (1000.0, 0.1, 6.0), (5000.0, 0.0, 100.0),
+                                             (5000.0, 3.0, 2.0)])
+def test_depth_outside_the_input_range_is_cleared_while_decoding(tmp_path, factor, lo, hi):
+    """Every 16-bit reading, read with the input range: the same float32 metres as converting
+    first and clearing after (the pipeline's former two-pass clip), bit for bit, at the bounds too."""
+    import cv2
 
-    from dynslam.types import RGBDFrame
+    from dynslam.io.tum import read_depth
 
-    cfg = load_config(None, ["input.min_depth=0.2", "input.max_depth=5.0"])
-    depth = np.array([[0.0, 0.1, 0.2, 3.0], [5.0, 5.5, np.nan, np.inf], [-np.inf, -1.0, 4.99, 0.21]], np.float32)
-    frame = RGBDFrame(0, 0.0, np.zeros((3, 4, 3), np.uint8), depth.copy())
-    out = Pipeline._clip_depth(SimpleNamespace(cfg=cfg), frame)
-    expected = np.array([[0, 0, 0.2, 3.0], [5.0, 0, 0, 0], [0, 0, 4.99, 0.21]], np.float32)
-    assert out.depth.dtype == np.float32
-    np.testing.assert_array_equal(out.depth, expected)
-    np.testing.assert_array_equal(frame.depth, depth)  # the input frame is not modified (NaN == NaN here)
+    raw = np.arange(65536, dtype=np.uint16).reshape(256, 256)
+    path = str(tmp_path / "d.png")
+    cv2.imwrite(path, raw)
+    d = raw.astype(np.float32) / np.float32(factor)
+    expected = np.where(~((d >= lo) & (d <= hi)), np.float32(0.0), d)
+    out = read_depth(path, factor, valid_range=(lo, hi))
+    assert out.dtype == np.float32 and out.shape == raw.shape
+    np.testing.assert_array_equal(out.view(np.uint32), expected.view(np.uint32))
+    np.testing.assert_array_equal(read_depth(path, factor).view(np.uint32), d.view(np.uint32))
 
 
 def test_ctrl_c_stops_after_the_frame_and_resumes_to_the_same_trajectory(room, tmp_path, monkeypatch):

@@ -10,6 +10,7 @@ depth factor, BGR images from OpenCV. Frames are read lazily, one at a time.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from dataclasses import dataclass
@@ -426,10 +427,21 @@ def read_rgb(path: str, expected_shape: tuple[int, int] | None = None, listed: s
     return img
 
 
+@functools.lru_cache(maxsize=8)
+def _raw_depth_range(depth_factor: float, min_m: float, max_m: float) -> tuple[int, int]:
+    """(lo, hi): the 16-bit readings r whose metres float32(r) / depth_factor lie in [min_m, max_m]
+    are exactly lo..hi (the conversion is monotonic); (1, 0) when there are none."""
+    metres = np.arange(65536, dtype=np.float32) / np.float32(depth_factor)
+    ok = np.flatnonzero((metres >= min_m) & (metres <= max_m))
+    return (int(ok[0]), int(ok[-1])) if ok.size else (1, 0)
+
+
 def read_depth(path: str, depth_factor: float, expected_shape: tuple[int, int] | None = None,
-               listed: str = "") -> np.ndarray:
+               listed: str = "", valid_range: tuple[float, float] | None = None) -> np.ndarray:
     """Read a 16-bit depth PNG as HxW float32 metres (0 = no reading).
 
+    valid_range (min, max metres): readings outside it become 0 too, in the same pass as the
+    conversion (the same values as converting first and zeroing after, without the second array).
     Raises BadFrameError naming the file: kind 'format' for 8-bit, float or multi-channel
     depth, 'size' when it differs from ``expected_shape`` (the colour image's size).
     """
@@ -448,7 +460,12 @@ def read_depth(path: str, depth_factor: float, expected_shape: tuple[int, int] |
     if expected_shape is not None and img.shape[:2] != tuple(expected_shape):
         raise BadFrameError(path, f"depth image is {_shape_text(img.shape)}, expected {_shape_text(expected_shape)} "
                                   "(the colour image's size)", kind="size")
-    return img.astype(np.float32) / np.float32(depth_factor)
+    if valid_range is not None:
+        lo, hi = _raw_depth_range(float(depth_factor), float(valid_range[0]), float(valid_range[1]))
+        if lo > 0 or hi < 65535:
+            np.putmask(img, (img < lo) | (img > hi), 0)  # the decoded buffer is this function's own
+    # One pass: the readings are cast to float32 and divided there (as astype(float32) / factor).
+    return np.divide(img, np.float32(depth_factor), dtype=np.float32)
 
 
 def read_mask(path: str, expected_shape: tuple[int, int] | None = None) -> np.ndarray:
@@ -557,8 +574,11 @@ class TumSequence:
     def shape(self) -> tuple[int, int]:
         return (self.intrinsics.height, self.intrinsics.width)
 
-    def frame(self, index: int, allow_empty_depth: bool = False) -> RGBDFrame:
+    def frame(self, index: int, allow_empty_depth: bool = False,
+              depth_range: tuple[float, float] | None = None) -> RGBDFrame:
         """Read frame ``index`` from disk (colour, depth), checking sizes and formats.
+
+        depth_range (min, max metres): depth readings outside it are 0 (no reading) in the frame.
 
         Raises BadFrameError (with .index set) for a missing, corrupt, wrongly sized or wrongly
         typed image, and (kind 'empty_depth') for a depth image without a single reading,
@@ -573,7 +593,7 @@ class TumSequence:
             if rgb.shape[:2] != self.shape:
                 raise BadFrameError(rgb_path, f"colour image is {_shape_text(rgb.shape)}, but the camera "
                                               f"({self.intrinsics_source}) is {_shape_text(self.shape)}", kind="size")
-            depth = read_depth(depth_path, self.intrinsics.depth_factor, rgb.shape[:2], r.depth_listed)
+            depth = read_depth(depth_path, self.intrinsics.depth_factor, rgb.shape[:2], r.depth_listed, depth_range)
         except BadFrameError as exc:
             exc.index = r.index
             raise
