@@ -25,9 +25,9 @@ quarter-resolution crop) cannot run on every box of every frame. Each box is seg
 instead: the object's depth is the nearest clear peak of the box's depth histogram, the object is
 the region within ``depth_band`` of it inside the box, connected without crossing a depth
 edge (``depth_region``; holes from missing depth closed), which is what separates a person from
-the room behind (~1.5 ms CPU per box). On every ``grabcut_every``-th frame (by frame index, so
-``semantic`` stays pure), and whenever the box has too little valid depth, GrabCut refines it on a
-``grabcut_scale`` crop, initialised with the depth prior: outside the box = background, far behind
+the room behind (at half resolution, then cut at the full-resolution depth: ~0.5 ms CPU per
+box). On every ``grabcut_every``-th frame (by frame index, so ``semantic`` stays pure), and
+whenever the box has too little valid depth, GrabCut refines it on a ``grabcut_scale`` crop, initialised with the depth prior: outside the box = background, far behind
 the object = background, depth-consistent = probable foreground, rest of the box = probable
 background; the full-resolution depth mask near GrabCut's result restores the detail the crop
 lost. The result is dilated by ``margin_px``. Measured trade-off (BENCHMARKS.md): GrabCut on every
@@ -297,22 +297,30 @@ class Masker:
         # (pieces smaller than 30 % of the largest are other things at that depth).
         ib = np.zeros(depth.shape, bool)
         ib[max(0, int(y0) - wy0):max(0, int(np.ceil(y1)) - wy0), max(0, int(x0) - wx0):max(0, int(np.ceil(x1)) - wx0)] = True
-        vals = depth[ib & (depth > 0)]
+        # The depth segmentation runs at half resolution (every 2nd row and column): the mask is a
+        # seed for the motion check's regions (at motion_scale) and a mask for the first pose, and
+        # is dilated anyway; back at full resolution it is cut by the full-resolution depth.
+        dh, ibh, in_boxh = depth[::2, ::2], ib[::2, ::2], in_box[::2, ::2]
+        vals = dh[ibh & (dh > 0)]
         fg = None
         d_obj = None
-        if vals.size >= max(10, 0.2 * np.count_nonzero(ib)):
+        if vals.size >= max(10, 0.2 * np.count_nonzero(ibh)):
             hist, edges = np.histogram(vals, bins=np.arange(0.0, float(vals.max()) + 0.2, 0.1))
             hist = np.convolve(hist, [1, 2, 1], mode="same")
             left, right = np.r_[0, hist[:-1]], np.r_[hist[1:], 0]
             k = int(np.nonzero((hist > 0) & (hist >= left) & (hist >= right) & (hist >= 0.3 * hist.max()))[0][0])
             near = vals[(vals >= edges[k] - 0.1) & (vals < edges[k + 1] + 0.1)]
-            d_obj = float(np.median(near))
-            seed = ib & (np.abs(depth - d_obj) < 0.5 * cfg.depth_band)
-            fg = depth_region(depth, seed, d_obj, cfg.depth_band, allowed=in_box, trim_seed=True)
-            n, labels, stats, _ = cv2.connectedComponentsWithStats(fg.view(np.uint8), connectivity=8)
+            d_obj = float(_median(near))
+            seed = ibh & (np.abs(dh - d_obj) < 0.5 * cfg.depth_band)
+            fgh = depth_region(dh, seed, d_obj, cfg.depth_band, allowed=in_boxh, trim_seed=True)
+            n, labels, stats, _ = cv2.connectedComponentsWithStats(fgh.view(np.uint8), connectivity=8)
             if n > 2:
                 area = stats[1:, cv2.CC_STAT_AREA]
-                fg = _labels_in(labels, n, np.nonzero(area >= 0.3 * area.max())[0] + 1)
+                fgh = _labels_in(labels, n, np.nonzero(area >= 0.3 * area.max())[0] + 1)
+            h, w = depth.shape
+            hh, wh = fgh.shape
+            fg = cv2.resize(fgh.view(np.uint8), (2 * wh, 2 * hh), interpolation=cv2.INTER_NEAREST)[:h, :w].view(bool)
+            fg = fg & in_box & ~(depth > d_obj + cfg.depth_band)
         if fg is None or refine:
             fg = self._grabcut(frame.rgb[wy0:wy1, wx0:wx1], depth, in_box, fg, d_obj)
         out[wy0:wy1, wx0:wx1] = fg
