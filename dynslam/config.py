@@ -265,6 +265,10 @@ class LoopConfig:
     final_max_chi2: float = _f(16.8, "... and its squared Mahalanobis distance from the pose graph's prediction "
                                "(graph covariance of the relative pose + the loop's) at most this (chi2(6) 99 %; "
                                "the run's loops are gated at backend.loop_gate_chi2)", min=0.0)
+    prematch_every: int = _f(4, "verification first matches every this-th descriptor of the new keyframe (1 = all "
+                             "at once) ...", min=1)
+    prematch_max: int = _f(1, "... and rejects the pair when at most this many of them match (a pair with min_inliers "
+                           "matches shows at most 1 of every 4th with probability 0.2 %)", min=0)
     proximity_candidates: int = _f(2, "also verify this many keyframes nearest the current pose estimate "
                                    "(within the drift budget, looking the same way)", min=0)
     proximity_max_angle_deg: float = _f(45.0, "a proximity candidate's viewing direction differs by at most this",

@@ -864,7 +864,10 @@ class LoopDetector:
         fj = self._features[j] if feats_j is None else feats_j
         if fi.desc.shape[0] < cfg.min_inliers or fj.desc.shape[0] < cfg.min_inliers:
             return None, f"too few features ({fi.desc.shape[0]}, {fj.desc.shape[0]})"
-        m_i, m_j = self._match(fi.desc, fj.desc)
+        matched = self._match(fi.desc, fj.desc, screen=True)
+        if isinstance(matched, str):
+            return None, matched
+        m_i, m_j = matched
         if m_i.shape[0] < cfg.min_inliers:
             return None, f"{m_i.shape[0]} descriptor matches < {cfg.min_inliers}"
         rng = np.random.default_rng([cfg.seed, i, max(j, 0), 0 if feats_j is None else 1])
@@ -976,25 +979,54 @@ class LoopDetector:
                     f"after {path:.1f} m")
         return ""
 
-    def _match(self, di: np.ndarray, dj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _match(self, di: np.ndarray, dj: np.ndarray, screen: bool = False):
         """Nearest neighbours that pass Lowe's ratio test and the distance limit, one per keypoint of i.
 
         The two nearest descriptors of i for every descriptor of j come from cv2.batchDistance,
         the kernel cv2.BFMatcher.knnMatch runs (same neighbours, same tie order), as arrays:
         knnMatch's DMatch objects cost ~1 ms of python per verification on top.
+
+        screen: every ``prematch_every``-th descriptor of j is matched first; when at most
+        ``prematch_max`` of them match, a reason (str) is returned instead of the matches: the
+        pair has fewer than ``min_inliers`` matches all but certainly (with 30 matches over all, a
+        quarter of them sampled shows at most 1 with probability 0.2 %). Each descriptor's
+        neighbours do not depend on the others, so otherwise the rest are matched and the result
+        is exactly the one-pass result. Most candidates fail at the match count (synth rooms:
+        ~236 of ~246 verifications per 900 frames, ~5 ms CPU each), and matching is their cost.
         """
         bi, bj = np.ascontiguousarray(di).view(np.uint8), np.ascontiguousarray(dj).view(np.uint8)
         if bi.shape[0] < 2 or bj.shape[0] == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        dist, nn = cv2.batchDistance(bj, bi, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=2)
-        a, b = dist[:, 0], dist[:, 1]
-        good = (nn[:, 1] >= 0) & (a <= self.cfg.max_descriptor_distance) & (a < self.cfg.ratio_test * b)
+        cfg = self.cfg
+        every = cfg.prematch_every
+        if screen and every > 1 and bj.shape[0] >= 2 * every:
+            first = np.zeros(bj.shape[0], bool)
+            first[::every] = True
+            d1, n1 = cv2.batchDistance(np.ascontiguousarray(bj[first]), bi, cv2.CV_32S,
+                                       normType=cv2.NORM_HAMMING, K=2)
+            hits = int(np.count_nonzero(self._good(d1, n1)))
+            if hits <= cfg.prematch_max:
+                return (f"{hits} of {int(first.sum())} sampled descriptors matched (every {every}th: ~{hits * every} "
+                        f"matches < {cfg.min_inliers})")
+            d2, n2 = cv2.batchDistance(np.ascontiguousarray(bj[~first]), bi, cv2.CV_32S,
+                                       normType=cv2.NORM_HAMMING, K=2)
+            dist = np.empty((bj.shape[0], 2), d1.dtype)
+            nn = np.empty((bj.shape[0], 2), n1.dtype)
+            dist[first], nn[first], dist[~first], nn[~first] = d1, n1, d2, n2
+        else:
+            dist, nn = cv2.batchDistance(bj, bi, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=2)
+        good = self._good(dist, nn)
         mj = np.flatnonzero(good).astype(np.int64)
         mi = nn[good, 0].astype(np.int64)
         # One match per keypoint of i: keep the first (queries are unique already).
         _, first = np.unique(mi, return_index=True)
         first.sort()
         return mi[first], mj[first]
+
+    def _good(self, dist: np.ndarray, nn: np.ndarray) -> np.ndarray:
+        """Which (N, 2) nearest-neighbour results pass the distance limit and Lowe's ratio test."""
+        a, b = dist[:, 0], dist[:, 1]
+        return (nn[:, 1] >= 0) & (a <= self.cfg.max_descriptor_distance) & (a < self.cfg.ratio_test * b)
 
     # ---- relocalisation ------------------------------------------------------------------------
 

@@ -519,3 +519,27 @@ def test_end_of_run_decides_a_lone_loop_with_the_graph():
     det, graph, _ = _end_of_lap()
     det.cfg = replace(det.cfg, final_loops=False)
     assert det.finish(graph.loop_prediction_chi2).to_dict() == {"accepted": [], "rejected": []}
+
+
+def test_prematch_screen_is_exact_or_rejects_hopeless_pairs(rpy_keyframes, rng):
+    """Matching every 4th descriptor first: a pair it rejects has fewer than min_inliers matches in
+    full, and a pair it lets through gets exactly the one-pass matches (fr1_rpy keyframes 0-150
+    frames apart, and unrelated descriptors)."""
+    _, kfs = rpy_keyframes
+    det = LoopDetector(LoopConfig(), _cam(rpy_keyframes))
+    descs = [det.features(kf.frame, None).desc for kf in kfs[::7]]
+    noise = [rng.integers(0, 2**63, size=(900, 4), dtype=np.uint64) for _ in range(2)]
+    screened, kept = 0, 0
+    for a, da in enumerate(descs + noise):
+        for b, db in enumerate(descs):
+            if a == b:
+                continue
+            full = det._match(da, db)
+            got = det._match(da, db, screen=True)
+            if isinstance(got, str):
+                screened += 1
+                assert full[0].shape[0] < det.cfg.min_inliers, (a, b, got)
+            else:
+                kept += 1
+                assert np.array_equal(got[0], full[0]) and np.array_equal(got[1], full[1])
+    assert screened >= 2 * len(descs) and kept >= 30, (screened, kept)
