@@ -13,7 +13,8 @@ Parts (--part, default all):
           off: ATE ratio, loops accepted, false loops (> 0.2 m or 10 deg from the ground-truth
           relative pose), loops/backend stage cost, and the floor: the ATE with every keyframe at
           its ground-truth pose (frames follow their keyframe), which no back end or loop can beat
-          (a ratio target below floor / off is out of reach of loop closure). Each run is a subprocess of this python, so
+          (a ratio target below floor / off is out of reach of loop closure); loops accepted at the end of
+          the run (LoopDetector.finish) are counted apart. Each run is a subprocess of this python, so
           PYTHONPATH may point at a snapshot of the code (e.g. `git archive HEAD`).
 
 Prints markdown tables. Timings on the shared 2-core machine are pessimistic.
@@ -588,7 +589,9 @@ def part_run(args) -> None:
         err = _loop_errors(seq, acc)
         worst = f"{err[:, 0].max():.4f} / {err[:, 1].max():.2f}" if err.size else "-"
         n_off = int(np.sum((err[:, 0] > 0.02) | (err[:, 1] > 1.0)))
-        print(f"| {name} | {a_on:.4f} | {a_off:.4f} | {a_on / a_off:.2f} | {len(acc)} | {_false_loops(seq, acc)} | "
+        n_end = sum(1 for a in acc if a.get("end_of_run"))
+        n_acc = f"{len(acc)} ({n_end} at the end of the run)" if n_end else str(len(acc))
+        print(f"| {name} | {a_on:.4f} | {a_off:.4f} | {a_on / a_off:.2f} | {n_acc} | {_false_loops(seq, acc)} | "
               f"{n_local} | {st.get('loops', {}).get('mean_ms', float('nan')):.1f} | "
               f"{st.get('backend', {}).get('mean_ms', float('nan')):.1f} | {kf} | "
               f"{c['odometry'][0]:.3g} / {c['odometry'][1]:.3g} | {c['local'][0]:.3g} / {c['local'][1]:.3g} | "
