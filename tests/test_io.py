@@ -412,3 +412,28 @@ def test_line_numbers_count_newlines_only(tmp_path):
     with pytest.raises(InputError) as err:
         read_file_list(str(path))
     assert err.value.line == 3
+
+
+def test_colour_images_of_every_layout_read_as_rgb(tmp_path, rng):
+    """8-bit RGB PNGs (decoded in RGB order by libpng), grey, RGBA, JPEG: the same HxWx3 RGB as
+    OpenCV's own decode + conversion; 16-bit colour is refused."""
+    import cv2
+
+    bgr = rng.integers(0, 256, size=(24, 32, 3), dtype=np.uint8)
+    rgb = bgr[..., ::-1]
+    cases = {"rgb.png": (bgr, rgb), "grey.png": (bgr[..., 0], np.repeat(bgr[..., :1], 3, axis=2)),
+             "rgba.png": (np.dstack([bgr, bgr[..., :1]]), rgb)}
+    for name, (img, expected) in cases.items():
+        path = str(tmp_path / name)
+        assert cv2.imwrite(path, img)
+        out = tum.read_rgb(path, (24, 32))
+        assert out.dtype == np.uint8 and out.shape == (24, 32, 3) and out.flags.c_contiguous
+        np.testing.assert_array_equal(out, expected)
+    jpg = str(tmp_path / "c.jpg")
+    cv2.imwrite(jpg, bgr)
+    np.testing.assert_array_equal(tum.read_rgb(jpg), cv2.cvtColor(cv2.imread(jpg), cv2.COLOR_BGR2RGB))
+    wide = str(tmp_path / "c16.png")
+    cv2.imwrite(wide, bgr.astype(np.uint16) * 257)
+    with pytest.raises(BadFrameError, match="colour image is uint16, expected 8-bit") as err:
+        tum.read_rgb(wide)
+    assert err.value.kind == "format"

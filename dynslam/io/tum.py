@@ -326,7 +326,15 @@ def write_trajectory(path: str, traj: Trajectory, header: str | None = None) -> 
 # ---- images ----------------------------------------------------------------------------------
 
 def _decode_image(path: str, what: str, listed: str = "") -> np.ndarray:
-    """Read and decode one image file; every failure is a BadFrameError naming the file."""
+    """Read and decode one image file as stored (channels in OpenCV's BGR order); every failure
+    is a BadFrameError naming the file."""
+    return _decode(path, what, listed, rgb8=False)[0]
+
+
+def _decode(path: str, what: str, listed: str, rgb8: bool) -> tuple[np.ndarray, bool]:
+    """(image, in RGB order): _decode_image, but with ``rgb8`` an 8-bit RGB PNG (IHDR bit depth 8,
+    colour type 2) comes in RGB order straight from libpng, which saves OpenCV's BGR swap and the
+    conversion back after it (0.4 ms of 7.9 for a 640x480 frame)."""
     import cv2
 
     where = f" (listed in {listed})" if listed else ""
@@ -345,18 +353,22 @@ def _decode_image(path: str, what: str, listed: str = "") -> np.ndarray:
     # to stderr first (past OpenCV's logging), so PNG chunks are checked here beforehand.
     if buf.size >= 2 and buf[0] == 0xFF and buf[1] == 0xD8 and not _jpeg_complete(buf):
         raise BadFrameError(path, f"truncated JPEG {what} (no end-of-image marker){where}", kind="corrupt")
+    flags = cv2.IMREAD_UNCHANGED
     if buf.size >= 8 and bytes(buf[:8]) == _PNG_SIGNATURE:
         problem = _png_problem(buf)
         if problem:
             raise BadFrameError(path, f"corrupt or truncated {what} ({problem}){where}", kind="corrupt")
+        # IHDR comes first (PNG specification 5.6): bit depth at byte 24, colour type at byte 25.
+        if rgb8 and buf.size >= 26 and bytes(buf[12:16]) == b"IHDR" and buf[24] == 8 and buf[25] == 2:
+            flags = cv2.IMREAD_COLOR_RGB | cv2.IMREAD_IGNORE_ORIENTATION
     try:
-        img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+        img = cv2.imdecode(buf, flags)
     except cv2.error:
         img = None
     if img is None:
         raise BadFrameError(path, f"corrupt or truncated {what} (cannot decode it as PNG/JPEG){where}",
                             kind="corrupt")
-    return img
+    return img, flags != cv2.IMREAD_UNCHANGED
 
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -406,12 +418,14 @@ def read_rgb(path: str, expected_shape: tuple[int, int] | None = None, listed: s
     """
     import cv2
 
-    img = _decode_image(path, "colour image", listed)
+    img, is_rgb = _decode(path, "colour image", listed, rgb8=True)
     if img.dtype != np.uint8:
         raise BadFrameError(path, f"colour image is {img.dtype}, expected 8-bit (uint8)", kind="format")
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[..., 0]
-    if img.ndim == 2:
+    if is_rgb:  # an 8-bit RGB PNG, decoded in RGB order
+        pass
+    elif img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
     elif img.shape[2] == 2:  # grey + alpha
         img = cv2.cvtColor(np.ascontiguousarray(img[..., 0]), cv2.COLOR_GRAY2RGB)
