@@ -33,7 +33,10 @@ between iterations.
 Options beyond the papers (off by default, see OdometryConfig): an affine brightness model
 (``odometry.brightness``), depth noise growing with Z^2 (``odometry.depth_noise``), and a depth
 camera captured at another instant than the colour one (``prepare(..., T_color_depth)``, set by
-the Tracker when ``odometry.sync_depth``).
+the Tracker when ``odometry.sync_depth``), and a rolling shutter (``odometry.rolling_shutter_ms``:
+each image row is warped from its own pose, interpolated with the cameras' velocities that
+``track(..., motion=CameraMotion(...))`` gives; the Tracker passes each keyframe's and the
+frame's own motion since the previous frame).
 
 Masked (dynamic) pixels never enter the cost: they are never selected as reference pixels,
 and a warped point whose bilinear footprint, or the support of the gradients there, touches a
@@ -63,6 +66,7 @@ from __future__ import annotations
 
 import math
 import threading
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -72,7 +76,7 @@ from dynslam.errors import ConfigError, InputError
 from dynslam.geometry import adjoint, inverse, orthonormalize, rotation_angle
 from dynslam.types import CameraIntrinsics, OdometryEstimate, RGBDFrame
 
-__all__ = ["make_odometry", "Odometry", "Prepared", "DvoOdometry", "Open3DOdometry", "METHODS"]
+__all__ = ["make_odometry", "Odometry", "Prepared", "CameraMotion", "DvoOdometry", "Open3DOdometry", "METHODS"]
 
 METHODS = ("dvo", "open3d-hybrid", "open3d-p2plane", "open3d-intensity")
 
@@ -116,6 +120,24 @@ class Prepared:
         self.data = data  # method-specific (Open3D images)
 
 
+@dataclass(frozen=True)
+class CameraMotion:
+    """The cameras' velocities during their exposures, for the rolling-shutter model
+    (odometry.rolling_shutter_ms): body twists per second (w rad/s, v m/s; rotation first), so the
+    camera of image row v is at T_world_cam exp((v - cy) / H * readout * xi).
+
+    ref_velocity (6,): the reference frame's. The current frame's is either fixed
+    (cur_velocity (6,)) or, with T_ref_prev (4x4, the previous frame in the reference frame)
+    and dt (seconds since it), its own motion since then at every iterate,
+    log((T_ref_prev)^-1 T_ref_cur) / dt.
+    """
+
+    ref_velocity: np.ndarray
+    cur_velocity: np.ndarray | None = None
+    T_ref_prev: np.ndarray | None = None
+    dt: float = 0.0
+
+
 class Odometry:
     """Interface of every odometry method."""
 
@@ -130,9 +152,10 @@ class Odometry:
         raise NotImplementedError
 
     def track(self, ref: Prepared, cur: Prepared, T_init: np.ndarray | None = None,
-              T_start: np.ndarray | None = None) -> OdometryEstimate:
+              T_start: np.ndarray | None = None, motion: CameraMotion | None = None) -> OdometryEstimate:
         """T_ref_cur of ``cur`` against ``ref``; ``T_init`` the prediction, ``T_start`` where the
-        iterations start when that is not the prediction (None = ``T_init``)."""
+        iterations start when that is not the prediction (None = ``T_init``); ``motion`` the
+        cameras' velocities for a rolling-shutter model (None = both still)."""
         raise NotImplementedError
 
 
@@ -368,11 +391,12 @@ class DvoOdometry(Odometry):
     # -- tracking --
 
     def track(self, ref: Prepared, cur: Prepared, T_init: np.ndarray | None = None,
-              T_start: np.ndarray | None = None) -> OdometryEstimate:
+              T_start: np.ndarray | None = None, motion: CameraMotion | None = None) -> OdometryEstimate:
         """``T_init`` is the prediction (T_ref_cur): the centre of the motion prior and what the
         plausibility check measures the correction from. ``T_start`` (default ``T_init``) is only
         where Gauss-Newton starts, e.g. an earlier estimate of the same frame; from there only the
-        odometry.warm_start_levels finest levels run."""
+        odometry.warm_start_levels finest levels run. ``motion``: with odometry.rolling_shutter_ms
+        > 0, each image row is warped from its own pose (see CameraMotion and _dvo_linearize)."""
         if ref.method != self.method or cur.method != self.method:
             raise ConfigError(f"dvo odometry got frames prepared by {ref.method!r}/{cur.method!r}")
         cfg = self.cfg
@@ -394,6 +418,10 @@ class DvoOdometry(Odometry):
             # A start from an earlier estimate of the same frame is already within the finest
             # level's basin: the coarse levels would only walk away from it and back.
             coarsest = min(coarsest, finest + cfg.warm_start_levels - 1)
+        readout = cfg.rolling_shutter_ms * 1e-3 if motion is not None else 0.0
+        rs_own = readout > 0 and motion.T_ref_prev is not None and motion.dt > 0
+        T_ref_prev = _rigid(motion.T_ref_prev) if rs_own else np.eye(4)
+        inv_dt = 1.0 / motion.dt if rs_own else 0.0
         for lvl in range(coarsest, finest - 1, -1):
             pts, intens = self._selection(ref.levels[lvl], ref.T_color_depth)
             n_sel = pts.shape[0]
@@ -407,11 +435,21 @@ class DvoOdometry(Odometry):
             T_dc = cur.T_depth_color
             moved = T_dc is not None
             T_dc = T_dc if moved else np.eye(4)
+            rs = np.zeros(7)
+            if readout > 0:
+                rs[0] = readout / h  # seconds per row of this level
+                if motion.cur_velocity is not None:
+                    rs[1:] = motion.cur_velocity
+                # The reference point of row v was measured from exp(tau xi_ref) of its centre-row
+                # pose: move it there (first order, as the kernel does for the current frame).
+                w_ref, v_ref = np.asarray(motion.ref_velocity[:3], float), np.asarray(motion.ref_velocity[3:], float)
+                tau = (cam.fy * readout / h) * pts[:, 1] / pts[:, 2]
+                pts = pts + tau[:, None] * (np.cross(w_ref, pts) + v_ref)
             T, H_l, n_l, S_l, got, iters, converged = _level_kernel()(
                 np.ascontiguousarray(T), T_prior_inv, self._prior_info, bool(use_prior), int(cfg.iterations),
                 float(cfg.epsilon), pts, intens, cam.fx, cam.fy, cam.cx, cam.cy, w, h, clevel.stack, float(cfg.dof),
                 int(cfg.scale_iterations), bool(cfg.use_depth), cfg.brightness == "affine", moved,
-                T_dc[:3, :3].copy(), T_dc[:3, 3].copy(), cfg.depth_noise == "quadratic")
+                T_dc[:3, :3].copy(), T_dc[:3, 3].copy(), cfg.depth_noise == "quadratic", rs, rs_own, T_ref_prev, inv_dt)
             total_iters += int(iters)
             if got:
                 H, n_valid, Sigma = H_l, int(n_l), S_l
@@ -494,7 +532,8 @@ class Open3DOdometry(Odometry):
         return Prepared(self.method, frame.index, frame.timestamp, [], valid_fraction, data=rgbd)
 
     def track(self, ref: Prepared, cur: Prepared, T_init: np.ndarray | None = None,
-              T_start: np.ndarray | None = None) -> OdometryEstimate:
+              T_start: np.ndarray | None = None, motion: CameraMotion | None = None) -> OdometryEstimate:
+        # (a global-shutter model: ``motion`` is ignored)
         o3d = self._o3d
         odo = o3d.t.pipelines.odometry
         T0 = np.eye(4) if T_init is None else _rigid(T_init)
@@ -565,7 +604,7 @@ _LOG_FOLD = 1e100
 
 
 def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, have_prev, nu, scale_iters,
-                   use_depth, affine, depth_moved, R_dc, t_dc, depth_noise):
+                   use_depth, affine, depth_moved, R_dc, t_dc, depth_noise, rs):
     """One IRLS step of the dvo cost (see the module docstring), in three passes.
 
     1. warp each reference point (pts (N, 3) float64, ref camera) by (R, t) = T_cur_ref, sample
@@ -575,6 +614,13 @@ def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, h
     2. re-estimate the Student-t scale Sigma by ``scale_iters`` fixed-point steps
        Sigma = 1/n sum w_i r_i r_i^T, w_i = (nu + 2) / (nu + r_i^T Sigma^-1 r_i) (IROS 2013 Sec. III-B);
     3. accumulate H = sum w J^T Sigma^-1 J and g = sum w J^T Sigma^-1 r.
+
+    Rolling shutter (rs = (seconds per image row, current camera's body twist per second (w, v));
+    rs[0] = 0: global shutter): the current image's row v was taken tau = (v - cy) rs[0] after its
+    centre row, so the point m = T_cur_ref p is seen from exp(tau xi) and lands at
+    q = exp(-tau xi) m ~ m - tau (w x m + v), with tau from where q projects (two fixed-point
+    steps). The Jacobian is that of m (the left perturbation) with the row a of q mapped back by
+    dq/dm = I - tau [w]x, i.e. a_m = a - tau (a x w); tau and xi are held fixed in it.
 
     With ``affine`` the photometric residual is r_I = I2(x') - (a I1(x) + b), with gain a and
     bias b fitted to the warped samples by robust (t-weighted) least squares: auto-exposure
@@ -596,6 +642,22 @@ def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, h
         Z = R[2, 0] * pts[k, 0] + R[2, 1] * pts[k, 1] + R[2, 2] * pts[k, 2] + t[2]
         if Z <= 1e-6:
             continue
+        # m = (Xm, Ym, Zm): the point at the current frame's centre-row pose; (X, Y, Z) where its
+        # row saw it (the same without rolling shutter)
+        Xm = X
+        Ym = Y
+        Zm = Z
+        tau = 0.0
+        if rs[0] != 0.0:
+            for _ in range(2):
+                tau = fy * Y / Z * rs[0]
+                X = Xm - tau * (rs[2] * Zm - rs[3] * Ym + rs[4])
+                Y = Ym - tau * (rs[3] * Xm - rs[1] * Zm + rs[5])
+                Z = Zm - tau * (rs[1] * Ym - rs[2] * Xm + rs[6])
+                if Z <= 1e-6:
+                    break
+            if Z <= 1e-6:
+                continue
         zi = 1.0 / Z
         u = fx * X * zi + cx
         v = fy * Y * zi + cy
@@ -625,9 +687,12 @@ def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, h
         a0 = sIx * fx * zi
         a1 = sIy * fy * zi
         a2 = -(a0 * X + a1 * Y) * zi
-        J[n, 0, 0] = Y * a2 - Z * a1
-        J[n, 0, 1] = Z * a0 - X * a2
-        J[n, 0, 2] = X * a1 - Y * a0
+        if tau != 0.0:
+            a0, a1, a2 = (a0 - tau * (a1 * rs[3] - a2 * rs[2]), a1 - tau * (a2 * rs[1] - a0 * rs[3]),
+                          a2 - tau * (a0 * rs[2] - a1 * rs[1]))
+        J[n, 0, 0] = Ym * a2 - Zm * a1
+        J[n, 0, 1] = Zm * a0 - Xm * a2
+        J[n, 0, 2] = Xm * a1 - Ym * a0
         J[n, 0, 3] = a0
         J[n, 0, 4] = a1
         J[n, 0, 5] = a2
@@ -653,9 +718,12 @@ def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, h
                 b0 *= sc
                 b1 *= sc
                 b2 *= sc
-            J[n, 1, 0] = Y * b2 - Z * b1
-            J[n, 1, 1] = Z * b0 - X * b2
-            J[n, 1, 2] = X * b1 - Y * b0
+            if tau != 0.0:
+                b0, b1, b2 = (b0 - tau * (b1 * rs[3] - b2 * rs[2]), b1 - tau * (b2 * rs[1] - b0 * rs[3]),
+                              b2 - tau * (b0 * rs[2] - b1 * rs[1]))
+            J[n, 1, 0] = Ym * b2 - Zm * b1
+            J[n, 1, 1] = Zm * b0 - Xm * b2
+            J[n, 1, 2] = Xm * b1 - Ym * b0
             J[n, 1, 3] = b0
             J[n, 1, 4] = b1
             J[n, 1, 5] = b2
@@ -889,7 +957,8 @@ def _nb_se3_log(T):
 
 
 def _dvo_level(T, T_prior_inv, prior_info, use_prior, iterations, eps, pts, intens, fx, fy, cx, cy, w, h, stack,
-               nu, scale_iters, use_depth, affine, depth_moved, R_dc, t_dc, depth_noise):
+               nu, scale_iters, use_depth, affine, depth_moved, R_dc, t_dc, depth_noise, rs, rs_own, T_ref_prev,
+               inv_dt):
     """Gauss-Newton / IRLS iterations on one pyramid level, as DvoOdometry.track describes them.
 
     T: T_cur_ref to start from; T_prior_inv: inverse of the motion prior's T_cur_ref. Each
@@ -897,9 +966,13 @@ def _dvo_level(T, T_prior_inv, prior_info, use_prior, iterations, eps, pts, inte
     robust cost under the previous scale went up (ICRA 2013 Sec. IV-D), adds the
     constant-velocity prior (e = log(T T_prior^-1), Sec. IV-C), solves for the increment and
     applies T <- exp(delta) T; the level has converged when |delta| < eps.
+    rs: the kernel's rolling-shutter row (see _dvo_linearize); with ``rs_own`` the current camera's
+    twist in it is the frame's own motion since the previous frame at every iterate,
+    log(T_prev_cur) * inv_dt with T_prev_cur = (T T_ref_prev)^-1.
     Returns (T, H of the last accepted iterate, its valid count, its Sigma, whether there was
     one, iterations run, converged).
     """
+    rs = rs.copy()
     Sigma = np.eye(2)
     have = False
     prev_cost = np.inf
@@ -911,9 +984,13 @@ def _dvo_level(T, T_prior_inv, prior_info, use_prior, iterations, eps, pts, inte
     iters = 0
     converged = False
     for _ in range(iterations):
+        if rs_own:
+            xi = _nb_se3_log(T @ T_ref_prev)  # twist of T_cur_prev = -twist of T_prev_cur
+            for i in range(6):
+                rs[1 + i] = -xi[i] * inv_dt
         H, g, cost_before, cost, n, Sigma_new = _dvo_linearize_nb(
             pts, intens, T[:3, :3].copy(), T[:3, 3].copy(), fx, fy, cx, cy, w, h, stack, Sigma, have, nu,
-            scale_iters, use_depth, affine, depth_moved, R_dc, t_dc, depth_noise)
+            scale_iters, use_depth, affine, depth_moved, R_dc, t_dc, depth_noise, rs)
         iters += 1
         if n < 6:
             break

@@ -41,7 +41,7 @@ from dynslam.errors import OutputError, TrackingError
 from dynslam.geometry import adjoint, inverse, rotation_angle, se3_exp, se3_log
 from dynslam.keyframes import KeyframeEdge, KeyframePolicy
 from dynslam.masking import _dilate
-from dynslam.odometry import Prepared, _rigid, make_odometry
+from dynslam.odometry import CameraMotion, Prepared, _rigid, make_odometry
 from dynslam.types import CameraIntrinsics, Keyframe, LoopConstraint, OdometryEstimate, RGBDFrame
 
 __all__ = ["Tracker", "TrackStep", "LocalConstraints", "FrameMeasurements"]
@@ -139,6 +139,8 @@ class Tracker:
     def _reset_state(self) -> None:
         self._kf_poses: dict[int, np.ndarray] = {}      # id -> T_world_kf
         self._kf_frames: dict[int, tuple[int, float]] = {}  # id -> (frame_index, timestamp)
+        self._kf_velocity: dict[int, np.ndarray] = {}   # id -> the keyframe camera's twist per second
+                                                        # (odometry.rolling_shutter_ms; its own last motion)
         self._current: _KeyframeSlot | None = None
         self._previous: _KeyframeSlot | None = None
         self._recent: list[_KeyframeSlot] = []          # keyframes before the current one, newest first
@@ -220,32 +222,35 @@ class Tracker:
         mask = None if mask is None else np.array(mask, dtype=bool)
         last = self._last_estimate
         est = None
+        motion = self._motion(self._current.id, self._T_kf_last, frame)
         if self.cfg.odometry.warm_start and last is not None and last[0] == key and _grown(last[1], mask):
-            est = self.odometry.track(kf, cur, prediction, T_start=last[2])
+            est = self.odometry.track(kf, cur, prediction, T_start=last[2], motion=motion)
         # A warm start that does not converge started too far away (the first estimate was pulled
         # by the pixels now masked, and the finest level alone is a narrow basin): start over.
         if est is None or not (est.ok and est.converged):
-            est = self._estimate_chain(kf, cur, prediction)
+            est = self._estimate_chain(kf, cur, prediction, frame, motion)
         self._last_estimate = (key, mask, est.T_ref_cur.copy()) if est.ok else None
         return est
 
-    def _estimate_chain(self, kf: Prepared, cur: Prepared, prediction: np.ndarray) -> OdometryEstimate:
+    def _estimate_chain(self, kf: Prepared, cur: Prepared, prediction: np.ndarray, frame: RGBDFrame,
+                        motion: CameraMotion | None) -> OdometryEstimate:
         """The fallback chain from the prediction: constant velocity, zero velocity, previous keyframe."""
         # 1. constant-velocity prediction
-        est = self.odometry.track(kf, cur, prediction)
+        est = self.odometry.track(kf, cur, prediction, motion=motion)
         if est.ok:
             return est
         first = est
         # 2. zero velocity (the motion model may be what failed)
         if not np.allclose(self._velocity, np.eye(4)):
-            est = self.odometry.track(kf, cur, self._T_kf_last)
+            est = self.odometry.track(kf, cur, self._T_kf_last, motion=motion)
             if est.ok:
                 return replace(est, reason="velocity reset")
         # 3. the previous keyframe, expressed back in the current keyframe's frame: the
         #    transform is fixed, so the right-perturbation information carries over unchanged.
         if self._previous is not None and self._T_prev_cur_kf is not None:
             T_prev_kf = self._T_prev_cur_kf
-            est = self.odometry.track(self._previous.prepared, cur, T_prev_kf @ self._T_kf_last)
+            est = self.odometry.track(self._previous.prepared, cur, T_prev_kf @ self._T_kf_last,
+                                      motion=self._motion(self._previous.id, T_prev_kf @ self._T_kf_last, frame))
             if est.ok:
                 return replace(est, T_ref_cur=inverse(T_prev_kf) @ est.T_ref_cur,
                                reason=f"tracked against the previous keyframe {self._previous.id}")
@@ -256,6 +261,8 @@ class Tracker:
         step = self._commit(frame, mask, estimate)
         dt = float(frame.timestamp) - self._last_timestamp
         self._frame_dt = dt if (not step.lost and np.isfinite(dt) and dt > 0) else 0.0
+        if step.new_keyframe is not None and self.cfg.odometry.rolling_shutter_ms > 0:
+            self._kf_velocity[step.new_keyframe.id] = self._own_velocity()
         self._last_timestamp = float(frame.timestamp)
         return step
 
@@ -340,6 +347,27 @@ class Tracker:
         if not np.isfinite(offset) or offset == 0.0:
             return None
         return se3_exp(se3_log(self._velocity) * (offset / self._frame_dt))
+
+    def _own_velocity(self) -> np.ndarray:
+        """The last committed frame's twist per second: its motion since the frame before."""
+        if self._frame_dt <= 0:
+            return np.zeros(6)
+        return se3_log(self._velocity) / self._frame_dt
+
+    def _motion(self, ref_id: int, T_ref_prev: np.ndarray, frame: RGBDFrame,
+                cur_velocity: np.ndarray | None = None) -> CameraMotion | None:
+        """The cameras' velocities for odometry.rolling_shutter_ms (None when it is off): keyframe
+        ``ref_id``'s kept one and, unless given, the frame's own since the last committed frame
+        (T_ref_prev: that frame in the reference), re-evaluated at every iterate."""
+        if self.cfg.odometry.rolling_shutter_ms <= 0:
+            return None
+        ref_velocity = self._kf_velocity.get(int(ref_id), np.zeros(6))
+        if cur_velocity is not None:
+            return CameraMotion(ref_velocity, cur_velocity=cur_velocity)
+        dt = float(frame.timestamp) - self._last_timestamp
+        if self._lost_count > 0 or not np.isfinite(dt) or dt <= 0:
+            return CameraMotion(ref_velocity, cur_velocity=np.zeros(6))
+        return CameraMotion(ref_velocity, T_ref_prev=T_ref_prev, dt=dt)
 
     def _prepare(self, frame: RGBDFrame, mask: np.ndarray | None) -> Prepared:
         """Prepare a frame, reusing the last preparation when the same frame and mask come again."""
@@ -528,7 +556,9 @@ class Tracker:
         for overlap, dist, angle, kf_id in candidates:
             slot = self._kept_slot(kf_id)
             prediction = inverse(self._kf_poses[kf_id]) @ T_world_cur
-            est = self.odometry.track(slot.prepared, cur, prediction)
+            dt = float(frame.timestamp) - self._last_timestamp
+            own = se3_log(self._velocity) / dt if np.isfinite(dt) and dt > 0 else np.zeros(6)
+            est = self.odometry.track(slot.prepared, cur, prediction, motion=self._motion(kf_id, None, frame, own))
             why = self.policy.reject_local(est, estimate.information)
             moved = inverse(prediction) @ _rigid(est.T_ref_cur)
             corr_m = float(np.linalg.norm(moved[:3, 3]))
@@ -620,7 +650,9 @@ class Tracker:
             return LocalConstraints(accepted, log)
         new_id = step.new_keyframe.id
         for ref_id, ref_ts, ref_prepared, T_guess in step.local_refs:
-            est = self.odometry.track(ref_prepared, step.prepared, T_guess)
+            motion = self._motion(ref_id, None, step.new_keyframe.frame,
+                                  self._kf_velocity.get(int(new_id), np.zeros(6)))
+            est = self.odometry.track(ref_prepared, step.prepared, T_guess, motion=motion)
             why = self.policy.reject_local(est, step.edge.information)
             moved = inverse(T_guess) @ est.T_ref_cur
             entry = {"i": int(ref_id), "j": int(new_id), "accepted": not why, "reason": why,
@@ -647,6 +679,7 @@ class Tracker:
             "kf_poses": np.array([self._kf_poses[i] for i in ids]).reshape(-1, 4, 4),
             "kf_frame_index": np.array([self._kf_frames[i][0] for i in ids], dtype=np.int64),
             "kf_timestamp": np.array([self._kf_frames[i][1] for i in ids], dtype=np.float64),
+            "kf_velocity": np.array([self._kf_velocity.get(i, np.zeros(6)) for i in ids]).reshape(-1, 6),
             "T_kf_last": self._T_kf_last.copy(),
             "velocity": self._velocity.copy(),
             "T_world_last": self._T_world_last.copy(),
@@ -704,9 +737,12 @@ class Tracker:
             poses = np.asarray(state["kf_poses"], dtype=np.float64).reshape(-1, 4, 4)
             fidx = np.asarray(state["kf_frame_index"]).reshape(-1)
             fts = np.asarray(state["kf_timestamp"], dtype=np.float64).reshape(-1)
+            vel = np.asarray(state.get("kf_velocity", np.zeros((len(ids), 6))), dtype=np.float64).reshape(-1, 6)
             for k, i in enumerate(ids):
                 self._kf_poses[i] = poses[k].copy()
                 self._kf_frames[i] = (int(fidx[k]), float(fts[k]))
+                if self.cfg.odometry.rolling_shutter_ms > 0:
+                    self._kf_velocity[i] = vel[k].copy()
             self._T_kf_last = np.asarray(state["T_kf_last"], dtype=np.float64).copy()
             self._velocity = np.asarray(state["velocity"], dtype=np.float64).copy()
             self._T_world_last = np.asarray(state["T_world_last"], dtype=np.float64).copy()

@@ -159,6 +159,45 @@ def test_depth_taken_at_another_instant_is_compensated():
     assert _errors(ignored.T_ref_cur, T_true)[0] > 0.01
 
 
+def _rolling_shutter_frame(T_world_cam, velocity, readout, k):
+    """A frame whose row v is rendered from T_world_cam exp((v - cy) / H * readout * velocity)
+    (each row by a one-row camera with the principal point moved to it)."""
+    h = CAM.height
+    rows = []
+    for v in range(h):
+        tau = (v - CAM.cy) / h * readout
+        row_cam = CameraIntrinsics(CAM.fx, CAM.fy, CAM.cx, CAM.cy - v, CAM.width, 1)
+        rows.append(render_room(T_world_cam @ se3_exp(tau * np.asarray(velocity)), cam=row_cam, index=k)[0])
+    return RGBDFrame(k, k / 30, np.concatenate([f.rgb for f in rows]), np.concatenate([f.depth for f in rows]))
+
+
+def test_rolling_shutter_frames_are_recovered_with_the_velocities():
+    """Both frames rolling shutter (30 ms readout) while the camera turns at ~60 deg/s and speeds
+    up between them: with the velocities (fixed, or the current one from its own motion since a
+    previous frame) the motion is recovered; a global-shutter model is biased by the skew."""
+    from dynslam.odometry import CameraMotion
+
+    xi_ref = np.array([0.6, -0.9, 0.3, 0.2, -0.1, 0.15])   # rad/s, m/s
+    xi_cur = np.array([1.1, -0.3, -0.2, -0.1, 0.2, 0.3])
+    T_true = se3_exp(XI)
+    ref = _rolling_shutter_frame(np.eye(4), xi_ref, 0.03, 0)
+    cur = _rolling_shutter_frame(T_true, xi_cur, 0.03, 1)
+    odo = make_odometry(_cfg(rolling_shutter_ms=30.0), CAM)
+    pr, pc = odo.prepare(ref), odo.prepare(cur)
+    fixed = odo.track(pr, pc, motion=CameraMotion(xi_ref, cur_velocity=xi_cur))
+    dt_prev = 1 / 30
+    own = odo.track(pr, pc, motion=CameraMotion(xi_ref, T_ref_prev=T_true @ se3_exp(-dt_prev * xi_cur), dt=dt_prev))
+    glob = odo.track(pr, pc)
+    e_fixed, e_own, e_glob = (_errors(e.T_ref_cur, T_true) for e in (fixed, own, glob))
+    assert fixed.ok and own.ok
+    assert e_fixed[0] < 5e-4 and e_fixed[1] < 2e-4, e_fixed  # as exact as a global-shutter pair
+    assert e_own[0] < 5e-4 and e_own[1] < 2e-4, e_own
+    assert e_glob[0] > 10 * e_fixed[0] and e_glob[0] > 5e-3, (e_glob, e_fixed)
+    # rolling_shutter_ms = 0 ignores the velocities: the global-shutter estimate, bit for bit
+    off = make_odometry(_cfg(), CAM).track(pr, pc, motion=CameraMotion(xi_ref, cur_velocity=xi_cur))
+    np.testing.assert_array_equal(off.T_ref_cur, glob.T_ref_cur)
+
+
 def test_no_valid_depth_is_a_detected_failure():
     odo = make_odometry(_cfg(), CAM)
     ref, _ = render_room(np.eye(4))
@@ -215,7 +254,7 @@ def test_information_is_the_curvature_of_the_cost_in_the_right_perturbation():
         H, g, c_before, c, n, S = _kernels()(pts, intens, T[:3, :3].copy(), T[:3, 3].copy(), level.cam.fx,
                                              level.cam.fy, level.cam.cx, level.cam.cy, level.gray.shape[1],
                                              level.gray.shape[0], level.stack, Sigma, True, 5.0, 3, True, False,
-                                             False, np.eye(3), np.zeros(3), False)
+                                             False, np.eye(3), np.zeros(3), False, np.zeros(7))
         return c_before, n, S
 
     _, n, Sigma = cost(est.T_ref_cur, np.eye(2))
@@ -252,11 +291,13 @@ def test_compiled_kernel_matches_python():
             level.cam.cy, level.gray.shape[1], level.gray.shape[0], level.stack, np.eye(2) * 0.01, True, 5.0, 3,
             True, True, True, se3_exp(np.array([0.0, 0.01, 0.0, 0.01, 0.0, 0.0]))[:3, :3], np.array([0.01, 0, 0.0]),
             True)
-    fast = _kernels()(*args)
-    slow = _dvo_linearize(*args)
-    assert fast[4] == slow[4] and fast[4] > 100
-    for a, b in zip(fast, slow):
-        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+    # without and with the rolling-shutter row (30 ms readout, 1 rad/s and 0.2 m/s)
+    for rs in (np.zeros(7), np.array([0.03 / level.gray.shape[0], 0.5, -0.8, 0.3, 0.2, 0.05, -0.1])):
+        fast = _kernels()(*args, rs)
+        slow = _dvo_linearize(*args, rs)
+        assert fast[4] == slow[4] and fast[4] > 100
+        for a, b in zip(fast, slow):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
 
 
 def test_bad_inputs_raise():
