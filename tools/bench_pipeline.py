@@ -207,9 +207,8 @@ def main(argv=None) -> int:
     try:
         # The target is real time WITH the detector on every frame: masking.detect_every=1 (its
         # default runs it on every 2nd frame), unless --set says otherwise.
-        cfg = load_config(args.config if os.path.isfile(args.config) else None,
-                          semantic_overrides(root) + ["masking.mode=semantic+motion", "masking.detect_every=1"]
-                          + args.set)
+        overrides = semantic_overrides(root) + ["masking.mode=semantic+motion", "masking.detect_every=1"] + args.set
+        cfg = load_config(args.config if os.path.isfile(args.config) else None, overrides)
         for seed in args.seeds:
             seq = make_people(src, os.path.join(args.work, f"people{args.people}_s{seed}"), seed, args.people,
                               cutouts)
@@ -221,7 +220,8 @@ def main(argv=None) -> int:
     except DynSlamError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    print(f"dynslam config: {args.config} + {' '.join(semantic_overrides(root) + ['masking.detect_every=1'] + args.set)}\n")
+    print(f"dynslam config: {args.config} + {' '.join(overrides)} (detector on every frame: "
+          f"masking.detect_every={cfg.masking.detect_every}, masking.mode={cfg.masking.mode})\n")
     print(markdown_tables(rows, stage_tables, args.peer_method))
     return 0
 
