@@ -121,6 +121,13 @@ class MaskingConfig:
                                    "again with the re-estimated pose and that result is used (flags of a pose error "
                                    "vanish with a better pose; 0 = always, 1 = never: off by default, see "
                                    "BENCHMARKS.md)", min=0.0, max=1.0)
+    release_score: float = _f(0.4, "a tracked region no detection of at least this score ever supported may be "
+                                   "released (see release_frames); a confident person standing still stays masked",
+                              min=0.0, max=1.0)
+    release_frames: int = _f(2, "a tracked region without a confident detection (release_score) that does not move "
+                                "and agrees with every earlier view, its masked places included, for this many frames "
+                                "in a row is released: a false detection on a static object, masked from its first "
+                                "frame, is never verified static otherwise (0 = never release)", min=0)
 
 
 @dataclass

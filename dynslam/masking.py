@@ -87,6 +87,7 @@ from dynslam.errors import ConfigError, InputError
 from dynslam.types import CameraIntrinsics, Detection, RGBDFrame
 
 MODES = ("none", "semantic", "motion", "semantic+motion")
+_RELEASE_SHARE = 0.9  # share of a region's pixels that must agree with every view for it to be released
 _POSES_KEPT = 1000  # camera poses remembered (to place the keyframe in the motion check)
 _PENDING = 255  # age of a moving region not yet confirmed (seen once, supported by nothing else);
 # 254, 253, ...: the same, carried that many frames without new evidence (motion_pending_frames)
@@ -230,6 +231,7 @@ class Masker:
         c = self._small_cam
         self._rays_small = np.stack([(u - c.cx) / c.fx, (v - c.cy) / c.fy], axis=-1)
         self._tracks: list[dict] = []
+        self._dets: dict[int, tuple] = {}
         self._last_index: int | None = None
         # Motion-check state (frame order, see combine): earlier frames at the motion resolution
         # (index -> depth, gray, final mask, T_world_cam), camera poses by frame index, the last
@@ -265,6 +267,10 @@ class Masker:
             # Not a detection frame (by index, so this stays pure): the tracks carry the movers.
             return SemanticResult(mask, (), time.perf_counter() - t0)
         dets = tuple(self.detector.dynamic(self.detector.detect(frame.rgb)))
+        if self.use_motion and self.cfg.release_frames > 0:
+            # For motion(): which regions a confident detection supports. One dict entry per frame
+            # (an atomic write, safe from the worker thread), dropped once the frame is combined.
+            self._dets[int(frame.index)] = dets
         every = int(self.cfg.grabcut_every)
         refine = every > 0 and frame.index % every == 0
         for det in dets:
@@ -538,12 +544,14 @@ class Masker:
         agree = np.zeros((h, w), bool)
         score = np.zeros((h, w), np.float32)  # residual / threshold, the largest over the views
         xyz = self._points(z)
-        track_seed, track_age = self._track_prior(z, T_world_cur)
+        track_seed, track_age, track_conf, track_still = self._track_prior(z, T_world_cur)
         known_small = None
         if known_mask is not None:
             known_small = self._small(known_mask.view(np.uint8), nearest=True).astype(bool)
         movers = track_seed if known_small is None else (track_seed | known_small)
         fit_keyframe = None
+        n_cmp = np.zeros((h, w), np.uint8)
+        n_still = np.zeros((h, w), np.uint8)
         for z_v, g_v, mask_v, T_v_cur in views:
             r, thr, valid, masked, idx = self._front_residual(z, z_v, T_v_cur, mask_v, xyz,
                                                               movers if movers.any() else None)
@@ -572,6 +580,10 @@ class Masker:
                 # the same depth, but the floor matches the earlier views). Agreeing with a masked
                 # place proves nothing: a mover overlapping its own old place agrees with itself.
                 agree |= close & (dI < cfg.motion_static_intensity)
+            # For releasing false detections: the depth agrees, masked places included (intensity
+            # is too strict a test across all views in fast, blurred rotations).
+            n_still += valid & (np.abs(r) < half)
+            n_cmp += valid
             flagged |= hit & free
             ratio = np.divide(r, thr, out=np.zeros((h, w), np.float32), where=free)
             np.maximum(score, ratio, out=score)
@@ -605,8 +617,17 @@ class Masker:
         # Colour: a track follows only pixels coloured like the movers, not like the static scene.
         colour = self._colour_gate(rgb_s, motion_seed | sem_seed, static)
         track_seed &= colour >= 1.0
+        # Consistent with a static scene in every view that saw it, its masked places included
+        # (which the static test above leaves out): a false detection on a monitor, masked from its
+        # first frame, agrees with its own masked self in every view, as a person standing still
+        # does; the detector's confidence tells the two apart.
+        still = (n_cmp > 0) & (n_still == n_cmp)
+        conf = track_conf
+        if known_small is not None:
+            conf = conf | (known_small & self._confident(self._dets.get(int(cur_frame.index), ())))
         # 3. regions
-        region, age, confirmed = self._regions(z, static, colour, motion_seed, sem_seed, track_seed, track_age)
+        region, age, confirmed, conf_out, still_out = self._regions(
+            z, static, colour, motion_seed, sem_seed, track_seed, track_age, conf, still, track_still)
         # 4. full resolution
         full = _dilate(self._to_full(region, z, cur_frame.depth), cfg.margin_px)
         final = full
@@ -615,8 +636,19 @@ class Masker:
                                    .astype(bool), cfg.margin_px)
         # For combine (the final mask, the frame as a later view, the tracks).
         self._stash = {"index": int(cur_frame.index), "z": z, "gray": g, "region": region, "age": age,
-                       "confirmed": confirmed, "final": final}
+                       "confirmed": confirmed, "final": final, "conf": conf_out, "still": still_out}
         return full & ~known_mask if known_mask is not None else full.copy()
+
+    def _confident(self, dets) -> np.ndarray:
+        """The boxes of the detections scoring at least ``release_score`` (motion resolution)."""
+        h, w = self._small_shape
+        H, W = self._shape
+        out = np.zeros((h, w), bool)
+        for d in dets:
+            if d.score >= self.cfg.release_score:
+                x0, y0, x1, y1 = d.box
+                out[int(y0 * h / H):int(np.ceil(y1 * h / H)), int(x0 * w / W):int(np.ceil(x1 * w / W))] = True
+        return out
 
     def _colour_gate(self, rgb_small: np.ndarray, evidence: np.ndarray, static: np.ndarray) -> np.ndarray:
         """How much likelier each pixel's colour is under the movers' colour histogram than under the
@@ -653,15 +685,17 @@ class Masker:
         h, w = self._small_shape
         seed = np.zeros((h, w), bool)
         age = np.full((h, w), _PENDING, np.uint8)
+        conf = np.zeros((h, w), bool)
+        still = np.zeros((h, w), np.uint8)
         last = self._last
         if last is None or T_world_cur is None:
-            return seed, age
+            return seed, age, conf, still
         vs, us = np.nonzero(last["region"])
         zs = last["z"][vs, us]
         ok = zs > 0
         vs, us, zs = vs[ok], us[ok], zs[ok]
         if zs.size == 0:
-            return seed, age
+            return seed, age, conf, still
         c = self._small_cam
         P = np.stack([(us - c.cx) / c.fx * zs, (vs - c.cy) / c.fy * zs, zs], axis=1)
         T = np.linalg.inv(T_world_cur) @ last["T_world_cam"]  # T_cur_last
@@ -675,6 +709,14 @@ class Masker:
         zbuf = np.full((h, w), np.inf, np.float32)
         np.minimum.at(zbuf, (v, u), zq)
         np.minimum.at(age, (v, u), a)
+        vg, ug = vs[good], us[good]
+        if "conf" in last:
+            conf_u8 = np.zeros((h, w), np.uint8)
+            np.maximum.at(conf_u8, (v, u), last["conf"][vg, ug].view(np.uint8))
+            conf = conf_u8.view(bool)
+            still[:] = 255
+            np.minimum.at(still, (v, u), last["still"][vg, ug])
+            still[still == 255] = 0
         seed[v, u] = True
         # Forward splatting leaves holes when the region comes nearer: close them.
         closed = cv2.morphologyEx(seed.view(np.uint8), cv2.MORPH_CLOSE, _disk(1)).astype(bool)
@@ -682,8 +724,10 @@ class Masker:
         if fill.any():
             zbuf[fill] = cv2.erode(np.where(seed, zbuf, np.inf).astype(np.float32), _disk(1))[fill]
             age[fill] = cv2.erode(age, _disk(1))[fill]
+            conf[fill] = cv2.dilate(conf.view(np.uint8), _disk(1)).view(bool)[fill]
+            still[fill] = cv2.dilate(still, _disk(1))[fill]
         seed = closed & (np.abs(z - zbuf) < self.cfg.depth_band)
-        return seed, age
+        return seed, age, conf, still
 
     def _grow(self, z: np.ndarray, seed: np.ndarray, d_obj: float, static: np.ndarray,
               colour: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -711,7 +755,8 @@ class Masker:
         region[y:y + bh, x:x + bw] = _fill_small_holes(sub, max(20, int(0.1 * np.count_nonzero(sub))))
         return region & ~(z > d_obj + band)
 
-    def _regions(self, z, static, colour, motion_seed, sem_seed, track_seed, track_age):
+    def _regions(self, z, static, colour, motion_seed, sem_seed, track_seed, track_age, conf=None, still=None,
+                 track_still=None):
         """Grow every seed component over its depth band (module docstring); returns the region,
         its age map and which of it is confirmed (HxW at the motion resolution)."""
         cfg = self.cfg
@@ -720,8 +765,10 @@ class Masker:
         region = np.zeros((h, w), bool)
         age = np.full((h, w), _PENDING, np.uint8)
         confirmed = np.zeros((h, w), bool)
+        conf_out = np.zeros((h, w), bool)
+        still_out = np.zeros((h, w), np.uint8)
         if not seeds.any():
-            return region, age, confirmed
+            return region, age, confirmed, conf_out, still_out
         n, labels, stats, _ = cv2.connectedComponentsWithStats(seeds.view(np.uint8), connectivity=8)
         min_area = max(4, int(cfg.motion_min_area * h * w))
         edges = depth_edges(z, z)  # the jump threshold at each pixel's own depth, once for all seeds
@@ -735,6 +782,17 @@ class Masker:
             grown = self._grow(z, seed, d_med, static, colour, edges)
             if grown.sum() > cfg.motion_grow_max * max(int(seed.sum()), 1):
                 grown = seed  # grew into a floor or a wall at the same depth: trust the seed only
+            # Released: a region no confident detection ever supported, not moving now, whose pixels
+            # agree with every view (masked places included) for release_frames frames in a row.
+            n_still = 0
+            if cfg.release_frames > 0 and still is not None and not (motion_seed & seed).any() \
+                    and not (conf & grown).any():
+                n_grown = np.count_nonzero(grown)
+                if np.count_nonzero(still & grown) >= _RELEASE_SHARE * n_grown:
+                    prior = track_still[seed & track_seed]
+                    n_still = (int(prior.max()) if prior.size else 0) + 1
+                    if n_still >= cfg.release_frames:
+                        continue  # released: the region joins neither this frame's mask nor the tracks
             # Support: moving now or detected now -> age 0; else a track one frame older.
             evidence = (motion_seed & seed).any() or (sem_seed & seed).any()
             prior = track_age[seed & track_seed]
@@ -750,6 +808,9 @@ class Masker:
                 new = grown & ~region
                 region |= grown
                 age[new] = prior_age - 1
+                still_out[new] = n_still
+                if conf is not None:
+                    conf_out[new] = conf[grown].any()
                 continue
             else:
                 a = prior_age + 1
@@ -763,7 +824,10 @@ class Masker:
             region |= grown
             age[new] = a if ok else _PENDING
             confirmed |= new if ok else np.zeros_like(new)
-        return region, age, confirmed
+            still_out[new] = n_still
+            if conf is not None:
+                conf_out[new] = conf[grown].any()
+        return region, age, confirmed, conf_out, still_out
 
     def _to_full(self, region: np.ndarray, z: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """A motion-resolution region at full resolution: upsampled, then its boundary band re-fitted
@@ -828,22 +892,28 @@ class Masker:
         self._last_index = int(frame_index)
         T_world_cam = np.asarray(T_world_cam, dtype=np.float64)
         stash, self._stash = self._stash, None
+        dets = self._dets.get(int(frame_index), ())
+        for k in list(self._dets):  # list() is atomic against the worker thread's writes
+            if k <= int(frame_index):
+                self._dets.pop(k, None)
         if stash is not None and stash["index"] == int(frame_index):
             # motion() ran on this frame: its confirmed regions (semantic seeds, tracks, moving
             # regions, all re-fitted to this frame's depth) are the final mask.
             final = stash["final"]
-            self._remember(int(frame_index), stash["z"], stash["gray"], stash["region"], stash["age"], T_world_cam)
+            self._remember(int(frame_index), stash["z"], stash["gray"], stash["region"], stash["age"], T_world_cam,
+                           stash["conf"], stash["still"])
             self._tracks = self._new_tracks(stash["confirmed"], stash["z"], T_world_cam, True)
             return final
         z_small = self._small(depth, nearest=True) if depth is not None else None
         out = self._carry(sem, mot, gap, T_world_cam, z_small)
         if z_small is not None:
             region = self._small(out.view(np.uint8), nearest=True).astype(bool)
-            self._remember(int(frame_index), z_small, None, region, np.zeros(region.shape, np.uint8), T_world_cam)
+            self._remember(int(frame_index), z_small, None, region, np.zeros(region.shape, np.uint8), T_world_cam,
+                           region & self._confident(dets))
         return out
 
     def _remember(self, index: int, z: np.ndarray, gray: np.ndarray | None, region: np.ndarray, age: np.ndarray,
-                  T_world_cam: np.ndarray) -> None:
+                  T_world_cam: np.ndarray, conf: np.ndarray | None = None, still: np.ndarray | None = None) -> None:
         """Keep a processed frame for later motion checks (as a view) and for tracking."""
         keep = max([int(g) for g in self.cfg.motion_history] or [0]) + 4
         self._history[index] = {"index": index, "z_near": self._near_depth(z), "gray": gray, "mask": region,
@@ -854,7 +924,9 @@ class Masker:
         if len(self._poses) > _POSES_KEPT:
             for k in sorted(self._poses)[:len(self._poses) - _POSES_KEPT]:
                 del self._poses[k]
-        self._last = {"region": region, "age": age, "z": z, "T_world_cam": T_world_cam}
+        self._last = {"region": region, "age": age, "z": z, "T_world_cam": T_world_cam,
+                      "conf": np.zeros(region.shape, bool) if conf is None else conf,
+                      "still": np.zeros(region.shape, np.uint8) if still is None else still}
 
     def _carry(self, sem: np.ndarray, mot: np.ndarray, gap: int, T_world_cam: np.ndarray,
                z_small: np.ndarray | None) -> np.ndarray:
@@ -989,7 +1061,9 @@ class Masker:
             lt = state.get("last")
             last_regions = None if lt is None else {
                 "region": np.asarray(lt["region"], bool), "age": np.asarray(lt["age"], np.uint8),
-                "z": np.asarray(lt["z"], np.float32), "T_world_cam": np.asarray(lt["T_world_cam"], np.float64)}
+                "z": np.asarray(lt["z"], np.float32), "T_world_cam": np.asarray(lt["T_world_cam"], np.float64),
+                "conf": np.asarray(lt["conf"], bool) if "conf" in lt else np.zeros(np.shape(lt["region"]), bool),
+                "still": np.asarray(lt["still"], np.uint8) if "still" in lt else np.zeros(np.shape(lt["region"]), np.uint8)}
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError("masker state", f"not a Masker.state_dict() ({exc})") from None
         self._last_index = None if last < 0 else last

@@ -17,7 +17,7 @@ from dynslam.config import DynSlamConfig
 from dynslam.errors import ConfigError, InputError
 from dynslam.geometry import inverse
 from dynslam.masking import Masker, depth_region
-from dynslam.types import RGBDFrame
+from dynslam.types import Detection, RGBDFrame
 
 FR1 = "rgbd_dataset_freiburg1_rpy"
 
@@ -454,16 +454,16 @@ def test_unconfirmed_region_waits_pending_frames_for_its_second_sighting(data):
         none = np.zeros((h, w), bool)
         static, colour = none, np.ones((h, w), np.float32)
         fresh = np.full((h, w), 255, np.uint8)
-        region, age, confirmed = masker._regions(z, static, colour, box, none, none, fresh)
+        region, age, confirmed, *_ = masker._regions(z, static, colour, box, none, none, fresh)
         assert (region == box).all() and not confirmed.any() and (age[box] == 255).all()
-        region, age2, confirmed = masker._regions(z, static, colour, none, none, box, age)
+        region, age2, confirmed, *_ = masker._regions(z, static, colour, none, none, box, age)
         assert not confirmed.any()
         if pending:
             assert (region == box).all() and (age2[box] == 254).all()
         else:
             assert not region.any()
             age2 = fresh
-        region, _, confirmed = masker._regions(z, static, colour, box, none, box if pending else none, age2)
+        region, _, confirmed, *_ = masker._regions(z, static, colour, box, none, box if pending else none, age2)
         assert (region == box).all()
         assert (confirmed == box).all() if confirmed_on_3 else not confirmed.any()
 
@@ -504,3 +504,38 @@ def test_misplaced_older_view_is_left_out(data):
         flagged[fit] = moving.mean()
     assert flagged[0.0] > 0.01, flagged  # the misplaced view flags the static scene (1.5 %)
     assert flagged[0.6] < 0.003, flagged  # left out: what is left (0.2 %) is the keyframe's
+
+
+class _FixedDetector:
+    """Detects the same box with the same score on every call (a false detection on a static object)."""
+
+    def __init__(self, box, score):
+        self.box, self.score = box, score
+
+    def detect(self, rgb):
+        return [Detection(0, "person", self.score, self.box)]
+
+    def dynamic(self, detections):
+        return detections
+
+
+def test_low_score_detection_of_a_static_object_is_released(box_texture):
+    # A static box detected from the first frame on, at a low score: masked from its first frame,
+    # it agrees with its own masked self in every later view, so the static test never sees it.
+    # Released after release_frames frames of agreement; kept at a high score (a person standing
+    # still) and with the release off.
+    frames = [render_box_scene(t, box_texture, box_x0=-0.2, speed=0.0) for t in range(24)]
+    cam = frames[0][3]
+    ys, xs = np.nonzero(frames[0][1])
+    box = (float(xs.min()) - 5, float(ys.min()) - 5, float(xs.max()) + 5, float(ys.max()) + 5)
+    for score, release_frames, kept in ((0.3, 2, False), (0.8, 2, True), (0.3, 0, True)):
+        cfg = DynSlamConfig()
+        cfg.masking.mode = "semantic+motion"
+        cfg.masking.release_frames = release_frames
+        masker = Masker(cfg, cam, detector=_FixedDetector(box, score))
+        out = run_masker(masker, frames, semantic=lambda i, f: masker.semantic(f).mask)
+        recalls = [recall_precision(out[i], frames[i][1])[0] for i in range(8, 24)]
+        if kept:
+            assert min(recalls) > 0.9, (score, release_frames, recalls)
+        else:
+            assert max(o.mean() for o in out[8:]) < 0.01, [round(float(o.mean()), 3) for o in out]
