@@ -19,7 +19,8 @@ Per keyframe (``LoopDetector.add_keyframe``), in order:
 5. Consistency: a verified loop is accepted only when a loop found from one of the next
    keyframes agrees with it through the odometry (the cycle T_i_j vs T_i_i' T_i'_j' T_j'_j closes
    within ``consistency_translation`` / ``consistency_rotation_deg``); a single lucky match on a
-   repeated texture is not enough.
+   repeated texture is not enough. The loops still waiting when the sequence ends are decided by
+   ``finish`` with a stricter test against the pose graph in place of the second loop.
 
 ``query(frame, mask)`` relocalises a frame against every keyframe (no recency skip, no
 consistency step). All randomness is seeded from the keyframe ids, so a resumed detector
