@@ -20,20 +20,21 @@ returns an empty mask when their part is off, so the recipe above does not chang
 
 Semantic masks (per dynamic box, ``_box_mask``). The detector costs ~5 ms per frame here and the
 stage budget is 12 ms, so it runs on every ``detect_every``-th frame only (by frame index, so
-``semantic`` stays pure; the motion check's tracks keep the movers masked in between), and GrabCut (Rother et al., "GrabCut", SIGGRAPH 2004; ~4 ms even on a
-quarter-resolution crop) cannot run on every box of every frame. Each box is segmented by depth
-instead: the object's depth is the nearest clear peak of the box's depth histogram, the object is
-the region within ``depth_band`` of it inside the box, connected without crossing a depth
-edge (``depth_region``; holes from missing depth closed), which is what separates a person from
-the room behind (at half resolution, then cut at the full-resolution depth: ~0.5 ms CPU per
-box). On every ``grabcut_every``-th frame (by frame index, so ``semantic`` stays pure), and
-whenever the box has too little valid depth, GrabCut refines it on a ``grabcut_scale`` crop, initialised with the depth prior: outside the box = background, far behind
+``semantic`` stays pure; the motion check's tracks keep the movers masked in between), and GrabCut
+(Rother et al., "GrabCut", SIGGRAPH 2004; ~4 ms even on a quarter-resolution crop) cannot run on
+every box of every frame. Each box is segmented by depth instead: the object's depth is the nearest
+clear peak of the box's depth histogram, the object is the region within ``depth_band`` of it inside
+the box, connected without crossing a depth edge (``depth_region``; holes from missing depth
+closed), which is what separates a person from the room behind (at half resolution, then cut at the
+full-resolution depth: ~0.5 ms CPU per box). On every ``grabcut_every``-th frame (by frame index, so
+``semantic`` stays pure), and whenever the box has too little valid depth, GrabCut refines it on a
+``grabcut_scale`` crop, initialised with the depth prior: outside the box = background, far behind
 the object = background, depth-consistent = probable foreground, rest of the box = probable
-background; the full-resolution depth mask near GrabCut's result restores the detail the crop
-lost. The result is dilated by ``margin_px``. Measured trade-off (BENCHMARKS.md): GrabCut on every
-frame raises precision (it drops surfaces the person touches at the same depth, and the odd false
-box) but loses recall (dark clothes on a dark floor, a white shirt on a white wall) and costs
-~3 ms more per frame, so by default it runs on every 10th frame only.
+background; the full-resolution depth mask near GrabCut's result restores the detail the crop lost.
+The result is dilated by ``margin_px``. Measured trade-off (BENCHMARKS.md): GrabCut on every frame
+raises precision (it drops surfaces the person touches at the same depth, and the odd false box) but
+loses recall (dark clothes on a dark floor, a white shirt on a white wall) and costs ~3 ms more per
+frame, so by default it runs on every 10th frame only.
 
 Motion check (``motion``). A static point seen in the current frame and inside an earlier view
 is seen by that camera too, or hidden behind something nearer. So a current pixel whose
@@ -62,8 +63,12 @@ left it; four things give the whole mover (all at ``motion_scale``):
 4. life: a region with evidence this frame is young; a track without evidence ages and dies after
    ``carry_frames``; a moving region that touches neither a detection nor a track is confirmed
    only when seen again within ``motion_pending_frames`` + 1 frames (``motion_confirm``; the residue
-   of one bad pose does not persist). Regions come back to full resolution with their boundary re-fitted to the
-   full-resolution depth (``motion_refine_tolerance``).
+   of one bad pose does not persist). A region that no detection scoring ``release_score`` or more
+   supported, that does not move and whose depth agrees with every view, their masked places
+   included, for ``release_frames`` frames is released: a false detection on a static object is
+   masked from its first frame, so the views only ever saw it masked and never verified it static
+   (a person standing still is detected confidently and stays). Regions come back to full
+   resolution with their boundary re-fitted to the full-resolution depth (``motion_refine_tolerance``).
 
 Temporal carry (``combine``). After ``motion`` the confirmed regions are the final mask, and the
 frame is remembered as a view and for tracking. On frames the motion check did not see (the first
