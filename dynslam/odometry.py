@@ -250,6 +250,33 @@ class _Level:
         self.selected: tuple[np.ndarray, np.ndarray] | None = None
 
 
+class _Levels:
+    """A preparation's pyramid levels, each built on first use: a second estimate of the same
+    frame from a warm start reads only the finest one (odometry.warm_start_levels). A keyframe's
+    preparation is read by the tracking and the keyframe thread, so building is locked."""
+
+    def __init__(self, items: list, build):
+        self._items = items
+        self._build = build
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __getitem__(self, lvl: int) -> _Level:
+        lvl = range(len(self._items))[lvl]
+        level = self._items[lvl]
+        if level is None:
+            with self._lock:
+                level = self._items[lvl]
+                if level is None:
+                    level = self._items[lvl] = self._build(lvl)
+        return level
+
+    def __iter__(self):
+        return (self[lvl] for lvl in range(len(self._items)))
+
+
 class DvoOdometry(Odometry):
     """Dense robust photometric + depth odometry (see the module docstring)."""
 
@@ -275,29 +302,44 @@ class DvoOdometry(Odometry):
     def prepare(self, frame: RGBDFrame, mask: np.ndarray | None = None,
                 T_color_depth: np.ndarray | None = None) -> Prepared:
         mask = _check_inputs(frame, mask, self.intrinsics)
-        masked = mask.copy()
-        levels = []
-        for lvl, (cam, gray, gx, gy, depth, valid) in enumerate(self._unmasked(frame)):
-            if lvl > 0:
-                # A coarse pixel is masked when any fine pixel under it is (2x2 box average > 0).
-                h2, w2 = gray.shape
-                if masked.any():
-                    masked = cv2.resize(masked[: 2 * h2, : 2 * w2].astype(np.float32), (w2, h2),
-                                        interpolation=cv2.INTER_AREA) > 0.0
-                else:
-                    masked = np.zeros((h2, w2), dtype=bool)
-            if masked.any():
-                # Dilate the mask by the 3x3 gradient support, so no gradient or bilinear sample
-                # used in the cost reads a masked pixel.
-                usable = valid & ~cv2.dilate(masked.view(np.uint8), self._kernel).view(bool)
-                levels.append(_Level(cam, gray, np.where(usable, depth, np.float32(0.0)), usable, gx, gy))
-            else:
-                # Nothing masked: the depth is already 0 wherever it is invalid (shared, read-only).
-                levels.append(_Level(cam, gray, depth, valid, gx, gy))
-        valid_fraction = float(np.count_nonzero(levels[0].usable)) / levels[0].usable.size
+        parts = self._unmasked(frame)
         T_cd = None
         if T_color_depth is not None and not np.allclose(T_color_depth, np.eye(4), rtol=0, atol=1e-12):
             T_cd = _rigid(T_color_depth)
+        masks = [mask.copy()]  # the mask pyramid, extended as coarser levels are built
+
+        def masked_at(lvl: int) -> np.ndarray:
+            while len(masks) <= lvl:
+                # A coarse pixel is masked when any fine pixel under it is (2x2 box average > 0).
+                prev = masks[-1]
+                h2, w2 = parts[len(masks)][1].shape
+                if prev.any():
+                    masks.append(cv2.resize(prev[: 2 * h2, : 2 * w2].astype(np.float32), (w2, h2),
+                                            interpolation=cv2.INTER_AREA) > 0.0)
+                else:
+                    masks.append(np.zeros((h2, w2), dtype=bool))
+            return masks[lvl]
+
+        def usable_at(lvl: int) -> np.ndarray:
+            masked = masked_at(lvl)
+            valid = parts[lvl][5]
+            if masked.any():
+                # Dilate the mask by the 3x3 gradient support, so no gradient or bilinear sample
+                # used in the cost reads a masked pixel.
+                return valid & ~cv2.dilate(masked.view(np.uint8), self._kernel).view(bool)
+            return valid
+
+        def build(lvl: int) -> _Level:
+            cam, gray, gx, gy, depth, valid = parts[lvl]
+            usable = usable_at(lvl)
+            if usable is valid:
+                # Nothing masked: the depth is already 0 wherever it is invalid (shared, read-only).
+                return _Level(cam, gray, depth, valid, gx, gy)
+            return _Level(cam, gray, np.where(usable, depth, np.float32(0.0)), usable, gx, gy)
+
+        finest = build(0)
+        levels = _Levels([finest] + [None] * (len(parts) - 1), build)
+        valid_fraction = float(np.count_nonzero(finest.usable)) / finest.usable.size
         return Prepared(self.method, frame.index, frame.timestamp, levels, valid_fraction, T_color_depth=T_cd)
 
     def frame_part(self, frame: RGBDFrame) -> list[tuple]:

@@ -371,6 +371,18 @@ def test_a_second_prepare_with_a_grown_mask_is_bit_identical_to_a_fresh_one():
             np.testing.assert_array_equal(x, y, err_msg=name)
         for x, y in zip(odo._selection(a), odo._selection(b)):
             np.testing.assert_array_equal(x, y)
+    # Any sequence of masks on the same frame (grown, shrunk, at the image's top and bottom rows,
+    # none, the same again) gives the fresh preparation bit for bit, at every (lazily built) level.
+    edge = grown.copy()
+    edge[:3, 100:140] = True
+    edge[-2:, :20] = True
+    for m in (edge, mcur, None, None, grown, np.ones_like(grown)):
+        again = odo.prepare(cur, m)
+        fresh = make_odometry(_cfg(levels=4), CAM).prepare(cur, m)
+        assert again.valid_fraction == fresh.valid_fraction
+        for a, b in zip(again.levels, fresh.levels):
+            for name in ("depth", "usable", "stack"):
+                np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     # Another frame object is prepared from scratch, not served from the cache.
     other = odo.prepare(ref, mref)
     assert other.levels[0].gray is not first.levels[0].gray
