@@ -127,7 +127,7 @@ class MaskingConfig:
     release_frames: int = _f(2, "a tracked region without a confident detection (release_score) that does not move "
                                 "and agrees with every earlier view, its masked places included, for this many frames "
                                 "in a row is released: a false detection on a static object, masked from its first "
-                                "frame, is never verified static otherwise (0 = never release)", min=0)
+                                "frame, is never verified static otherwise (semantic+motion only; 0 = never release)", min=0)
 
 
 @dataclass

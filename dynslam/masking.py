@@ -789,9 +789,10 @@ class Masker:
                 grown = seed  # grew into a floor or a wall at the same depth: trust the seed only
             # Released: a region no confident detection ever supported, not moving now, whose pixels
             # agree with every view (masked places included) for release_frames frames in a row.
+            # Only with a detector (motion mode has no confidence to keep a still person masked).
             n_still = 0
-            if cfg.release_frames > 0 and still is not None and not (motion_seed & seed).any() \
-                    and not (conf & grown).any():
+            if cfg.release_frames > 0 and self.use_semantic and still is not None \
+                    and not (motion_seed & seed).any() and not (conf & grown).any():
                 n_grown = np.count_nonzero(grown)
                 if np.count_nonzero(still & grown) >= _RELEASE_SHARE * n_grown:
                     prior = track_still[seed & track_seed]
