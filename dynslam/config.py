@@ -143,6 +143,9 @@ class OdometryConfig:
                                     "(intensity 0..1 per pixel)", min=0.0)
     iterations: int = _f(20, "dvo: most Gauss-Newton iterations per pyramid level", min=1)
     epsilon: float = _f(1e-4, "dvo: a level has converged when the twist increment norm is below this", min=0.0)
+    epsilon_level_scale: float = _f(1.0, "dvo: pyramid level l converges at epsilon * this^l (2: coarse levels stop "
+                                         "at the precision of their wider pixels; ~23 % fewer iterations, "
+                                         "BENCHMARKS.md)", min=1.0)
     use_depth: bool = _f(True, "dvo: add the depth residual to the photometric one (IROS 2013)")
     depth_noise: str = _f("constant", "dvo: depth residual noise model: constant, or growing with depth^2 "
                                       "(structured-light sensors)", choices=("constant", "quadratic"))
