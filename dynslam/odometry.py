@@ -489,7 +489,7 @@ class DvoOdometry(Odometry):
                 pts = pts + tau[:, None] * (np.cross(w_ref, pts) + v_ref)
             T, H_l, n_l, S_l, got, iters, converged = _level_kernel()(
                 np.ascontiguousarray(T), T_prior_inv, self._prior_info, bool(use_prior), int(cfg.iterations),
-                float(cfg.epsilon), pts, intens, cam.fx, cam.fy, cam.cx, cam.cy, w, h, clevel.stack, float(cfg.dof),
+                float(cfg.epsilon) * cfg.epsilon_level_scale ** lvl, pts, intens, cam.fx, cam.fy, cam.cx, cam.cy, w, h, clevel.stack, float(cfg.dof),
                 int(cfg.scale_iterations), bool(cfg.use_depth), cfg.brightness == "affine", moved,
                 T_dc[:3, :3].copy(), T_dc[:3, 3].copy(), cfg.depth_noise == "quadratic", rs, rs_own, T_ref_prev, inv_dt)
             total_iters += int(iters)

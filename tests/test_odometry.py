@@ -198,6 +198,22 @@ def test_rolling_shutter_frames_are_recovered_with_the_velocities():
     np.testing.assert_array_equal(off.T_ref_cur, glob.T_ref_cur)
 
 
+def test_a_looser_threshold_on_the_coarse_levels_saves_iterations_not_accuracy():
+    """odometry.epsilon_level_scale 2: level l stops at epsilon * 2^l (its pixels are 2^l wider);
+    the finest level still converges to the same pose."""
+    T_true = se3_exp(XI)
+    ref, _ = render_room(np.eye(4))
+    cur, _ = render_room(T_true)
+    ests = []
+    for scale in (1.0, 2.0):
+        odo = make_odometry(_cfg(levels=4, epsilon_level_scale=scale), CAM)
+        ests.append(odo.track(odo.prepare(ref), odo.prepare(cur)))
+    for est in ests:
+        dt, dr = _errors(est.T_ref_cur, T_true)
+        assert est.ok and dt < 5e-4 and dr < 2e-4, (dt, dr)
+    assert ests[1].iterations < ests[0].iterations, (ests[1].iterations, ests[0].iterations)
+
+
 def test_no_valid_depth_is_a_detected_failure():
     odo = make_odometry(_cfg(), CAM)
     ref, _ = render_room(np.eye(4))
