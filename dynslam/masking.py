@@ -413,14 +413,13 @@ class Masker:
         not known to move only.
         """
         cfg = self.cfg
-        c = self._small_cam
         h, w = self._small_shape
         if xyz is None:
             xyz = self._points(z)
         # Move into the destination camera and project, in one product: K [R | t] applied to the
         # points gives (u Z, v Z, Z) (pinhole, K of this resolution).
         T = np.asarray(T_dst_src, dtype=np.float64)
-        K = np.array([[c.fx, 0.0, c.cx], [0.0, c.fy, c.cy], [0.0, 0.0, 1.0]])
+        K = self._small_cam.K
         A = (K @ T[:3, :3]).astype(np.float32)
         b = (K @ T[:3, 3]).astype(np.float32)
         Q = A @ xyz
