@@ -707,10 +707,7 @@ class Pipeline:
             if self.loops is not None:
                 with _Clock(self.timer, "loops"):
                     result = self.loops.add_keyframe(kf, refine=self._refine)
-                for loop in result.accepted:
-                    self.graph.add_loop(loop)
-                self.loop_log["accepted"].extend(result.accepted_dicts())
-                self.loop_log["rejected"].extend(result.rejected_dicts())
+                self._take_loops(result)
             poses = self._optimise()
         if self.map is not None:
             with _Clock(self.timer, "mapping"):
@@ -718,6 +715,13 @@ class Pipeline:
                 if self.graph is not None:
                     self.map.update_poses(poses)
         return poses
+
+    def _take_loops(self, result) -> None:
+        """The loop detector's accepted loops into the pose graph, and its decisions into loops.json."""
+        for loop in result.accepted:
+            self.graph.add_loop(loop)
+        self.loop_log["accepted"].extend(result.accepted_dicts())
+        self.loop_log["rejected"].extend(result.rejected_dicts())
 
     def _optimise(self) -> dict:
         """Update the pose graph with what was added; hand the poses that changed to the loop
@@ -905,10 +909,7 @@ class Pipeline:
             # detector decides them with a stricter test against the graph (LoopDetector.finish).
             with _Clock(self.timer, "loops_finish"):
                 result = self.loops.finish(self.graph.loop_prediction_chi2)
-            for loop in result.accepted:
-                self.graph.add_loop(loop)
-            self.loop_log["accepted"].extend(result.accepted_dicts())
-            self.loop_log["rejected"].extend(result.rejected_dicts())
+            self._take_loops(result)
         # First: a long run's memory peaks at its end, before the finish's release (10,000
         # frames: 1.97 GiB ru_maxrss, 1.27 GiB right after the release).
         self._release_for_finish()
