@@ -205,8 +205,12 @@ class KeyframeConfig:
                                     "masks of up to this many frames tracked against it, warped into it; 0 = off",
                                 min=0)
     first_mask_dilate_px: int = _f(3, "... dilated by this many pixels (the mover's motion between the frames)", min=0)
-    reuse: bool = _f(True, "when a new keyframe is due, first try to track the frame against an earlier keyframe "
-                           "near its pose and switch to it instead (revisits do not grow the map)")
+    reuse: bool | str = _f("auto", "when a new keyframe is due, first try to track the frame against an earlier "
+                                   "keyframe near its pose and switch to it instead (revisits do not grow the map). "
+                                   "Its edge to the earlier keyframe closes the cycle like a loop, so auto = "
+                                   "loops.enabled (off: no revisit mechanism at all); true/false decide on their own. "
+                                   "A run's config.yaml says what auto gave",
+                           choices=("auto", True, False))
     reuse_max_distance: float = _f(0.06, "... candidates: earlier keyframes within this distance (m) of the frame's "
                                          "world pose (optimised poses)", min=0.0)
     reuse_max_angle_deg: float = _f(5.0, "... and within this angle (deg) of its orientation", min=0.0)
@@ -230,7 +234,9 @@ class KeyframeConfig:
 
 @dataclass
 class LoopConfig:
-    enabled: bool = _f(True, "detect and close loops between keyframes")
+    enabled: bool = _f(True, "detect and close loops between keyframes; false = no revisit mechanism at all (the "
+                             "odometry chain and the recent local constraints only; keyframes.reuse=auto follows "
+                             "this switch)")
     orb_features: int = _f(1000, "ORB keypoints per keyframe (static pixels with depth only)", min=50)
     fast_threshold: int = _f(12, "FAST corner threshold of the ORB detector (intensity levels)", min=1, max=255)
     mask_dilate_px: int = _f(5, "dynamic masks are dilated by this many pixels before feature detection", min=0)
@@ -534,7 +540,7 @@ def _coerce(dotted: str, value, f: dataclasses.Field, type_hint, default=None):
     meta = f.metadata
     if "choices" in meta and value not in meta["choices"]:
         raise ConfigError(f"config key {dotted}: {value!r} is not one of {', '.join(map(str, meta['choices']))}"
-                          f"{_closest(str(value), meta['choices'])}")
+                          f"{_closest(str(value), [str(c) for c in meta['choices']])}")
     items = value if isinstance(value, (list, tuple)) else [value]
     for item in items:
         if "min" in meta and item is not None and item < meta["min"]:
@@ -659,6 +665,21 @@ def _validate(cfg: DynSlamConfig) -> None:
     if cfg.input.min_depth >= cfg.input.max_depth:
         raise ConfigError(f"config keys input.min_depth ({cfg.input.min_depth}) and input.max_depth "
                           f"({cfg.input.max_depth}): min_depth must be below max_depth")
+
+
+def keyframe_reuse(cfg: DynSlamConfig) -> bool:
+    """Whether keyframes are reused on revisits: keyframes.reuse, where auto means loops.enabled
+    (a reuse edge to a keyframe of an earlier pass closes a cycle, as a loop does)."""
+    reuse = cfg.keyframes.reuse
+    return bool(cfg.loops.enabled) if reuse == "auto" else bool(reuse)
+
+
+def resolve_config(cfg: DynSlamConfig) -> DynSlamConfig:
+    """A copy of ``cfg`` with the automatic values decided (keyframes.reuse=auto -> true/false),
+    as a run uses and records it (config.yaml); ``cfg`` itself is not changed."""
+    out = copy.deepcopy(cfg)
+    out.keyframes.reuse = keyframe_reuse(cfg)
+    return out
 
 
 def config_to_dict(cfg: DynSlamConfig) -> dict:

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dynslam.cache import BoundedCache
-from dynslam.config import DynSlamConfig, dump_config
+from dynslam.config import DynSlamConfig, dump_config, resolve_config
 from dynslam.errors import DynSlamError, InputError, TrackingError
 from dynslam.io.checkpoint import CheckpointStore
 from dynslam.io.files import atomic_open, write_json, write_png, write_text
@@ -282,7 +282,10 @@ class Pipeline:
 
     def __init__(self, cfg: DynSlamConfig, sequence: TumSequence, out_dir: str, save_masks: bool = False,
                  progress: bool = False):
-        self.cfg = cfg
+        # Automatic values decided here (keyframes.reuse=auto follows loops.enabled), so that
+        # config.yaml and the checkpoints say what ran; an old checkpoint may decide them (resume).
+        self.cfg = resolve_config(cfg)
+        self._reuse_auto = cfg.keyframes.reuse == "auto"
         self.seq = sequence
         self.out = os.path.abspath(out_dir)
         self.save_masks = save_masks
@@ -1055,6 +1058,13 @@ class Pipeline:
             raise InputError(path, f"unreadable checkpoint ({exc.__class__.__name__})") from None
         if state.get("version") != CHECKPOINT_VERSION:
             raise InputError(path, f"checkpoint version {state.get('version')} (expected {CHECKPOINT_VERSION})")
+        if state["config"] != dump_config(self.cfg) and self._reuse_auto:
+            # Written before keyframes.reuse followed loops.enabled (reuse was on in every run):
+            # continue it as it ran. The tracker shares self.cfg, so it sees the value.
+            other = resolve_config(self.cfg)
+            other.keyframes.reuse = not other.keyframes.reuse
+            if state["config"] == dump_config(other):
+                self.cfg.keyframes.reuse = other.keyframes.reuse
         if state["config"] != dump_config(self.cfg):
             raise InputError(path, "the checkpoint was written with another config (resume with the same "
                                    "--config/--set as the interrupted run)")

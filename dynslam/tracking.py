@@ -16,7 +16,8 @@ next frames try again. After keyframes.reset_after_lost lost frames in a row a n
 started at the last pose with a weak, unreliable edge (relocalisation by loop closure can then
 tie it back).
 
-Keyframe reuse (keyframes.reuse): when the policy asks for a new keyframe, the tracker first
+Keyframe reuse (keyframes.reuse; auto = with loops.enabled, since the reuse edge closes a cycle
+like a loop): when the policy asks for a new keyframe, the tracker first
 looks for an earlier keyframe near the frame's world pose (the optimised keyframe poses), ranks
 the candidates by the predicted overlap, and tracks the frame against the best ones with the
 dense odometry, starting from the pose the world poses predict. A healthy estimate that agrees
@@ -36,7 +37,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from dynslam.cache import BoundedCache, SpillStore
-from dynslam.config import DynSlamConfig
+from dynslam.config import DynSlamConfig, keyframe_reuse
 from dynslam.errors import OutputError, TrackingError
 from dynslam.geometry import adjoint, inverse, rotation_angle, se3_exp, se3_log
 from dynslam.keyframes import KeyframeEdge, KeyframePolicy
@@ -304,7 +305,7 @@ class Tracker:
         why = self.policy.decide(T_kf_cur, estimate, self._frames_since_kf + 1)
         if why:
             reuse_log = ()
-            if self.cfg.keyframes.reuse:
+            if keyframe_reuse(self.cfg):
                 step, reuse_log = self._try_reuse(frame, mask, estimate, T_kf_cur, T_world_cur)
                 if step is not None:
                     return replace(step, reuse_log=reuse_log)
@@ -465,7 +466,7 @@ class Tracker:
 
     def _keep(self, slot: _KeyframeSlot | None) -> None:
         """Keep a keyframe that stops being the current one, for reuse (its final mask included)."""
-        if slot is None or not self.cfg.keyframes.reuse or slot.id in self._kf_store:
+        if slot is None or not keyframe_reuse(self.cfg) or slot.id in self._kf_store:
             return
         f = slot.frame
         rgb = np.ascontiguousarray(f.rgb, dtype=np.uint8)
