@@ -123,6 +123,17 @@ def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
     return cv2.dilate(mask.view(np.uint8), _disk(radius)).astype(bool)
 
 
+def _upsample(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``cv2.resize(img, size, interpolation=INTER_NEAREST)`` (size = (width, height)), the same
+    pixels: for an integer factor in both directions the columns are resized and the rows
+    repeated, 4-5x cheaper than OpenCV's nearest-neighbour upscaling of the whole image."""
+    h, w = img.shape[:2]
+    W, H = size
+    if H % h == 0 and W % w == 0 and H >= h:
+        return cv2.resize(img, (W, h), interpolation=cv2.INTER_NEAREST).repeat(H // h, axis=0)
+    return cv2.resize(img, (W, H), interpolation=cv2.INTER_NEAREST)
+
+
 def _fill_holes(mask: np.ndarray) -> np.ndarray:
     """Fill the background regions that do not touch the border (holes of missing depth)."""
     m = np.zeros((mask.shape[0] + 2, mask.shape[1] + 2), np.uint8)
@@ -330,7 +341,7 @@ class Masker:
                 fgh = _labels_in(labels, n, np.nonzero(area >= 0.3 * area.max())[0] + 1)
             h, w = depth.shape
             hh, wh = fgh.shape
-            fg = cv2.resize(fgh.view(np.uint8), (2 * wh, 2 * hh), interpolation=cv2.INTER_NEAREST)[:h, :w].view(bool)
+            fg = _upsample(fgh.view(np.uint8), (2 * wh, 2 * hh))[:h, :w].view(bool)
             fg = fg & in_box & ~(depth > d_obj + cfg.depth_band)
         if fg is None or refine:
             fg = self._grabcut(frame.rgb[wy0:wy1, wx0:wx1], depth, in_box, fg, d_obj)
@@ -385,6 +396,16 @@ class Masker:
 
     def _small(self, img: np.ndarray, nearest: bool) -> np.ndarray:
         h, w = self._small_shape
+        H, W = img.shape[:2]
+        f = W // w
+        if W == f * w and H == f * h:
+            # An integer factor: the same pixels as cv2.resize, cheaper. Nearest picks pixel f*i
+            # (as OpenCV's nearest does); the area average of each f x f block is the box filter's
+            # value at the block's anchor pixel (1.7x cheaper than INTER_AREA on the 640x480 colour).
+            if nearest:
+                return img[::f, ::f].copy()
+            if img.dtype == np.uint8 and f % 2:  # (an even factor rounds differently)
+                return cv2.blur(img, (f, f))[f // 2::f, f // 2::f].copy()
         return cv2.resize(img, (w, h), interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
 
     def _near_depth(self, z: np.ndarray) -> np.ndarray:
@@ -433,10 +454,11 @@ class Masker:
         valid &= ((u.view(np.uint32) < w) & (v.view(np.uint32) < h)).reshape(h, w)
         idx = v * w + u
         idx[~valid.ravel()] = 0
-        d_meas = z_near.ravel()[idx].reshape(h, w)
+        d_meas = np.take(z_near.ravel(), idx).reshape(h, w)  # (np.take: cheaper than fancy indexing)
         valid &= d_meas < np.inf  # no destination depth near there: nothing to compare
         idx[~valid.ravel()] = 0
-        masked = (valid & exclude_dst.ravel()[idx].reshape(h, w)) if exclude_dst is not None else np.zeros((h, w), bool)
+        masked = (valid & np.take(exclude_dst.ravel(), idx).reshape(h, w)) if exclude_dst is not None \
+            else np.zeros((h, w), bool)
         r = np.where(valid, d_meas - Zr, np.float32(0.0))
         thr = cfg.motion_depth_threshold + cfg.motion_depth_quadratic * Zr * Zr
         free = valid & ~masked
@@ -567,7 +589,8 @@ class Masker:
             # rays, which the robust scale does not see) and it flags the whole desk. Such a view
             # is left out: its share of depth-agreeing pixels is far below the keyframe's.
             half = 0.5 * thr
-            close = free & (np.abs(r) < half)
+            near = np.abs(r) < half
+            close = free & near
             n_free = np.count_nonzero(free)
             fit = np.count_nonzero(close) / n_free if n_free else 0.0
             if fit_keyframe is None:
@@ -576,7 +599,7 @@ class Masker:
                 continue
             hit = r > thr
             if g_v is not None:
-                dI = np.abs(g - g_v.ravel()[idx])
+                dI = np.abs(g - np.take(g_v.ravel(), idx))
                 if cfg.motion_intensity_threshold > 0:
                     hit |= (r > half) & (dI > cfg.motion_intensity_threshold)
                 # Verified static: depth AND colour agree with an earlier view that saw this place
@@ -586,10 +609,10 @@ class Masker:
                 agree |= close & (dI < cfg.motion_static_intensity)
             # For releasing false detections: the depth agrees, masked places included (intensity
             # is too strict a test across all views in fast, blurred rotations).
-            n_still += valid & (np.abs(r) < half)
+            n_still += valid & near
             n_cmp += valid
             flagged |= hit & free
-            ratio = np.divide(r, thr, out=np.zeros((h, w), np.float32), where=free)
+            ratio = np.where(free, r / thr, np.float32(0.0))  # (thr > 0; np.divide(where=) costs 4x more)
             np.maximum(score, ratio, out=score)
         static = agree & ~flagged
         # Close the small gaps (blurred texture, depth noise) in the static surfaces: a region
@@ -636,8 +659,7 @@ class Masker:
         full = _dilate(self._to_full(region, z, cur_frame.depth), cfg.margin_px)
         final = full
         if (region & ~confirmed).any():  # pending regions help this frame's pose, not its final mask
-            final = full & _dilate(cv2.resize(confirmed.view(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST)
-                                   .astype(bool), cfg.margin_px)
+            final = full & _dilate(_upsample(confirmed.view(np.uint8), (W, H)).view(bool), cfg.margin_px)
         # For combine (the final mask, the frame as a later view, the tracks).
         self._stash = {"index": int(cur_frame.index), "z": z, "gray": g, "region": region, "age": age,
                        "confirmed": confirmed, "final": final, "conf": conf_out, "still": still_out}
@@ -711,17 +733,23 @@ class Masker:
         good &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
         u, v, zq, a = u[good], v[good], Q[good, 2].astype(np.float32), last["age"][vs[good], us[good]]
         zbuf = np.full((h, w), np.inf, np.float32)
-        np.minimum.at(zbuf, (v, u), zq)
-        np.minimum.at(age, (v, u), a)
         vg, ug = vs[good], us[good]
-        if "conf" in last:
-            conf_u8 = np.zeros((h, w), np.uint8)
-            np.maximum.at(conf_u8, (v, u), last["conf"][vg, ug].view(np.uint8))
-            conf = conf_u8.view(bool)
-            still[:] = 255
-            np.minimum.at(still, (v, u), last["still"][vg, ug])
-            still[still == 255] = 0
-        seed[v, u] = True
+        # Several old pixels may land on one new pixel: per new pixel the nearest depth, the
+        # youngest age, any confident support and the fewest still frames (one sort by target
+        # pixel and reductions over its runs: the same values as np.minimum.at etc., cheaper).
+        t = v * w + u
+        order = np.argsort(t, kind="stable")
+        ts = t[order]
+        if ts.size:
+            starts = np.flatnonzero(np.r_[True, ts[1:] != ts[:-1]])
+            tgt = ts[starts]
+            zbuf.ravel()[tgt] = np.minimum.reduceat(zq[order], starts)
+            age.ravel()[tgt] = np.minimum.reduceat(a[order], starts)
+            if "conf" in last:
+                conf = np.zeros((h, w), bool)
+                conf.ravel()[tgt] = np.maximum.reduceat(last["conf"][vg, ug][order].view(np.uint8), starts).view(bool)
+                still.ravel()[tgt] = np.minimum.reduceat(last["still"][vg, ug][order], starts)
+        seed.ravel()[t] = True
         # Forward splatting leaves holes when the region comes nearer: close them.
         closed = cv2.morphologyEx(seed.view(np.uint8), cv2.MORPH_CLOSE, _disk(1)).astype(bool)
         fill = closed & ~seed
@@ -851,7 +879,7 @@ class Masker:
         Y0, Y1, X0, X1 = int(y0 * s), min(H, int(round(y1 * s))), int(x0 * s), min(W, int(round(x1 * s)))
         size = (X1 - X0, Y1 - Y0)
         reg = region[y0:y1, x0:x1].view(np.uint8)
-        sub = cv2.resize(reg, size, interpolation=cv2.INTER_NEAREST)
+        sub = _upsample(reg, size)
         # The region's local depth: normalised convolution of its valid depth (3x3 at small scale).
         zc = z[y0:y1, x0:x1]
         wgt = (reg & (zc > 0)).astype(np.float32)
@@ -862,11 +890,29 @@ class Masker:
         # decided pixel by pixel from the full-resolution depth (only there: it is ~10 % of the
         # box), against the local depth of the small pixel it came from (mapped as the band is).
         ring_s = cv2.dilate(reg, _disk(1)) & (1 - cv2.erode(reg, _disk(1)))
-        ring = cv2.resize(ring_s, size, interpolation=cv2.INTER_NEAREST).view(bool)
-        zl = cv2.resize(zloc, size, interpolation=cv2.INTER_NEAREST)
+        tol = self.cfg.motion_refine_tolerance
+        f = int(round(s))
+        if f == s and size == (f * (x1 - x0), f * (y1 - y0)):
+            # An integer factor: only the f x f blocks of the band's small pixels are decided (the
+            # same pixels as below, without resizing the local depth and the band over the crop).
+            sub = sub.view(bool)
+            ys, xs = np.nonzero(ring_s)
+            if ys.size:
+                oy, ox = np.divmod(np.arange(f * f), f)
+                yy = (ys[:, None] * f + oy).ravel()
+                xx = (xs[:, None] * f + ox).ravel()
+                d = depth[Y0 + yy, X0 + xx]
+                zl = np.repeat(zloc[ys, xs], f * f)
+                hole = d <= 0
+                fits = ~hole & (zl > 0) & (np.abs(d - zl) < tol)
+                sub[yy, xx] = fits | (hole & np.repeat(reg[ys, xs].view(bool), f * f))
+            full[Y0:Y1, X0:X1] = sub
+            return full
+        ring = _upsample(ring_s, size).view(bool)
+        zl = _upsample(zloc, size)
         d = depth[Y0:Y1, X0:X1]
         hole = d <= 0
-        fits = ~hole & (zl > 0) & (np.abs(d - zl) < self.cfg.motion_refine_tolerance)
+        fits = ~hole & (zl > 0) & (np.abs(d - zl) < tol)
         sub = np.where(ring, fits | (hole & sub.view(bool)), sub.view(bool))
         full[Y0:Y1, X0:X1] = sub
         return full
@@ -958,7 +1004,7 @@ class Masker:
             n, labels = cv2.connectedComponents(mot_small.view(np.uint8), connectivity=8)
             good = np.unique(labels[support & mot_small])
             mot_ok = _labels_in(labels, n, good[good > 0])
-            up = cv2.resize(mot_ok.view(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
+            up = _upsample(mot_ok.view(np.uint8), (W, H)).view(bool)
             mot = mot & _dilate(up, int(np.ceil(W / mot_ok.shape[1])))
         obs = sem | mot
         obs_small = sem_small | mot_ok
@@ -975,7 +1021,7 @@ class Masker:
                 # The object has left the places where the wall behind it is now visible.
                 behind = (z_small > 0) & (z_small > zbuf + cfg.depth_band)
                 warped = warped & ~behind
-            grown = cv2.resize(warped.view(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
+            grown = _upsample(warped.view(np.uint8), (W, H)).view(bool)
             carried |= _dilate(grown, cfg.margin_px + cfg.carry_dilate_px * age)
             kept.append(dict(tr, age=age))
         # 4. this frame's regions become tracks; held-back moving regions wait for confirmation

@@ -539,3 +539,24 @@ def test_low_score_detection_of_a_static_object_is_released(box_texture):
             assert min(recalls) > 0.9, (score, release_frames, recalls)
         else:
             assert max(o.mean() for o in out[8:]) < 0.01, [round(float(o.mean()), 3) for o in out]
+
+
+def test_fast_resizes_give_the_same_pixels_as_cv2_resize(data):
+    """The motion check's integer-factor shortcuts (rows repeated, the box filter's block means,
+    every f-th pixel) equal cv2.resize pixel for pixel, and the masker's _small does too."""
+    import cv2
+
+    from dynslam.masking import _upsample
+
+    seq = data[0]
+    rng = np.random.default_rng(3)
+    for h, w, f in [(96, 128, 5), (7, 13, 2), (24, 31, 3), (5, 9, 4)]:
+        for dtype in (np.uint8, np.float32):
+            a = (rng.random((h, w)) * 250).astype(dtype)
+            assert np.array_equal(_upsample(a, (w * f, h * f)), cv2.resize(a, (w * f, h * f), interpolation=cv2.INTER_NEAREST))
+    a = rng.integers(0, 2, (96, 128), dtype=np.uint8)  # not an integer factor: OpenCV's own resize
+    assert np.array_equal(_upsample(a, (300, 200)), cv2.resize(a, (300, 200), interpolation=cv2.INTER_NEAREST))
+    masker = Masker(DynSlamConfig(), seq.intrinsics)
+    frame = seq[30]
+    assert np.array_equal(masker._small(frame.rgb, nearest=False), cv2.resize(frame.rgb, (128, 96), interpolation=cv2.INTER_AREA))
+    assert np.array_equal(masker._small(frame.depth, nearest=True), cv2.resize(frame.depth, (128, 96), interpolation=cv2.INTER_NEAREST))
