@@ -41,7 +41,9 @@ frame's own motion since the previous frame).
 Masked (dynamic) pixels never enter the cost: they are never selected as reference pixels,
 and a warped point whose bilinear footprint, or the support of the gradients there, touches a
 masked pixel of the current frame is dropped. Pyramids are built so that a coarse pixel is
-masked when any fine pixel under it is.
+masked when any fine pixel under it is. The per-pixel images (intensity, depth and their
+gradients) do not depend on the mask: they are made once per frame, and a mask only adds a
+byte map of the pixels its samples must not touch (see _Level).
 
 API the pipeline calls::
 
@@ -193,11 +195,12 @@ def _bilinear_intensity(level, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     ax, ay = u - x0, v - y0
     i00 = y0 * w + x0
     S = level.stack
+    usable = level.usable.reshape(-1)
     out = np.zeros((u.size, 2))
     for idx, wt in ((i00, (1 - ax) * (1 - ay)), (i00 + 1, ax * (1 - ay)), (i00 + w, (1 - ax) * ay),
                     (i00 + w + 1, ax * ay)):
         out += S[idx, :2] * wt[:, None]
-    good &= np.isfinite(out[:, 1])
+        good &= usable[idx]  # depth valid and clear of the mask at every pixel of the footprint
     return out[:, 0], good
 
 
@@ -223,30 +226,51 @@ def _intensity_gradient(gray: np.ndarray, dx: int, dy: int) -> np.ndarray:
     return cv2.Sobel(gray, cv2.CV_32F, dx, dy, ksize=3, scale=0.125)
 
 
+_NO_BLOCK = np.zeros(0, dtype=np.uint8)
+_NO_BLOCK.setflags(write=False)
+
+
+def _stack(gray: np.ndarray, depth: np.ndarray, valid: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+    """(H*W, 6) float32 rows (I, Z, dI/du, dI/dv, dZ/du, dZ/dv) of one level, NaN in Z where the
+    depth is invalid. OpenCV's Sobel spreads a NaN to its 3x3 support (dZ/du: the pixel's row
+    and the rows above and below at columns +-1; dZ/dv: columns -1..1 at rows +-1), so depth
+    gradients next to holes are NaN and a bilinear sample touching one is dropped."""
+    h, w = gray.shape
+    zn = np.where(valid, depth, np.float32(np.nan))
+    zx = cv2.Sobel(zn, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    zy = cv2.Sobel(zn, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    stack = cv2.merge([gray, zn, gx, gy, zx, zy]).reshape(h * w, 6)
+    stack.setflags(write=False)
+    return stack
+
+
 class _Level:
     """One pyramid level of a prepared frame.
 
-    gray HxW float32 intensity in [0, 1]; depth HxW float32 metres, 0 = invalid or masked;
-    usable HxW bool (depth valid, not within one pixel of the mask); stack (H*W, 6) float32
-    rows (I, Z, dI/du, dI/dv, dZ/du, dZ/dv) with NaN in Z wherever the pixel must not be used,
-    so that a bilinear sample touching such a pixel comes out NaN and is dropped.
+    gray HxW float32 intensity in [0, 1]; depth HxW float32 metres, 0 = invalid (the frame's,
+    not masked: only ``usable`` pixels are read from it); usable HxW bool (depth valid, not
+    within one pixel of the mask); stack (H*W, 6) float32 rows (I, Z, dI/du, dI/dv, dZ/du,
+    dZ/dv) of the frame without the mask (``_stack``: NaN where the depth is invalid or its
+    gradient's support holds invalid depth), shared by every preparation of the frame; blocked
+    (H*W,) uint8, 1 where a sample must not touch because of the mask, or empty when nothing is
+    masked. A bilinear sample is dropped when its footprint holds a NaN in Z, dZ/du or dZ/dv
+    or a blocked pixel.
+
+    blocked is what the mask would add to those NaN if it were NaN'd into the depth before the
+    Sobel (as this code did before): the newly NaN'd pixels N (valid but within one pixel of
+    the mask) make Z NaN at N, dZ/du NaN at column offsets +-1 of N and dZ/dv at row offsets +-1
+    (see _stack), together exactly N's 3x3 neighbourhood; elsewhere the Sobel reads the same
+    values, so every kept sample is the same bits. (Test: the old per-mask stack, pixel by pixel.)
     """
 
     def __init__(self, cam: CameraIntrinsics, gray: np.ndarray, depth: np.ndarray, usable: np.ndarray,
-                 gx: np.ndarray, gy: np.ndarray):
+                 stack: np.ndarray, blocked: np.ndarray = _NO_BLOCK):
         self.cam = cam
         self.gray = gray
         self.depth = depth
         self.usable = usable
-        h, w = gray.shape
-        # gx, gy: the intensity gradients, which do not depend on the mask (computed once per
-        # frame in DvoOdometry._unmasked and reused when the same frame comes with a grown mask).
-        zn = np.where(usable, depth, np.float32(np.nan))
-        # Sobel spreads NaN over its 3x3 support: depth gradients next to holes or the mask are
-        # unreliable and the sample is dropped rather than trusted.
-        zx = cv2.Sobel(zn, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-        zy = cv2.Sobel(zn, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-        self.stack = cv2.merge([gray, zn, gx, gy, zx, zy]).reshape(h * w, 6)
+        self.stack = stack
+        self.blocked = blocked
         self.selected: tuple[np.ndarray, np.ndarray] | None = None
 
 
@@ -320,22 +344,21 @@ class DvoOdometry(Odometry):
                     masks.append(np.zeros((h2, w2), dtype=bool))
             return masks[lvl]
 
-        def usable_at(lvl: int) -> np.ndarray:
-            masked = masked_at(lvl)
-            valid = parts[lvl][5]
-            if masked.any():
-                # Dilate the mask by the 3x3 gradient support, so no gradient or bilinear sample
-                # used in the cost reads a masked pixel.
-                return valid & ~cv2.dilate(masked.view(np.uint8), self._kernel).view(bool)
-            return valid
-
         def build(lvl: int) -> _Level:
-            cam, gray, gx, gy, depth, valid = parts[lvl]
-            usable = usable_at(lvl)
-            if usable is valid:
-                # Nothing masked: the depth is already 0 wherever it is invalid (shared, read-only).
-                return _Level(cam, gray, depth, valid, gx, gy)
-            return _Level(cam, gray, np.where(usable, depth, np.float32(0.0)), usable, gx, gy)
+            cam, gray, gx, gy, depth, valid, stack = parts[lvl]
+            masked = masked_at(lvl)
+            if not masked.any():
+                # Nothing masked: the frame's arrays as they are (shared, read-only).
+                return _Level(cam, gray, depth, valid, stack)
+            # Dilate the mask by the 3x3 gradient support, so no gradient or bilinear sample
+            # used in the cost reads a masked pixel.
+            near = cv2.dilate(masked.view(np.uint8), self._kernel).view(bool)
+            usable = valid & ~near
+            lost = valid & near  # valid depth that the mask takes away
+            if not lost.any():
+                return _Level(cam, gray, depth, usable, stack)
+            blocked = cv2.dilate(lost.view(np.uint8), self._kernel).reshape(-1)
+            return _Level(cam, gray, depth, usable, stack, blocked)
 
         finest = build(0)
         levels = _Levels([finest] + [None] * (len(parts) - 1), build)
@@ -353,8 +376,8 @@ class DvoOdometry(Odometry):
         self._last_unmasked = (frame, parts)
 
     def _unmasked(self, frame: RGBDFrame) -> list[tuple]:
-        """Per level (cam, gray, dI/du, dI/dv, depth, valid) of ``frame``: everything of a
-        preparation that does not depend on the mask.
+        """Per level (cam, gray, dI/du, dI/dv, depth, valid, stack) of ``frame``: everything of a
+        preparation that does not depend on the mask (stack: ``_stack``).
 
         The pipeline prepares each frame twice (before and after the motion check grows the
         mask), so the last frame's part is kept and reused when the same frame object comes
@@ -383,7 +406,8 @@ class DvoOdometry(Odometry):
                 depth = np.where(valid, cv2.resize(depth[: 2 * h2, : 2 * w2], half, interpolation=cv2.INTER_AREA),
                                  np.float32(0.0))
                 cam = cam.scaled(0.5)
-            entry = (cam, gray, _intensity_gradient(gray, 1, 0), _intensity_gradient(gray, 0, 1), depth, valid)
+            gx, gy = _intensity_gradient(gray, 1, 0), _intensity_gradient(gray, 0, 1)
+            entry = (cam, gray, gx, gy, depth, valid, _stack(gray, depth, valid, gx, gy))
             for a in entry[1:]:
                 a.setflags(write=False)
             out.append(entry)
@@ -489,7 +513,8 @@ class DvoOdometry(Odometry):
                 pts = pts + tau[:, None] * (np.cross(w_ref, pts) + v_ref)
             T, H_l, n_l, S_l, got, iters, converged = _level_kernel()(
                 np.ascontiguousarray(T), T_prior_inv, self._prior_info, bool(use_prior), int(cfg.iterations),
-                float(cfg.epsilon) * cfg.epsilon_level_scale ** lvl, pts, intens, cam.fx, cam.fy, cam.cx, cam.cy, w, h, clevel.stack, float(cfg.dof),
+                float(cfg.epsilon) * cfg.epsilon_level_scale ** lvl, pts, intens, cam.fx, cam.fy, cam.cx, cam.cy, w, h, clevel.stack,
+                clevel.blocked, float(cfg.dof),
                 int(cfg.scale_iterations), bool(cfg.use_depth), cfg.brightness == "affine", moved,
                 T_dc[:3, :3].copy(), T_dc[:3, 3].copy(), cfg.depth_noise == "quadratic", rs, rs_own, T_ref_prev, inv_dt)
             total_iters += int(iters)
@@ -609,9 +634,10 @@ class Open3DOdometry(Odometry):
 
 # ---- the per-iteration kernel (compiled with numba) ---------------------------------------------
 
-def _sample(stack, u, v, w, h):
+def _sample(stack, blocked, u, v, w, h):
     """Bilinear sample of the stack rows (I, Z, Ix, Iy, Zx, Zy) at (u, v); ok is False outside the
-    image or when the footprint holds a NaN (invalid depth, or next to the mask)."""
+    image, when the footprint holds a NaN (invalid depth, or next to it) or a ``blocked`` pixel
+    (next to the mask; ``blocked`` empty = none)."""
     if not (u >= 0.0 and v >= 0.0 and u < w - 1.0 and v < h - 1.0):
         return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     x0 = int(u)
@@ -619,13 +645,15 @@ def _sample(stack, u, v, w, h):
     ax = u - x0
     ay = v - y0
     i00 = y0 * w + x0
+    i01 = i00 + 1
+    i10 = i00 + w
+    i11 = i10 + 1
+    if blocked.size > 0 and (blocked[i00] | blocked[i01] | blocked[i10] | blocked[i11]) != 0:
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     w00 = (1.0 - ax) * (1.0 - ay)
     w01 = ax * (1.0 - ay)
     w10 = (1.0 - ax) * ay
     w11 = ax * ay
-    i01 = i00 + 1
-    i10 = i00 + w
-    i11 = i10 + 1
     s0 = w00 * stack[i00, 0] + w01 * stack[i01, 0] + w10 * stack[i10, 0] + w11 * stack[i11, 0]
     s1 = w00 * stack[i00, 1] + w01 * stack[i01, 1] + w10 * stack[i10, 1] + w11 * stack[i11, 1]
     s2 = w00 * stack[i00, 2] + w01 * stack[i01, 2] + w10 * stack[i10, 2] + w11 * stack[i11, 2]
@@ -645,7 +673,7 @@ def _sample(stack, u, v, w, h):
 _LOG_FOLD = 1e100
 
 
-def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, have_prev, nu, scale_iters,
+def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, blocked, Sigma_prev, have_prev, nu, scale_iters,
                    use_depth, affine, depth_moved, R_dc, t_dc, depth_noise, rs):
     """One IRLS step of the dvo cost (see the module docstring), in three passes.
 
@@ -671,7 +699,7 @@ def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, h
 
     Returns (H, g, cost under Sigma_prev, cost under the new Sigma, n valid, new Sigma); the
     cost is the mean of log(1 + r^T Sigma^-1 r / nu), the t-distribution's negative log-likelihood.
-    A sample whose footprint holds a NaN (invalid depth, or near the mask) is dropped.
+    A sample whose footprint holds a NaN (invalid depth) or a ``blocked`` pixel (near the mask) is dropped.
     """
     N = pts.shape[0]
     r = np.empty((N, 2))
@@ -703,7 +731,7 @@ def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, h
         zi = 1.0 / Z
         u = fx * X * zi + cx
         v = fy * Y * zi + cy
-        ok, sI, sIx, sIy, sZ, sZx, sZy = _sample(stack, u, v, w, h)
+        ok, sI, sIx, sIy, sZ, sZx, sZy = _sample(stack, blocked, u, v, w, h)
         if not ok:
             continue
         # The depth image may have been taken at another instant than the colour image: its
@@ -715,7 +743,7 @@ def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, Sigma_prev, h
             if Zd <= 1e-6:
                 continue
             zdi = 1.0 / Zd
-            ok, _, _, _, sZ, sZx, sZy = _sample(stack, fx * Xd * zdi + cx, fy * Yd * zdi + cy, w, h)
+            ok, _, _, _, sZ, sZx, sZy = _sample(stack, blocked, fx * Xd * zdi + cx, fy * Yd * zdi + cy, w, h)
             if not ok:
                 continue
         else:
@@ -999,7 +1027,7 @@ def _nb_se3_log(T):
 
 
 def _dvo_level(T, T_prior_inv, prior_info, use_prior, iterations, eps, pts, intens, fx, fy, cx, cy, w, h, stack,
-               nu, scale_iters, use_depth, affine, depth_moved, R_dc, t_dc, depth_noise, rs, rs_own, T_ref_prev,
+               blocked, nu, scale_iters, use_depth, affine, depth_moved, R_dc, t_dc, depth_noise, rs, rs_own, T_ref_prev,
                inv_dt):
     """Gauss-Newton / IRLS iterations on one pyramid level, as DvoOdometry.track describes them.
 
@@ -1031,7 +1059,7 @@ def _dvo_level(T, T_prior_inv, prior_info, use_prior, iterations, eps, pts, inte
             for i in range(6):
                 rs[1 + i] = -xi[i] * inv_dt
         H, g, cost_before, cost, n, Sigma_new = _dvo_linearize_nb(
-            pts, intens, T[:3, :3].copy(), T[:3, 3].copy(), fx, fy, cx, cy, w, h, stack, Sigma, have, nu,
+            pts, intens, T[:3, :3].copy(), T[:3, 3].copy(), fx, fy, cx, cy, w, h, stack, blocked, Sigma, have, nu,
             scale_iters, use_depth, affine, depth_moved, R_dc, t_dc, depth_noise, rs)
         iters += 1
         if n < 6:

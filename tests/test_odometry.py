@@ -269,8 +269,8 @@ def test_information_is_the_curvature_of_the_cost_in_the_right_perturbation():
         T = inverse(T_ref_cur)
         H, g, c_before, c, n, S = _kernels()(pts, intens, T[:3, :3].copy(), T[:3, 3].copy(), level.cam.fx,
                                              level.cam.fy, level.cam.cx, level.cam.cy, level.gray.shape[1],
-                                             level.gray.shape[0], level.stack, Sigma, True, 5.0, 3, True, False,
-                                             False, np.eye(3), np.zeros(3), False, np.zeros(7))
+                                             level.gray.shape[0], level.stack, level.blocked, Sigma, True, 5.0, 3,
+                                             True, False, False, np.eye(3), np.zeros(3), False, np.zeros(7))
         return c_before, n, S
 
     _, n, Sigma = cost(est.T_ref_cur, np.eye(2))
@@ -304,8 +304,8 @@ def test_compiled_kernel_matches_python():
     level = cur.levels[1]
     T = inverse(se3_exp(XI * 0.8))
     args = (pts, intens, T[:3, :3].copy(), T[:3, 3].copy(), level.cam.fx, level.cam.fy, level.cam.cx,
-            level.cam.cy, level.gray.shape[1], level.gray.shape[0], level.stack, np.eye(2) * 0.01, True, 5.0, 3,
-            True, True, True, se3_exp(np.array([0.0, 0.01, 0.0, 0.01, 0.0, 0.0]))[:3, :3], np.array([0.01, 0, 0.0]),
+            level.cam.cy, level.gray.shape[1], level.gray.shape[0], level.stack, level.blocked, np.eye(2) * 0.01,
+            True, 5.0, 3, True, True, True, se3_exp(np.array([0.0, 0.01, 0.0, 0.01, 0.0, 0.0]))[:3, :3], np.array([0.01, 0, 0.0]),
             True)
     # without and with the rolling-shutter row (30 ms readout, 1 rad/s and 0.2 m/s)
     for rs in (np.zeros(7), np.array([0.03 / level.gray.shape[0], 0.5, -0.8, 0.3, 0.2, 0.05, -0.1])):
@@ -381,7 +381,7 @@ def test_a_second_prepare_with_a_grown_mask_is_bit_identical_to_a_fresh_one():
     assert again.valid_fraction == fresh.valid_fraction < first.valid_fraction
     for a, b in zip(again.levels, fresh.levels):
         assert a.cam == b.cam
-        for name in ("gray", "depth", "usable", "stack"):
+        for name in ("gray", "depth", "usable", "stack", "blocked"):
             x, y = getattr(a, name), getattr(b, name)
             assert x.dtype == y.dtype
             np.testing.assert_array_equal(x, y, err_msg=name)
@@ -397,12 +397,74 @@ def test_a_second_prepare_with_a_grown_mask_is_bit_identical_to_a_fresh_one():
         fresh = make_odometry(_cfg(levels=4), CAM).prepare(cur, m)
         assert again.valid_fraction == fresh.valid_fraction
         for a, b in zip(again.levels, fresh.levels):
-            for name in ("depth", "usable", "stack"):
+            for name in ("depth", "usable", "stack", "blocked"):
                 np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     # Another frame object is prepared from scratch, not served from the cache.
     other = odo.prepare(ref, mref)
     assert other.levels[0].gray is not first.levels[0].gray
     np.testing.assert_array_equal(other.levels[1].stack, make_odometry(_cfg(levels=4), CAM).prepare(ref, mref).levels[1].stack)
+
+
+def _old_masked_stack(level) -> np.ndarray:
+    """The stack as the code before 2026-12-17 built it for each mask: NaN'd depth wherever the
+    pixel is not usable, then the depth Sobel of that (the reference for the blocked map)."""
+    import cv2
+
+    h, w = level.gray.shape
+    st = level.stack.reshape(h, w, 6)
+    zn = np.where(level.usable, st[..., 1], np.float32(np.nan))
+    zx = cv2.Sobel(zn, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    zy = cv2.Sobel(zn, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    return cv2.merge([st[..., 0], zn, st[..., 2], st[..., 3], zx, zy]).reshape(h * w, 6)
+
+
+def test_blocked_map_equals_nan_in_the_masked_depth():
+    """The mask no longer goes into the stack: the frame's stack plus the blocked map must drop
+    exactly the samples that NaN'ing the masked depth before the Sobel dropped, and keep the same
+    bits in every other one (masks touching every border and corner, holes in the depth, every level)."""
+    from dynslam import odometry as O
+
+    _, ref, mref, cur, mcur = _moving_box_frames(obj_seed=5, obj_shift=0.15)
+    holes = cur.depth.copy()
+    holes[100:104, 50:200] = 0.0
+    holes[:, 300:] = 0.0
+    holes[0, :] = 0.0
+    cur = RGBDFrame(cur.index, cur.timestamp, cur.rgb, holes)
+    rng = np.random.default_rng(4)
+    corners = np.zeros_like(mcur)
+    corners[:2, :2] = corners[-1:, -3:] = corners[:5, -1:] = corners[-4:, :1] = True
+    blobs = rng.random(mcur.shape) > 0.995
+    odo = make_odometry(_cfg(levels=4), CAM)
+    checked = 0
+    for m in (mcur, corners, blobs, mcur | corners):
+        prep = odo.prepare(cur, m)
+        for level in prep.levels:
+            assert level.blocked.size == level.usable.size
+            old = _old_masked_stack(level)
+            old_bad = np.isnan(old[:, 1]) | np.isnan(old[:, 4]) | np.isnan(old[:, 5])
+            s = level.stack
+            new_bad = np.isnan(s[:, 1]) | np.isnan(s[:, 4]) | np.isnan(s[:, 5]) | (level.blocked != 0)
+            np.testing.assert_array_equal(new_bad, old_bad)
+            assert np.array_equal(s[~new_bad].view(np.uint32), old[~old_bad].view(np.uint32))
+            checked += int(np.count_nonzero(level.blocked))
+        # and the kernel: the same sums from (stack, blocked) as from the old stack
+        lvl = prep.levels[1]
+        pts, intens = odo._selection(odo.prepare(ref, mref).levels[1])
+        T = inverse(se3_exp(XI * 0.9))
+        args = (pts, intens, T[:3, :3].copy(), T[:3, 3].copy(), lvl.cam.fx, lvl.cam.fy, lvl.cam.cx, lvl.cam.cy,
+                lvl.gray.shape[1], lvl.gray.shape[0])
+        rest = (np.eye(2) * 0.01, True, 5.0, 3, True, False, False, np.eye(3), np.zeros(3), False, np.zeros(7))
+        new = _kernels()(*args, lvl.stack, lvl.blocked, *rest)
+        before = _kernels()(*args, _old_masked_stack(lvl), O._NO_BLOCK, *rest)
+        slow = _dvo_linearize(*args, lvl.stack, lvl.blocked, *rest)
+        assert new[4] == before[4] == slow[4] > 100
+        for a, b in zip(new, before):
+            assert np.array_equal(a, b)
+    assert checked > 1000
+    # nothing masked: no blocked map, the frame's stack as it is
+    masked = odo.prepare(cur, mcur)
+    plain = odo.prepare(cur, None)
+    assert plain.levels[0].blocked.size == 0 and plain.levels[0].stack is masked.levels[0].stack
 
 
 @pytest.mark.parametrize("warm_levels", [0, 1])
