@@ -187,16 +187,12 @@ class _PackedKeyframe:
 
 # ---- binary descriptors ------------------------------------------------------------------------
 
-def _hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N, M) Hamming distances between (N, 4) and (M, 4) uint64 descriptors."""
-    return np.bitwise_count(a[:, None, :] ^ b[None, :, :]).sum(axis=-1, dtype=np.int32)
-
-
-def _majority(desc: np.ndarray) -> np.ndarray:
-    """Bitwise majority of (N, 4) uint64 descriptors: the k-majority centre (ties -> 0)."""
-    bits = np.unpackbits(desc.view(np.uint8), axis=1)
-    centre = np.packbits(bits.sum(axis=0) * 2 > desc.shape[0])
-    return centre.view(np.uint64)
+def _nearest(a8: np.ndarray, b8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each row of ``a8`` ((N, 32) uint8 descriptors) the index of its nearest row of ``b8``
+    and the Hamming distance: cv2.batchDistance, the lowest index on ties as np.argmin of a
+    popcount distance matrix gives (3x faster than numpy's bitwise_count at N = 5000, k = 8)."""
+    dist, nn = cv2.batchDistance(a8, b8, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=1)
+    return nn[:, 0], dist[:, 0]
 
 
 class Vocabulary:
@@ -216,7 +212,9 @@ class Vocabulary:
     def train(cls, descriptors: list[np.ndarray], branching: int, depth: int, iterations: int,
               rng: np.random.Generator) -> "Vocabulary":
         """Train on the descriptors of some keyframes (list of (N_k, 4) arrays, one per keyframe)."""
-        data = np.concatenate(descriptors)
+        data = np.ascontiguousarray(np.concatenate(descriptors))
+        data8 = data.view(np.uint8)  # (N, 32) for cv2's Hamming kernel
+        bits = np.unpackbits(data8, axis=1).astype(np.float32)  # (N, 256): the majority votes
         centers = [np.zeros(4, np.uint64)]
         children = [[-1] * branching]
         todo = [(0, np.arange(data.shape[0]), 0)]
@@ -224,27 +222,37 @@ class Vocabulary:
             node, idx, level = todo.pop(0)
             if level >= depth or idx.shape[0] <= branching:
                 continue
-            sub = data[idx]
+            sub, sub8 = data[idx], data8[idx]
             # k-means++ seeding in Hamming space, then Lloyd iterations with majority centres.
             seeds = [int(rng.integers(sub.shape[0]))]
-            dmin = _hamming(sub, sub[seeds]).min(axis=1).astype(np.float64)
+            dmin = _nearest(sub8, sub8[seeds])[1].astype(np.float64)
             for _ in range(1, branching):
                 p = dmin**2
                 if p.sum() <= 0:
                     break
-                seeds.append(int(rng.choice(sub.shape[0], p=p / p.sum())))
-                dmin = np.minimum(dmin, _hamming(sub, sub[seeds[-1:]])[:, 0])
+                # rng.choice(n, p=p / p.sum()) without its argument checks (~30 us a call, a few
+                # thousand calls): the same single uniform draw and cdf search, the same index.
+                cdf = np.cumsum(p / p.sum())
+                cdf /= cdf[-1]
+                seeds.append(int(np.searchsorted(cdf, rng.random(), side="right")))
+                dmin = np.minimum(dmin, _nearest(sub8, sub8[seeds[-1:]])[1])
             cent = sub[seeds].copy()
+            sub_bits = bits[idx]
             assign = None
             for _ in range(iterations):
-                new_assign = np.argmin(_hamming(sub, cent), axis=1)
+                new_assign = _nearest(sub8, cent.view(np.uint8))[0]
                 if assign is not None and np.array_equal(new_assign, assign):
                     break
                 assign = new_assign
-                for c in range(cent.shape[0]):
-                    members = sub[assign == c]
-                    if members.shape[0]:
-                        cent[c] = _majority(members)
+                # The k-majority centres (each bit set where most members have it, ties -> 0),
+                # every cluster's votes at once: a one-hot product, exact in float32 (integer sums
+                # below 2^24).
+                size = np.bincount(assign, minlength=cent.shape[0])
+                onehot = np.zeros((cent.shape[0], sub.shape[0]), np.float32)
+                onehot[assign, np.arange(sub.shape[0])] = 1.0
+                votes = onehot @ sub_bits
+                for c in np.flatnonzero(size):
+                    cent[c] = np.packbits(votes[c] * 2 > size[c]).view(np.uint64)
             for c in range(cent.shape[0]):
                 member_idx = idx[assign == c]
                 if member_idx.shape[0] == 0:

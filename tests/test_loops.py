@@ -84,6 +84,65 @@ def test_inverted_index_scores_equal_brute_force_l1(rng):
         index.add(40, np.array([3, 3]), np.array([0.5, 0.5]))
 
 
+def _reference_train(descriptors, branching, depth, iterations, rng):
+    """Vocabulary tree by the book (Galvez-Lopez 2012): k-means++ seeding with rng.choice, Lloyd
+    iterations, per-cluster bitwise majority; Hamming distances by popcount. Returns
+    (centers, children) as Vocabulary.train builds them."""
+    data = np.concatenate(descriptors)
+    ham = lambda a, b: np.bitwise_count(a[:, None, :] ^ b[None, :, :]).sum(axis=-1)
+    centers, children, todo = [np.zeros(4, np.uint64)], [[-1] * branching], [(0, np.arange(data.shape[0]), 0)]
+    while todo:
+        node, idx, level = todo.pop(0)
+        if level >= depth or idx.shape[0] <= branching:
+            continue
+        sub = data[idx]
+        seeds = [int(rng.integers(sub.shape[0]))]
+        dmin = ham(sub, sub[seeds]).min(axis=1).astype(np.float64)
+        for _ in range(1, branching):
+            p = dmin**2
+            if p.sum() <= 0:
+                break
+            seeds.append(int(rng.choice(sub.shape[0], p=p / p.sum())))
+            dmin = np.minimum(dmin, ham(sub, sub[seeds[-1:]])[:, 0])
+        cent, assign = sub[seeds].copy(), None
+        for _ in range(iterations):
+            new_assign = np.argmin(ham(sub, cent), axis=1)
+            if assign is not None and np.array_equal(new_assign, assign):
+                break
+            assign = new_assign
+            for c in range(cent.shape[0]):
+                members = sub[assign == c]
+                if members.shape[0]:
+                    bits = np.unpackbits(members.view(np.uint8), axis=1)
+                    cent[c] = np.packbits(bits.sum(axis=0) * 2 > members.shape[0]).view(np.uint64)
+        for c in range(cent.shape[0]):
+            if np.any(assign == c):
+                children[node][c] = len(centers)
+                centers.append(cent[c])
+                children.append([-1] * branching)
+                todo.append((len(centers) - 1, idx[assign == c], level + 1))
+    return np.array(centers, dtype=np.uint64), np.array(children, dtype=np.int32)
+
+
+def test_vocabulary_training_equals_the_reference_k_majority_tree(rng):
+    """Vocabulary.train (cv2's Hamming kernel, all clusters' votes in one product, the weighted
+    seed drawn without rng.choice's checks) builds exactly the tree of the plain algorithm, ties
+    and duplicate descriptors included, and uses the random stream the same way."""
+    pool = rng.integers(0, 2**63, size=(150, 4), dtype=np.uint64)
+    sparse = lambda n: (rng.integers(0, 2**63, (n, 4), dtype=np.uint64) & rng.integers(0, 2**63, (n, 4), dtype=np.uint64)
+                        & rng.integers(0, 2**63, (n, 4), dtype=np.uint64))
+    descs = [pool[rng.integers(0, 150, 300)] ^ sparse(300) for _ in range(6)]  # few bits apart: many ties
+    descs.append(np.repeat(pool[:3], 40, axis=0))  # duplicates: a node whose seeds run out
+    for branching, depth, iterations in ((8, 3, 8), (5, 4, 3)):
+        a, b = np.random.default_rng(11), np.random.default_rng(11)
+        vocab = Vocabulary.train(descs, branching, depth, iterations, a)
+        centers, children = _reference_train(descs, branching, depth, iterations, b)
+        np.testing.assert_array_equal(vocab.centers, centers)
+        np.testing.assert_array_equal(vocab.children, children)
+        assert vocab.size == int((children < 0).all(axis=1).sum()) > branching ** (depth - 1)
+        assert a.integers(1 << 30) == b.integers(1 << 30)  # the same draws were taken
+
+
 def test_ransac_recovers_transform_with_outliers(rng):
     T = se3_exp([0.2, -0.1, 0.3, 0.5, -0.2, 0.1])
     src = rng.uniform(-2, 2, size=(200, 3)) + [0, 0, 3]
