@@ -82,6 +82,7 @@ behind is visible now, the object has left that place).
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 
@@ -112,7 +113,9 @@ class SemanticResult:
     seconds: float = 0.0
 
 
+@functools.lru_cache(maxsize=32)
 def _disk(radius: int) -> np.ndarray:
+    """The elliptic structuring element of ``radius`` (cached: read only, OpenCV never writes it)."""
     r = max(int(radius), 0)
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
 
@@ -762,10 +765,11 @@ class Masker:
         return seed, age, conf, still
 
     def _grow(self, z: np.ndarray, seed: np.ndarray, d_obj: float, static: np.ndarray,
-              colour: np.ndarray, edges: np.ndarray) -> np.ndarray:
-        """The object around ``seed`` at the motion resolution: connected to it over pixels within
-        ``depth_band`` of its depth, with no depth edge and coloured like the movers, and not
-        verified static unless clearly mover-coloured; then small gaps the colour test left
+              colour: np.ndarray, edges: np.ndarray, passable: np.ndarray | None = None) -> np.ndarray:
+        """The object around ``seed`` (one 8-connected component) at the motion resolution:
+        connected to it over pixels within ``depth_band`` of its depth, with no depth edge and
+        coloured like the movers, and not verified static unless clearly mover-coloured
+        (``passable``: that test, when already computed); then small gaps the colour test left
         (folds, shadows) and small holes of missing depth closed, never over static pixels or
         the room behind.
 
@@ -775,11 +779,12 @@ class Masker:
         mover, connected to its moving part at the same depth and of the same colour."""
         band = self.cfg.depth_band
         near = np.abs(z - d_obj) < band
-        passable = (colour >= 1.0) & (~static | (colour >= self.cfg.motion_colour_strong))
+        if passable is None:
+            passable = (colour >= 1.0) & (~static | (colour >= self.cfg.motion_colour_strong))
         cand = (near & ~edges & passable) | seed
         n, labels = cv2.connectedComponents(cand.view(np.uint8), connectivity=8)
-        hit = np.unique(labels[seed])
-        region = _labels_in(labels, n, hit[hit > 0])
+        # The seed is one 8-connected component inside cand: all of it carries one label.
+        region = labels == labels.ravel()[np.argmax(seed)]
         region = cv2.morphologyEx(region.view(np.uint8), cv2.MORPH_CLOSE, _disk(2)).astype(bool)
         region = (region & (near | (z <= 0)) & (passable | (z <= 0))) | seed
         x, y, bw, bh = cv2.boundingRect(region.view(np.uint8))
@@ -804,6 +809,7 @@ class Masker:
         n, labels, stats, _ = cv2.connectedComponentsWithStats(seeds.view(np.uint8), connectivity=8)
         min_area = max(4, int(cfg.motion_min_area * h * w))
         edges = depth_edges(z, z)  # the jump threshold at each pixel's own depth, once for all seeds
+        passable = (colour >= 1.0) & (~static | (colour >= cfg.motion_colour_strong))
         for k in np.argsort(-stats[:, cv2.CC_STAT_AREA]):
             if k == 0 or stats[k, cv2.CC_STAT_AREA] < min_area:
                 continue  # the background, or a crumb a tracked region left (not worth a flood)
@@ -811,7 +817,7 @@ class Masker:
             if region[seed].all():
                 continue  # already inside a grown region
             d_med = float(_median(z[seed]))
-            grown = self._grow(z, seed, d_med, static, colour, edges)
+            grown = self._grow(z, seed, d_med, static, colour, edges, passable)
             if grown.sum() > cfg.motion_grow_max * max(int(seed.sum()), 1):
                 grown = seed  # grew into a floor or a wall at the same depth: trust the seed only
             # Released: a region no confident detection ever supported, not moving now, whose pixels
