@@ -173,6 +173,10 @@ class OdometryConfig:
                                 "its first estimate instead of the prediction (the prior stays on the prediction)")
     warm_start_levels: int = _f(1, "dvo: pyramid levels (finest first) run from such a warm start (0 = all); one "
                                    "that does not converge is redone from the prediction", min=0, max=8)
+    refine_min_share: float = _f(0.0, "tracker (dvo): such a second estimate runs only when the pixels added to "
+                                      "the mask hold at least this share of the points the first estimate matched "
+                                      "(warped with it); below, the first estimate stands (0 = always re-estimate)",
+                                 min=0.0, max=1.0)
     rolling_shutter_ms: float = _f(0.0, "dvo: rolling shutter readout time top to bottom row (ms; 0 = global "
                                         "shutter): each row is warped from its own pose, interpolated with the "
                                         "frames' velocities", min=0.0)

@@ -208,8 +208,8 @@ class Tracker:
 
     def estimate(self, frame: RGBDFrame, mask: np.ndarray | None = None) -> OdometryEstimate:
         """Odometry of ``frame`` against the current keyframe (T_ref_cur = T_kf_cur); no state change."""
-        cur = self._prepare(frame, mask)
         if self._current is None:
+            self._prepare(frame, mask)
             return OdometryEstimate(np.eye(4), np.zeros((6, 6)), ok=True, converged=True, residual=0.0,
                                     valid_fraction=1.0, iterations=0, reason="first frame: becomes keyframe 0")
         kf = self._current.prepared
@@ -223,6 +223,16 @@ class Tracker:
         mask = None if mask is None else np.array(mask, dtype=bool)
         last = self._last_estimate
         est = None
+        if last is not None and last[0] == key and _grown(last[1], mask):
+            # The same frame with a grown mask: when the pixels added to the mask hold only a
+            # few of the points the estimate matched, it would barely move (the robust weights
+            # already give them little say), so the first estimate stands, and the frame is
+            # not prepared again for it (odometry.refine_min_share).
+            share = self._refine_share(last[2], last[1], mask)
+            if share is not None and share < self.cfg.odometry.refine_min_share:
+                self._last_estimate = (key, mask, last[2], last[3])
+                return last[3]
+        cur = self._prepare(frame, mask)
         motion = self._motion(self._current.id, self._T_kf_last, frame)
         if self.cfg.odometry.warm_start and last is not None and last[0] == key and _grown(last[1], mask):
             est = self.odometry.track(kf, cur, prediction, T_start=last[2], motion=motion)
@@ -230,8 +240,35 @@ class Tracker:
         # by the pixels now masked, and the finest level alone is a narrow basin): start over.
         if est is None or not (est.ok and est.converged):
             est = self._estimate_chain(kf, cur, prediction, frame, motion)
-        self._last_estimate = (key, mask, est.T_ref_cur.copy()) if est.ok else None
+        self._last_estimate = (key, mask, est.T_ref_cur.copy(), est) if est.ok else None
         return est
+
+    def _refine_share(self, T_ref_cur: np.ndarray, before: np.ndarray | None, after: np.ndarray) -> float | None:
+        """Share of the current keyframe's selected points (finest level used) that, warped with
+        ``T_ref_cur``, land on or next to (the bilinear footprint) pixels that ``after`` masks
+        and ``before`` did not; of the points landing inside the image. None when it does not
+        apply (odometry.refine_min_share off, not dvo, or no point lands inside)."""
+        cfg = self.cfg.odometry
+        if cfg.refine_min_share <= 0 or cfg.method != "dvo":
+            return None
+        kf = self._current.prepared
+        finest = min(cfg.finest_level, cfg.levels - 1)
+        pts, _ = self.odometry._selection(kf.levels[finest], kf.T_color_depth)  # cached by the first estimate
+        if pts.shape[0] == 0:
+            return None
+        T = inverse(T_ref_cur)
+        q = pts @ T[:3, :3].T + T[:3, 3]
+        q = q[q[:, 2] > 1e-6]
+        u, v = self.intrinsics.project(q.T)
+        H, W = after.shape
+        inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+        if not inside.any():
+            return None
+        added = after if before is None else (after & ~before)
+        near = _dilate(added, 1)
+        ui = np.rint(u[inside]).astype(np.int64)
+        vi = np.rint(v[inside]).astype(np.int64)
+        return float(np.count_nonzero(near[vi, ui])) / ui.size
 
     def _estimate_chain(self, kf: Prepared, cur: Prepared, prediction: np.ndarray, frame: RGBDFrame,
                         motion: CameraMotion | None) -> OdometryEstimate:

@@ -436,3 +436,39 @@ def test_resume_across_keyframe_reuse_gives_identical_poses(sequence):
     for a, b in zip(straight[cut:], rest):
         np.testing.assert_array_equal(a.T_world_cam, b.T_world_cam)
         assert a.keyframe_id == b.keyframe_id and (a.reused is None) == (b.reused is None)
+
+
+def test_a_reestimate_is_skipped_when_the_grown_mask_holds_few_matched_points():
+    """odometry.refine_min_share: the first estimate has the mover masked; the mask then grows by a
+    strip of 4 columns at the image border (few matched points there: the first estimate stands,
+    the same object, as good as a re-estimate) or by the left third of the image (many: it is
+    estimated again, exactly as without the option)."""
+    frames, masks, poses = _mover_sequence(4)
+    cfg = _cfg(max_translation=0.5)
+    cfg.odometry.refine_min_share = 0.05
+    tracker = Tracker(cfg, CAM)
+    tracker.commit(frames[0], masks[0], tracker.estimate(frames[0], masks[0]))
+    ref = Tracker(_cfg(max_translation=0.5), CAM)  # always re-estimates
+    ref.commit(frames[0], masks[0], ref.estimate(frames[0], masks[0]))
+    for f, m, T_true in zip(frames[1:], masks[1:], poses[1:]):
+        strip = m.copy()
+        strip[:, :4] = True  # 4 columns at the left border
+        block = m.copy()
+        block[:, : m.shape[1] // 3] = True  # the left third of the image
+        for first, grown, skipped in ((m, strip, True), (m, block, False)):
+            est1 = tracker.estimate(f, first)
+            share = tracker._refine_share(est1.T_ref_cur, first, grown)
+            est2 = tracker.estimate(f, grown)
+            full = ref.estimate(f, first) and ref.estimate(f, grown)
+            assert (est2 is est1) == skipped, (share, skipped)
+            if skipped:
+                assert 0.0 < share < 0.03, share
+                dt, dr = _err(est2.T_ref_cur, full.T_ref_cur)
+                assert dt < 3e-4 and dr < 2e-4, (dt, dr)
+            else:
+                assert share > 0.05, share
+                np.testing.assert_array_equal(est2.T_ref_cur, full.T_ref_cur)
+            dt, dr = _err(est2.T_ref_cur, T_true)
+            assert dt < 3e-3 and dr < 2e-3, (dt, dr)
+        tracker.commit(f, m, est2)
+        ref.commit(f, m, full)
