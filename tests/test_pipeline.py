@@ -418,7 +418,8 @@ def test_prepare_ahead_gives_the_trackers_own_preparation(room):
     assert len(parts) == len(own) == cfg.odometry.levels
     for a, b in zip(parts, own):
         for x, y in zip(a[1:], b[1:]):
-            assert x.dtype == y.dtype and np.array_equal(x, y)
+            # bit for bit (the stack holds NaN where the depth is invalid)
+            assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes()
     ahead.install(frame, parts)
     assert tracker.odometry.frame_part(frame) is parts
     off = _PrepareAhead(tracker, load_config(None, FAST + ["run.prepare_ahead=false"]), seq.intrinsics)
