@@ -647,6 +647,13 @@ class Masker:
         # Colour: a track follows only pixels coloured like the movers, not like the static scene.
         colour = self._colour_gate(rgb_s, motion_seed | sem_seed, static)
         track_seed &= colour >= 1.0
+        if cfg.motion_semantic_colour > 0:
+            # A box's depth segment holds what touches the person at the same depth (the desk a
+            # person leans over, the monitor behind, synth people s1/s8); the pixels coloured
+            # clearly like the static scene are no seed (the detector vouches for the box, not
+            # for every pixel in it, so the bar is lower than a track's). Off by default: it
+            # also drops a person whose clothes look like the room (BENCHMARKS.md).
+            sem_seed &= colour >= cfg.motion_semantic_colour
         # Consistent with a static scene in every view that saw it, its masked places included
         # (which the static test above leaves out): a false detection on a monitor, masked from its
         # first frame, agrees with its own masked self in every view, as a person standing still

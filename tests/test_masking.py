@@ -560,3 +560,34 @@ def test_fast_resizes_give_the_same_pixels_as_cv2_resize(data):
     frame = seq[30]
     assert np.array_equal(masker._small(frame.rgb, nearest=False), cv2.resize(frame.rgb, (128, 96), interpolation=cv2.INTER_AREA))
     assert np.array_equal(masker._small(frame.depth, nearest=True), cv2.resize(frame.depth, (128, 96), interpolation=cv2.INTER_NEAREST))
+
+
+def test_semantic_seed_leaves_out_static_coloured_pixels(box_texture):
+    # A detection's depth segment that spilled onto a static desk at the person's depth (the desk
+    # is masked on every frame, so no earlier view ever verifies it static): the desk's colour is
+    # the static scene's, so it seeds no moving region; the (reddish) box stays whole.
+    frames = []
+    for t in range(16):
+        frame, box, T, cam = render_box_scene(t, box_texture)
+        v, u = np.mgrid[0:cam.height, 0:cam.width].astype(np.float64)
+        X, Y = T[0, 3] + 1.2 * (u - cam.cx) / cam.fx, 1.2 * (v - cam.cy) / cam.fy
+        desk = (Y >= 0.4) & (Y < 0.6) & (X >= -1.0) & (X < 1.0) & ~box  # static, at the box's depth
+        frame.depth[desk] = 1.2
+        grey = frame.rgb[..., 1].copy()
+        frame.rgb[desk] = np.stack([grey, grey, grey], axis=-1)[desk]
+        xs = np.nonzero(box.any(axis=0))[0]
+        spill = desk.copy()
+        spill[:, :max(xs.min() - 20, 0)] = False
+        spill[:, xs.max() + 20:] = False
+        frames.append((frame, box, T, cam, box | spill))
+    results = {}
+    for gate in (0.0, 0.5):
+        cfg = DynSlamConfig()
+        cfg.masking.mode = "motion"
+        cfg.masking.motion_semantic_colour = gate
+        out = run_masker(Masker(cfg, frames[0][3]), [f[:4] for f in frames], semantic=lambda i, f: frames[i][4])
+        results[gate] = [recall_precision(out[i], frames[i][1]) for i in range(8, 16)]
+    r0, p0 = np.mean(results[0.0], axis=0)
+    r1, p1 = np.mean(results[0.5], axis=0)
+    assert p0 < 0.87 and p1 > 0.95 and p1 - p0 > 0.1, (p0, p1)  # measured 0.850 -> 0.967
+    assert r1 > 0.95 and r1 > r0 - 0.02, (r0, r1)
