@@ -97,7 +97,7 @@ class MaskingConfig:
     motion_semantic_colour: float = _f(0.0, "semantic-mask pixels whose colour is less than this many times as likely "
                                             "under the movers' colours as under the static scene's seed no moving "
                                             "region (the desk or monitor a detected person touches at the same "
-                                            "depth); 0 = off, the default: 0.5 measured +1.5-7 points precision "
+                                            "depth); 0 = off, the default: 0.5 measured +0.4-7.3 points precision "
                                             "but -0.2-2.1 recall (BENCHMARKS.md)", min=0.0)
     motion_min_area: float = _f(0.0005, "moving regions smaller than this fraction of the image are noise",
                                 min=0.0, max=1.0)
