@@ -6,12 +6,17 @@ import dataclasses
 import os
 import time
 
-from dynslam.config import DynSlamConfig
+from dynslam.config import DynSlamConfig, resolve_config
 from dynslam.io.files import write_text
 
 
 def _changed_keys(cfg: DynSlamConfig) -> list[str]:
+    """The keys of a run's (resolved) config that differ from the defaults, where an automatic
+    default counts as what it gives for this run (keyframes.reuse=auto follows loops.enabled)."""
     default = DynSlamConfig()
+    default.loops.enabled = cfg.loops.enabled
+    default = resolve_config(default)
+    default.loops.enabled = DynSlamConfig().loops.enabled
     out = []
     for section in dataclasses.fields(cfg):
         mine, base = getattr(cfg, section.name), getattr(default, section.name)

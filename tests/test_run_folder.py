@@ -65,3 +65,16 @@ def test_atomic_write_leaves_old_file_on_failure(tmp_path):
             raise RuntimeError("killed")
     assert target.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["f.txt"]
+
+
+def test_report_lists_only_the_keys_a_user_changed():
+    """report.md's "config changed from the defaults": a default run's resolved config
+    (keyframes.reuse=auto decided) lists nothing; loops off lists loops.enabled only (reuse
+    follows it); an explicit reuse that differs from what auto gives is listed."""
+    from dynslam.config import load_config, resolve_config
+    from dynslam.report import _changed_keys
+
+    assert _changed_keys(resolve_config(load_config(None, []))) == []
+    assert _changed_keys(resolve_config(load_config(None, ["loops.enabled=false"]))) == ["`loops.enabled` = `False`"]
+    assert _changed_keys(resolve_config(load_config(None, ["loops.enabled=false", "keyframes.reuse=true"]))) == [
+        "`keyframes.reuse` = `True`", "`loops.enabled` = `False`"]
