@@ -50,3 +50,24 @@ def shared():
 def rng():
     """A seeded random generator, so every test run draws the same numbers."""
     return np.random.default_rng(12345)
+
+
+def interrupt_run(monkeypatch, calls: int, run) -> None:
+    """Call ``run()`` with the pipeline's per-frame step interrupted at its call ``calls + 1``
+    by a KeyboardInterrupt, as Ctrl-C would (the run must let it through); the step is restored
+    afterwards, so the test can resume the run."""
+    from dynslam.pipeline import Pipeline
+
+    original = Pipeline._process
+    count = {"n": 0}
+
+    def dying(self, frame, semantic):
+        count["n"] += 1
+        if count["n"] == calls + 1:
+            raise KeyboardInterrupt
+        return original(self, frame, semantic)
+
+    monkeypatch.setattr(Pipeline, "_process", dying)
+    with pytest.raises(KeyboardInterrupt):
+        run()
+    monkeypatch.setattr(Pipeline, "_process", original)

@@ -15,7 +15,9 @@ import pytest
 from dynslam.config import DynSlamConfig, dump_config, keyframe_reuse, load_config, resolve_config
 from dynslam.errors import ConfigError, InputError
 from dynslam.io.tum import read_trajectory
-from dynslam.pipeline import Pipeline, run_sequence
+from dynslam.pipeline import run_sequence
+
+from conftest import interrupt_run
 
 FAST = ["mapping.enabled=false", "run.threads=1", "masking.mode=motion", "run.checkpoint_every=20",
         "keyframes.reuse_skip_recent=2"]
@@ -98,21 +100,9 @@ def test_checkpoint_of_a_run_with_reuse_before_auto_resumes(pingpong, runs, tmp_
     summary_full, log_full, _, poses_full = runs["off_explicit_true"]
     first = min(e["frame"] for e in log_full if e["accepted"])
     stop = first + 7 if (first + 7) % 20 else first + 8
-    calls = {"n": 0}
-    original = Pipeline._process
-
-    def dying(self, frame, semantic):
-        calls["n"] += 1
-        if calls["n"] == stop + 1:
-            raise KeyboardInterrupt
-        return original(self, frame, semantic)
-
     part = str(tmp_path / "part")
-    monkeypatch.setattr(Pipeline, "_process", dying)
-    with pytest.raises(KeyboardInterrupt):
-        run_sequence(pingpong, part, load_config(None, FAST + ["loops.enabled=false", "keyframes.reuse=true"]),
-                     overwrite=True)
-    monkeypatch.setattr(Pipeline, "_process", original)
+    interrupt_run(monkeypatch, stop, lambda: run_sequence(
+        pingpong, part, load_config(None, FAST + ["loops.enabled=false", "keyframes.reuse=true"]), overwrite=True))
     # An explicit value that differs from the checkpoint's is another config, as before.
     with pytest.raises(InputError, match="another config"):
         run_sequence(pingpong, part, load_config(None, FAST + ["loops.enabled=false", "keyframes.reuse=false"]),

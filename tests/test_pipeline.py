@@ -18,6 +18,8 @@ from dynslam.errors import DynSlamError
 from dynslam.io.tum import read_trajectory
 from dynslam.pipeline import Pipeline, open_sequence, run_sequence
 
+from conftest import interrupt_run
+
 FAST = ["mapping.voxel_size=0.04", "run.threads=1"]
 
 
@@ -94,20 +96,7 @@ def test_interrupted_run_resumes_to_the_same_trajectory(room, tmp_path, monkeypa
     full = str(tmp_path / "full")
     _run(room, full, overrides)
     part = str(tmp_path / "part")
-
-    calls = {"n": 0}
-    original = Pipeline._process
-
-    def dying(self, frame, semantic):
-        calls["n"] += 1
-        if calls["n"] == 27:
-            raise KeyboardInterrupt
-        return original(self, frame, semantic)
-
-    monkeypatch.setattr(Pipeline, "_process", dying)
-    with pytest.raises(KeyboardInterrupt):
-        _run(room, part, overrides)
-    monkeypatch.setattr(Pipeline, "_process", original)
+    interrupt_run(monkeypatch, 26, lambda: _run(room, part, overrides))
     marker = json.load(open(os.path.join(part, "run.json")))
     assert marker["status"] == "interrupted" and marker["next_frame"] == 26
     # What the interrupted run wrote is valid: its trajectory so far reads back.
@@ -469,20 +458,8 @@ def test_revisits_reuse_keyframes_and_resume_exactly(pingpong_room, tmp_path, mo
     first = min(e["frame"] for e in reuse if e["accepted"])
     stop = first + 7 if (first + 7) % 20 else first + 8
     assert stop < 95
-    calls = {"n": 0}
-    original = Pipeline._process
-
-    def dying(self, frame, semantic):
-        calls["n"] += 1
-        if calls["n"] == stop + 1:
-            raise KeyboardInterrupt
-        return original(self, frame, semantic)
-
     part = str(tmp_path / "part")
-    monkeypatch.setattr(Pipeline, "_process", dying)
-    with pytest.raises(KeyboardInterrupt):
-        _run(pingpong_room, part, overrides)
-    monkeypatch.setattr(Pipeline, "_process", original)
+    interrupt_run(monkeypatch, stop, lambda: _run(pingpong_room, part, overrides))
     run_sequence(pingpong_room, part, load_config(None, FAST + overrides), resume=True)
     a = read_trajectory(os.path.join(full, "trajectory.txt"))
     b = read_trajectory(os.path.join(part, "trajectory.txt"))
