@@ -345,10 +345,16 @@ def test_ctrl_c_stops_after_the_frame_and_resumes_to_the_same_trajectory(room, t
         return original(self, frame, semantic)
 
     monkeypatch.setattr(Pipeline, "_process", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        _run(room, part, overrides)
+    # The run installs its Ctrl-C handler only over Python's default one (what a terminal gives);
+    # a test process started in the background has SIGINT ignored, so give it the default here.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            _run(room, part, overrides)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    finally:
+        signal.signal(signal.SIGINT, previous)
     monkeypatch.setattr(Pipeline, "_process", original)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
     marker = json.load(open(os.path.join(part, "run.json")))
     assert marker["status"] == "interrupted" and marker["next_frame"] == 27
     assert len(read_trajectory(os.path.join(part, "trajectory.txt"))) == 27
