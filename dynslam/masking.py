@@ -771,14 +771,13 @@ class Masker:
         seed = closed & (np.abs(z - zbuf) < self.cfg.depth_band)
         return seed, age, conf, still
 
-    def _grow(self, z: np.ndarray, seed: np.ndarray, d_obj: float, static: np.ndarray,
-              colour: np.ndarray, edges: np.ndarray, passable: np.ndarray | None = None) -> np.ndarray:
+    def _grow(self, z: np.ndarray, seed: np.ndarray, d_obj: float, passable: np.ndarray,
+              edges: np.ndarray) -> np.ndarray:
         """The object around ``seed`` (one 8-connected component) at the motion resolution:
         connected to it over pixels within ``depth_band`` of its depth, with no depth edge and
-        coloured like the movers, and not verified static unless clearly mover-coloured
-        (``passable``: that test, when already computed); then small gaps the colour test left
-        (folds, shadows) and small holes of missing depth closed, never over static pixels or
-        the room behind.
+        ``passable`` (coloured like the movers, and not verified static unless clearly
+        mover-coloured: see _regions); then small gaps the colour test left (folds, shadows) and
+        small holes of missing depth closed, never over static pixels or the room behind.
 
         Why mover colour may override 'static': a mover's part that still overlaps its own place
         in every earlier view (a person 70 cm wide walking 2 cm per frame) agrees with those views
@@ -786,8 +785,6 @@ class Masker:
         mover, connected to its moving part at the same depth and of the same colour."""
         band = self.cfg.depth_band
         near = np.abs(z - d_obj) < band
-        if passable is None:
-            passable = (colour >= 1.0) & (~static | (colour >= self.cfg.motion_colour_strong))
         cand = (near & ~edges & passable) | seed
         n, labels = cv2.connectedComponents(cand.view(np.uint8), connectivity=8)
         # The seed is one 8-connected component inside cand: all of it carries one label.
@@ -816,6 +813,8 @@ class Masker:
         n, labels, stats, _ = cv2.connectedComponentsWithStats(seeds.view(np.uint8), connectivity=8)
         min_area = max(4, int(cfg.motion_min_area * h * w))
         edges = depth_edges(z, z)  # the jump threshold at each pixel's own depth, once for all seeds
+        # Where a region may grow (_grow), the same for every seed: mover-coloured, and not
+        # verified static unless clearly mover-coloured.
         passable = (colour >= 1.0) & (~static | (colour >= cfg.motion_colour_strong))
         for k in np.argsort(-stats[:, cv2.CC_STAT_AREA]):
             if k == 0 or stats[k, cv2.CC_STAT_AREA] < min_area:
@@ -824,7 +823,7 @@ class Masker:
             if region[seed].all():
                 continue  # already inside a grown region
             d_med = float(_median(z[seed]))
-            grown = self._grow(z, seed, d_med, static, colour, edges, passable)
+            grown = self._grow(z, seed, d_med, passable, edges)
             if grown.sum() > cfg.motion_grow_max * max(int(seed.sum()), 1):
                 grown = seed  # grew into a floor or a wall at the same depth: trust the seed only
             # Released: a region no confident detection ever supported, not moving now, whose pixels

@@ -223,7 +223,8 @@ class Tracker:
         mask = None if mask is None else np.array(mask, dtype=bool)
         last = self._last_estimate
         est = None
-        if last is not None and last[0] == key and _grown(last[1], mask):
+        again = last is not None and last[0] == key and _grown(last[1], mask)
+        if again:
             # The same frame with a grown mask: when the pixels added to the mask hold only a
             # few of the points the estimate matched, it would barely move (the robust weights
             # already give them little say), so the first estimate stands, and the frame is
@@ -234,7 +235,7 @@ class Tracker:
                 return last[3]
         cur = self._prepare(frame, mask)
         motion = self._motion(self._current.id, self._T_kf_last, frame)
-        if self.cfg.odometry.warm_start and last is not None and last[0] == key and _grown(last[1], mask):
+        if self.cfg.odometry.warm_start and again:
             est = self.odometry.track(kf, cur, prediction, T_start=last[2], motion=motion)
         # A warm start that does not converge started too far away (the first estimate was pulled
         # by the pixels now masked, and the finest level alone is a narrow basin): start over.
@@ -591,11 +592,11 @@ class Tracker:
             return None, ()
         cur = self._prepare(frame, mask)
         log = []
+        dt = float(frame.timestamp) - self._last_timestamp  # the frame's own velocity, the same for every candidate
+        own = se3_log(self._velocity) / dt if np.isfinite(dt) and dt > 0 else np.zeros(6)
         for overlap, dist, angle, kf_id in candidates:
             slot = self._kept_slot(kf_id)
             prediction = inverse(self._kf_poses[kf_id]) @ T_world_cur
-            dt = float(frame.timestamp) - self._last_timestamp
-            own = se3_log(self._velocity) / dt if np.isfinite(dt) and dt > 0 else np.zeros(6)
             est = self.odometry.track(slot.prepared, cur, prediction, motion=self._motion(kf_id, None, frame, own))
             why = self.policy.reject_local(est, estimate.information)
             moved = inverse(prediction) @ _rigid(est.T_ref_cur)
