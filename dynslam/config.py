@@ -237,6 +237,9 @@ class KeyframeConfig:
                                            "world poses predict", min=0.0)
     reuse_max_correction_deg: float = _f(1.0, "... and turned at most this much (deg) from it (a larger turn is "
                                               "left to loop closure, which verifies geometrically)", min=0.0)
+    reuse_change_mask: bool = _f(True, "for a reuse try, pixels of the earlier keyframe that see something in "
+                                       "front of the surface the frame sees there (a mover that has left since) are "
+                                       "masked, with the loops.change_* tolerances, while it is reused")
     reuse_store_memory_mb: float = _f(64.0, "the tracker's copies of earlier keyframes' images (for reuse) stay in "
                                             "memory up to this many MB, the rest in a temporary spill file", min=0.0)
 
