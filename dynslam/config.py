@@ -314,10 +314,10 @@ class LoopConfig:
     change_relative: float = _f(0.02, "... plus this fraction of the depth", min=0.0)
     change_dilate_px: int = _f(3, "... and the pixels found are dilated by this many pixels", min=0)
     seed: int = _f(0, "seed of vocabulary training and RANSAC (runs are reproducible)", min=0)
-    store_memory_mb: float = _f(64.0, "compressed keyframe images kept in memory for the dense refinement of "
-                                      "loop candidates (~0.4 MB each at 640x480); beyond this they go to a "
-                                      "temporary file, read back on demand (at most one candidate per keyframe)",
-                                min=0.0)
+    store_memory_mb: float = _f(256.0, "keyframe images kept in memory, raw (no codec), for the dense refinement of "
+                                       "loop candidates (~2.2 MB each at 640x480, 0.55 at 320x240); beyond this they "
+                                       "go to a temporary file, read back on demand (at most one candidate per "
+                                       "keyframe)", min=0.0)
 
 
 @dataclass

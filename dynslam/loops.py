@@ -29,8 +29,8 @@ consistency step). All randomness is seeded from the keyframe ids, so a resumed 
 
 from __future__ import annotations
 
+import threading
 import time
-import zlib
 from dataclasses import dataclass, field
 
 import cv2
@@ -42,7 +42,8 @@ from dynslam.errors import DynSlamError
 from dynslam.geometry import hat, inverse, make_transform, rotation_angle, se3_log
 from dynslam.types import CameraIntrinsics, Keyframe, LoopConstraint, OdometryEstimate, RGBDFrame
 
-STATE_VERSION = 3  # 2: keyframe images apart from their metadata (SpillStore); 3: depth as zlib, not PNG
+STATE_VERSION = 4  # 2: keyframe images apart from their metadata (SpillStore); 3: depth as zlib, not PNG;
+                   # 4: images raw (no JPEG / zlib)
 
 
 class LoopError(DynSlamError):
@@ -135,7 +136,7 @@ class _StoredFeatures:
         return _StoredFeatures(feats.desc, px, z, cam)
 
 
-# Decoded keyframes kept for refinement (each ~2.5 MB at 640x480).
+# Keyframes rebuilt from the store for refinement (views of the stored bytes; cheap).
 _UNPACK_CACHE = 6
 
 
@@ -143,14 +144,13 @@ _UNPACK_CACHE = 6
 class _PackedKeyframe:
     """What the loop detector keeps of a keyframe for later dense refinement, besides its images.
 
-    Every keyframe of a long run is kept, so full frames would grow memory by ~2.5 MB each. The
-    images are compressed (~0.25-0.4 MB instead of 2.5 MB at 640x480) and held in a
-    ``dynslam.cache.SpillStore`` (in memory up to ``loops.store_memory_mb``, then on disk): depth
-    losslessly as 16-bit values in 1/5000 m units (TUM's own) deflated by zlib at level 1, colour
-    as JPEG (quality 95: the dense refinement is robust to its sub-level errors), the mask
-    bit-packed. Every keyframe is packed; the depth was a level-1 PNG before, the same values
-    (so the same results) for 10.6 instead of 6.0 ms CPU per 640x480 frame and a larger file
-    (132 vs 120 KiB on synth people, 62 vs 44 KiB on a 320x240 synth room).
+    The images are kept as they are, without a codec: colour (H, W, 3) uint8 and depth (H, W)
+    float32 as raw bytes, the mask bit-packed (~2.2 MB at 640x480, 0.55 MB at 320x240), in a
+    ``dynslam.cache.SpillStore`` (in memory up to ``loops.store_memory_mb``, beyond it in a
+    temporary file, read back on demand). Until 2026-12-17 they were compressed (colour as JPEG
+    quality 95, depth as 16-bit zlib level 1: ~0.2 MB), which cost ~7 ms CPU per 640x480 keyframe
+    to pack and ~3 ms per decoded candidate, and the refinement saw JPEG colour; now it aligns the
+    very pixels the tracker saw (BENCHMARKS.md, issue 6, pipeline engineer, 2026-12-17).
     """
 
     id: int
@@ -161,26 +161,28 @@ class _PackedKeyframe:
 
     @classmethod
     def pack(cls, kf: Keyframe) -> tuple["_PackedKeyframe", tuple]:
-        """(metadata, (rgb_jpeg, depth_zlib, mask_bits or None)) of ``kf``."""
+        """(metadata, (rgb bytes, depth float32 bytes, mask bits or None)) of ``kf``."""
         f = kf.frame
-        depth_u16 = np.clip(np.round(f.depth * 5000.0), 0, 65535).astype(np.uint16)
-        ok1, rgb = cv2.imencode(".jpg", f.rgb, [cv2.IMWRITE_JPEG_QUALITY, 95])
-        depth = zlib.compress(np.ascontiguousarray(depth_u16, dtype="<u2").tobytes(), 1)
-        if not ok1:
-            raise LoopError(f"keyframe {kf.id}: could not compress its images")
-        bits = None if kf.mask is None else np.packbits(kf.mask.astype(bool)).tobytes()
+        H, W = f.depth.shape
+        if f.rgb.shape != (H, W, 3):
+            raise LoopError(f"keyframe {kf.id}: colour image of shape {f.rgb.shape}, expected ({H}, {W}, 3) "
+                            f"like its depth")
+        rgb = np.ascontiguousarray(f.rgb, dtype=np.uint8).tobytes()
+        depth = np.ascontiguousarray(f.depth, dtype=np.float32).tobytes()
+        bits = None if kf.mask is None else np.packbits(np.asarray(kf.mask, dtype=bool)).tobytes()
         meta = cls(int(kf.id), int(kf.frame_index), float(kf.timestamp), np.array(kf.T_world_cam, dtype=np.float64),
-                   tuple(f.depth.shape))
-        return meta, (rgb.tobytes(), depth, bits)
+                   (int(H), int(W)))
+        return meta, (rgb, depth, bits)
 
     def unpack(self, images: tuple) -> Keyframe:
-        rgb_jpeg, depth_zlib, mask_bits = images
-        rgb = cv2.imdecode(np.frombuffer(rgb_jpeg, np.uint8), cv2.IMREAD_COLOR)
-        depth = np.frombuffer(zlib.decompress(depth_zlib), "<u2").reshape(self.shape).astype(np.float32) / 5000.0
+        """The keyframe again: its colour and depth are read-only views of the stored bytes."""
+        rgb_b, depth_b, mask_bits = images
+        H, W = self.shape
+        rgb = np.frombuffer(rgb_b, np.uint8).reshape(H, W, 3)
+        depth = np.frombuffer(depth_b, np.float32).reshape(H, W)
         mask = None
         if mask_bits is not None:
-            n = self.shape[0] * self.shape[1]
-            mask = np.unpackbits(np.frombuffer(mask_bits, np.uint8))[:n].reshape(self.shape).astype(bool)
+            mask = np.unpackbits(np.frombuffer(mask_bits, np.uint8), count=H * W).reshape(H, W).view(bool)
         frame = RGBDFrame(self.frame_index, self.timestamp, rgb, depth)
         return Keyframe(self.id, self.frame_index, self.timestamp, frame, self.T_world_cam.copy(), mask)
 
@@ -277,7 +279,16 @@ class Vocabulary:
         return vocab
 
     def transform(self, desc: np.ndarray) -> np.ndarray:
-        """Word id of each (N, 4) descriptor: descend the tree to the nearest child each level."""
+        """Word id of each (N, 4) descriptor: descend the tree to the nearest child each level
+        (the lowest child index on equal distances), in one compiled loop (``_transform_kernel``;
+        ~0.05 instead of ~2.6 ms for 1,000 descriptors in numpy, same words)."""
+        desc = np.ascontiguousarray(desc, dtype=np.uint64)
+        if desc.ndim != 2 or desc.shape[1] != 4:
+            raise LoopError(f"descriptors of shape {desc.shape}, expected (N, 4) uint64 (256-bit ORB)")
+        return _transform_kernel()(desc, self.centers, self.children, self.words)
+
+    def transform_numpy(self, desc: np.ndarray) -> np.ndarray:
+        """``transform`` in numpy, level by level (the reference the compiled one is tested against)."""
         node = np.zeros(desc.shape[0], np.int64)
         while True:
             ch = self.children[node]  # (N, k)
@@ -301,6 +312,57 @@ class Vocabulary:
 
     def state(self) -> dict:
         return {"centers": self.centers, "children": self.children, "words": self.words, "idf": self.idf}
+
+
+def _transform_words(desc, centers, children, words):
+    """Vocabulary.transform's descent, one descriptor at a time (compiled by ``_transform_kernel``).
+
+    Hamming distance by a 64-bit popcount (the SWAR bit count, Hacker's Delight 5-2); a child
+    wins only when strictly nearer, so ties go to the lowest child index as np.argmin gives.
+    """
+    m1, m2, m4 = np.uint64(0x5555555555555555), np.uint64(0x3333333333333333), np.uint64(0x0F0F0F0F0F0F0F0F)
+    h01, s1, s2, s4, s56 = np.uint64(0x0101010101010101), np.uint64(1), np.uint64(2), np.uint64(4), np.uint64(56)
+    n, k = desc.shape[0], children.shape[1]
+    out = np.empty(n, np.int32)
+    for i in range(n):
+        node = 0
+        while True:
+            best, best_d = -1, 1 << 20
+            for c in range(k):
+                ch = children[node, c]
+                if ch < 0:
+                    continue
+                d = 0
+                for b in range(4):
+                    x = centers[ch, b] ^ desc[i, b]
+                    x = x - ((x >> s1) & m1)
+                    x = (x & m2) + ((x >> s2) & m2)
+                    x = (x + (x >> s4)) & m4
+                    d += int((x * h01) >> s56)
+                if d < best_d:
+                    best, best_d = ch, d
+            if best < 0:
+                break
+            node = best
+        out[i] = words[node]
+    return out
+
+
+_TRANSFORM = None
+_TRANSFORM_LOCK = threading.Lock()
+
+
+def _transform_kernel():
+    """The compiled ``_transform_words`` (numba imported and the kernel compiled, or loaded from
+    its on-disk cache, on first use, so that importing dynslam stays fast)."""
+    global _TRANSFORM
+    if _TRANSFORM is None:
+        with _TRANSFORM_LOCK:
+            if _TRANSFORM is None:
+                import numba
+
+                _TRANSFORM = numba.njit(cache=True, nogil=True)(_transform_words)
+    return _TRANSFORM
 
 
 class InvertedIndex:
@@ -531,7 +593,8 @@ class LoopDetector:
         if getattr(self, "_images", None) is not None:
             self._images.close()
         self._images = SpillStore(self.cfg.store_memory_mb * 1024 * 1024, prefix="dynslam_loops_")
-        self._unpack_cache = BoundedCache(_UNPACK_CACHE)  # a few decoded ones (see _unpacked)
+        self._unpack_cache = BoundedCache(_UNPACK_CACHE)  # a few rebuilt ones (see _unpacked)
+        self._adding: Keyframe | None = None  # the keyframe add_features is working on
         self._hypotheses: list[dict] = []  # verified, not yet confirmed loops of recent keyframes
         self._accepted: set[tuple[int, int]] = set()
         self._closed: list[tuple[int, int]] = []  # accepted loops recent enough to mark a closed place
@@ -561,7 +624,7 @@ class LoopDetector:
         kps, desc = self._orb.detectAndCompute(gray, allowed.astype(np.uint8) * 255)
         if desc is None or not kps:
             return _Features(np.zeros((0, 4), np.uint64), np.zeros((0, 3)), np.zeros((0, 2), np.float32))
-        px = np.array([k.pt for k in kps], dtype=np.float32)
+        px = cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32, copy=False)  # = [k.pt for k in kps]
         u = np.clip(np.rint(px[:, 0]).astype(int), 0, frame.depth.shape[1] - 1)
         v = np.clip(np.rint(px[:, 1]).astype(int), 0, frame.depth.shape[0] - 1)
         z = frame.depth[v, u].astype(np.float64)
@@ -606,8 +669,12 @@ class LoopDetector:
         return self._index.scores(words, weights, len(self._ids))
 
     def _unpacked(self, kid: int) -> Keyframe:
-        """The stored keyframe decoded, from a small cache: the new keyframe is compared with
-        several candidates, and on a revisit the same old keyframes come up again and again."""
+        """The stored keyframe, from a small cache: the new keyframe is compared with several
+        candidates, and on a revisit the same old keyframes come up again and again. The keyframe
+        being added is the caller's own object (the same images and mask as the stored ones), so
+        the refinement may use what was already prepared for it (see ``add_features``)."""
+        if self._adding is not None and self._adding.id == kid:
+            return self._adding
         return self._unpack_cache.get(kid, lambda: self._keyframes[kid].unpack(self._images.get(kid)))
 
     def update_poses(self, poses: dict[int, np.ndarray]) -> None:
@@ -651,6 +718,14 @@ class LoopDetector:
             self._keyframes[kid], images = _PackedKeyframe.pack(keyframe)
             self._images.put(kid, images)
         result.timestamps = self._times
+        self._adding = keyframe if keyframe is not None and int(keyframe.id) == kid else None
+        try:
+            return self._search(kid, refine, result)
+        finally:
+            self._adding = None
+
+    def _search(self, kid: int, refine, result: LoopResult) -> LoopResult:
+        """Steps 2-5 of the module docstring for the keyframe just stored as ``kid``."""
         if not self.cfg.enabled:
             return result
         if self.vocabulary is None:
@@ -1080,8 +1155,9 @@ class LoopDetector:
 
     def load_state_dict(self, state: dict) -> None:
         if not isinstance(state, dict) or state.get("version") != STATE_VERSION:
-            raise LoopError("loop detector state: unknown version (expected "
-                            f"{STATE_VERSION})")
+            found = state.get("version") if isinstance(state, dict) else None
+            raise LoopError(f"loop detector state: version {found}, expected {STATE_VERSION} (a checkpoint of "
+                            "an older dynslam: run again without --resume)")
         self._reset()
         self._ids = list(state["ids"])
         self._row = {k: r for r, k in enumerate(self._ids)}

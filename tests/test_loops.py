@@ -143,6 +143,60 @@ def test_vocabulary_training_equals_the_reference_k_majority_tree(rng):
         assert a.integers(1 << 30) == b.integers(1 << 30)  # the same draws were taken
 
 
+def test_compiled_word_lookup_equals_the_numpy_descent(rng):
+    """Vocabulary.transform (the compiled descent) gives every descriptor the word of the numpy
+    reference, level by level with np.argmin's lowest-index tie rule, on a trained tree and on
+    descriptors a few bits from its centres (many equal distances)."""
+    pool = rng.integers(0, 2**63, size=(200, 4), dtype=np.uint64)
+    descs = [pool[rng.integers(0, 200, 400)] ^ (rng.integers(0, 2**63, (400, 4), dtype=np.uint64)
+                                                & rng.integers(0, 2**63, (400, 4), dtype=np.uint64)) for _ in range(4)]
+    vocab = Vocabulary.train(descs, 8, 3, 5, np.random.default_rng(3))
+    near = vocab.centers[rng.integers(1, vocab.centers.shape[0], 3000)] ^ (np.uint64(1) << rng.integers(0, 64, (3000, 4)).astype(np.uint64))
+    for q in (np.concatenate(descs), near, rng.integers(0, 2**63, (3000, 4), dtype=np.uint64), np.zeros((0, 4), np.uint64)):
+        words = vocab.transform(q)
+        assert words.dtype == np.int32 and words.shape == (q.shape[0],)
+        np.testing.assert_array_equal(words, vocab.transform_numpy(q))
+    assert np.unique(vocab.transform(near)).size > vocab.size // 2
+    with pytest.raises(LoopError, match=r"expected \(N, 4\)"):
+        vocab.transform(np.zeros((5, 3), np.uint64))
+
+
+def test_stored_images_are_exact_and_the_new_keyframe_is_the_callers(rpy_keyframes):
+    """The detector keeps a keyframe's colour, depth and mask bit for bit (no codec), and hands the
+    dense refinement the keyframe being added as the caller's own object (what the pipeline
+    prepared for it then serves), the older one rebuilt from the store."""
+    from dynslam.loops import _PackedKeyframe
+
+    _, kfs = rpy_keyframes
+    mask = np.zeros(kfs[0].frame.depth.shape, bool)
+    mask[100:180, 200:333] = True
+    kf = Keyframe(kfs[5].id, kfs[5].frame_index, kfs[5].timestamp, kfs[5].frame, kfs[5].T_world_cam, mask)
+    meta, images = _PackedKeyframe.pack(kf)
+    back = meta.unpack(images)
+    assert back.frame.rgb.dtype == np.uint8 and np.array_equal(back.frame.rgb, kf.frame.rgb)
+    assert back.frame.depth.dtype == np.float32 and back.frame.depth.tobytes() == kf.frame.depth.tobytes()
+    assert back.mask.dtype == bool and np.array_equal(back.mask, mask)
+    assert (back.id, back.frame_index, back.timestamp) == (kf.id, kf.frame_index, kf.timestamp)
+    assert np.array_equal(back.T_world_cam, kf.T_world_cam)
+    assert meta.unpack((images[0], images[1], None)).mask is None
+    seen = []
+
+    def refine(kf_i, kf_j, T_init):
+        seen.append((kf_i, kf_j))
+        return OdometryEstimate(T_init, np.eye(6) * 1e4, ok=True)
+
+    det = LoopDetector(LoopConfig(skip_recent=8), _cam(rpy_keyframes))
+    by_id = {k.id: k for k in kfs}
+    for k in kfs:
+        det.add_keyframe(k, refine=refine)
+    assert seen
+    for kf_i, kf_j in seen:
+        assert kf_j is by_id[kf_j.id]
+        old = by_id[kf_i.id if kf_i.id >= 0 else (-1 - kf_i.id) >> 32]
+        assert kf_i is not old and np.array_equal(kf_i.frame.rgb, old.frame.rgb)
+        assert kf_i.frame.depth.tobytes() == old.frame.depth.tobytes()
+
+
 def test_ransac_recovers_transform_with_outliers(rng):
     T = se3_exp([0.2, -0.1, 0.3, 0.5, -0.2, 0.1])
     src = rng.uniform(-2, 2, size=(200, 3)) + [0, 0, 3]
