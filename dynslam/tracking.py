@@ -20,7 +20,9 @@ Keyframe reuse (keyframes.reuse; auto = with loops.enabled, since the reuse edge
 like a loop): when the policy asks for a new keyframe, the tracker first
 looks for an earlier keyframe near the frame's world pose (the optimised keyframe poses), ranks
 the candidates by the predicted overlap, and tracks the frame against the best ones with the
-dense odometry, starting from the pose the world poses predict. A healthy estimate that agrees
+dense odometry, starting from the pose the world poses predict, with what has changed in the old
+keyframe since it was taken masked (keyframes.reuse_change_mask: a mover that has left, seen by
+the frame as the scene behind it). A healthy estimate that agrees
 with that prediction makes the old keyframe the current one instead of a new keyframe
 (``TrackStep.reused``), and its constraint to the keyframe the frame came from
 (``TrackStep.reuse_edge``) goes to the back end behind the robust loop kernel: revisiting a
@@ -579,8 +581,9 @@ class Tracker:
         """A new keyframe is due: track the frame against nearby earlier keyframes instead and, if
         one gives a healthy estimate that agrees with the world poses, switch to it.
 
-        Returns (TrackStep or None, log entries). The estimate must pass the local-constraint tests
-        (``KeyframePolicy.reject_local``: ok, converged, residual, overlap, and an entropy ratio to
+        Each candidate is tracked with what changed in it since it was taken masked
+        (``_change_masked``). Returns (TrackStep or None, log entries). The estimate must pass the
+        local-constraint tests (``KeyframePolicy.reject_local``: ok, converged, residual, overlap, and an entropy ratio to
         the frame's own estimate against the current keyframe), match at least
         reuse_min_valid_fraction of the candidate's pixels, move the predicted pose by at most
         reuse_max_correction / _deg, and not be due for a new keyframe itself (the keyframe policy
@@ -595,8 +598,8 @@ class Tracker:
         dt = float(frame.timestamp) - self._last_timestamp  # the frame's own velocity, the same for every candidate
         own = se3_log(self._velocity) / dt if np.isfinite(dt) and dt > 0 else np.zeros(6)
         for overlap, dist, angle, kf_id in candidates:
-            slot = self._kept_slot(kf_id)
             prediction = inverse(self._kf_poses[kf_id]) @ T_world_cur
+            slot, changed = self._change_masked(self._kept_slot(kf_id), frame, mask, prediction)
             est = self.odometry.track(slot.prepared, cur, prediction, motion=self._motion(kf_id, None, frame, own))
             why = self.policy.reject_local(est, estimate.information)
             moved = inverse(prediction) @ _rigid(est.T_ref_cur)
@@ -621,12 +624,46 @@ class Tracker:
                     why = "information not invertible"
             log.append({"frame": int(frame.index), "from": int(self._current.id), "to": int(kf_id),
                         "accepted": not why, "reason": why, "predicted_overlap": overlap, "distance_m": dist,
-                        "angle_deg": angle, "residual": float(est.residual),
+                        "angle_deg": angle, "changed_share": changed, "residual": float(est.residual),
                         "valid_fraction": float(est.valid_fraction), "correction_m": corr_m,
                         "correction_deg": corr_deg})
             if not why:
                 return self._switch(frame, slot, est, edge), tuple(log)
         return None, tuple(log)
+
+    def _change_masked(self, slot: _KeyframeSlot, frame: RGBDFrame, mask, T_c_cur: np.ndarray) -> tuple:
+        """The kept keyframe ``slot`` with its mask grown by what changed since it was taken:
+        (slot, share of its pixels added to the mask). keyframes.reuse_change_mask.
+
+        A kept keyframe's mask holds what the motion check saw when it was made; a mover it missed
+        then (or one that stood still) has left by the revisit, and the frame sees the static scene
+        behind it. Dense odometry does not reject those pixels (they are a consistent surface, and
+        the residual barely rises): on synth room --loop seed 3 (two laps) a box covering 14-28 % of
+        lap-1 keyframes 17-20 pulled every lap-2 frame tracked against them 10-60 mm / 0.2-1.3 deg
+        off, and the keyframe made after that reuse stretch carried it into the second lap (0.9-2.7
+        mm with the change masked, offline, BENCHMARKS.md issue 6). As for a loop's refinement
+        (``loops.changed_pixels``, loops.change_tolerance / change_relative / change_dilate_px):
+        under the predicted pose ``T_c_cur``, a pixel of the keyframe that sees something in front
+        of the surface the frame sees there is masked, for the try and, when the reuse is
+        accepted, for as long as the keyframe stays the current one. The stored keyframe keeps its
+        own mask (every revisit measures its own change).
+        """
+        if not self.cfg.keyframes.reuse_change_mask:
+            return slot, 0.0
+        from dynslam.loops import changed_pixels
+
+        lc = self.cfg.loops
+        changed = changed_pixels(slot.frame.depth, frame.depth, T_c_cur, self.intrinsics, lc.change_tolerance,
+                                 lc.change_relative, mask)
+        if lc.change_dilate_px > 0 and changed.any():
+            changed = _dilate(changed, lc.change_dilate_px)
+        old = np.zeros(changed.shape, bool) if slot.mask is None else np.asarray(slot.mask, dtype=bool)
+        grown = old | changed
+        added = int(np.count_nonzero(grown)) - int(np.count_nonzero(old))
+        if added == 0:
+            return slot, 0.0
+        prepared = self.odometry.prepare(slot.frame, grown, slot.prepared.T_color_depth)
+        return _KeyframeSlot(slot.id, slot.frame, grown, prepared), added / grown.size
 
     def _reuse_edge(self, kf_id, T_p_cur, info_p, T_c_cur, info_c) -> LoopConstraint | None:
         """The constraint between the reused keyframe c (i) and the current one p (j) through the frame.

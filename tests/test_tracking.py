@@ -438,6 +438,64 @@ def test_resume_across_keyframe_reuse_gives_identical_poses(sequence):
         assert a.keyframe_id == b.keyframe_id and (a.reused is None) == (b.reused is None)
 
 
+
+@pytest.fixture(scope="module")
+def left_box_pingpong():
+    """A pan to the right (1.2 deg and 6 mm per frame, 20 frames) and back. On the way out a box
+    stands still at the left of the view (31 % of frame 0, out of view by frame 20), unmasked (a
+    motion check cannot see a box that does not move); it has gone by the way back, which sees the
+    wall behind it. (frames, true poses T_world_cam, number of frames out)."""
+    n = 20
+    step = np.array([0.0, 0.021, 0.0, 0.006, 0.0, 0.004])
+    poses = [se3_exp(step * k) for k in range(n)]
+    T_box = np.eye(4)
+    T_box[:3, 3] = (-0.7, 0.0, 2.0)
+    out = [render_room(T, box=(T_box, 0.5, 5))[0] for T in poses]
+    back = [render_room(poses[i])[0] for i in range(n - 2, -1, -1)]
+    frames = [RGBDFrame(k, k / 30.0, f.rgb, f.depth) for k, f in enumerate(out + back)]
+    return frames, [poses[i] for i in list(range(n)) + list(range(n - 2, -1, -1))], n
+
+
+def test_a_reused_keyframe_is_tracked_without_what_has_left_since(left_box_pingpong):
+    """keyframes.reuse_change_mask: the way back reuses the keyframes of the way out, which still
+    hold the box; the pixels of a reused keyframe that see something in front of what the frame
+    sees (the box) are masked while it is reused, so the way back stays on the truth. Without it
+    a reuse is accepted against the box and the way back ends 10+ cm off (as lap 2 of synth room
+    --loop seed 3 was after reusing lap-1 keyframes with a box in them)."""
+    frames, truth, n = left_box_pingpong
+
+    def run(**kw):
+        steps = _track(Tracker(_cfg(reuse_skip_recent=1, **kw), CAM), frames)
+        err = np.array([_err(s.T_world_cam, T) for s, T in zip(steps, truth)])
+        return steps, err
+
+    steps, err = run()
+    reused = [s for s in steps if s.reused is not None]
+    # Every keyframe due on the way back is one of the way out, the box masked in it.
+    assert all(s.frame_index < n for s in steps if s.new_keyframe is not None)
+    assert len(reused) >= 2 and reused[-1].keyframe_id == 0
+    share = [s.reuse_log[-1]["changed_share"] for s in reused]
+    assert share[-1] > 0.25 and all(0.1 < c < 0.45 for c in share), share  # keyframe 0: box on 31 %
+    truth_kf = {s.new_keyframe.id: truth[s.frame_index] for s in steps if s.new_keyframe is not None}
+    for s in reused:
+        e = s.reuse_edge
+        dt, dr = _err(e.T_i_j, inverse(truth_kf[e.i]) @ truth_kf[e.j])
+        assert dt < 1.5e-3 and dr < 5e-4, (e.i, e.j, dt, dr)
+    assert err[n:, 0].max() < 1.5e-3 and err[n:, 1].max() < 5e-4, err[n:].max(axis=0)
+    # The same run without the change mask: the box pulls the way back off.
+    _, err_off = run(reuse_change_mask=False)
+    assert err_off[n:, 0].max() > 0.05, err_off[n:].max(axis=0)
+    # A checkpoint while a change-masked keyframe is the current one resumes bit for bit.
+    cut = reused[0].frame_index + 2
+    first = Tracker(_cfg(reuse_skip_recent=1), CAM)
+    _track(first, frames[:cut])
+    assert first.keyframe_id == reused[0].keyframe_id and first.keyframe_mask(first.keyframe_id).any()
+    resumed = Tracker(_cfg(reuse_skip_recent=1), CAM)
+    resumed.load_state_dict(pickle.loads(pickle.dumps(first.state_dict())))
+    for a, b in zip(steps[cut:], _track(resumed, frames[cut:])):
+        np.testing.assert_array_equal(a.T_world_cam, b.T_world_cam)
+        assert a.keyframe_id == b.keyframe_id
+
 def test_a_reestimate_is_skipped_when_the_grown_mask_holds_few_matched_points():
     """odometry.refine_min_share: the first estimate has the mover masked; the mask then grows by a
     strip of 4 columns at the image border (few matched points there: the first estimate stands,
