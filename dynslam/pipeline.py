@@ -708,6 +708,7 @@ class Pipeline:
                 with _Clock(self.timer, "relocalise"):
                     self._relocalise(kf)
             if self.loops is not None:
+                self._seed_refine(step)
                 with _Clock(self.timer, "loops"):
                     result = self.loops.add_keyframe(kf, refine=self._refine)
                 self._take_loops(result)
@@ -779,6 +780,23 @@ class Pipeline:
         its own, and on a revisit the same old keyframes are candidates again and again.
         """
         return self._refine_odometry.track(self._prepared(kf_i), self._prepared(kf_j), T_i_j)
+
+    def _seed_refine(self, step) -> None:
+        """The tracker's preparation of the new keyframe into the refinement's cache, when it is
+        the one ``_prepared`` would make: the same frame and mask (the Keyframe keeps the mask it
+        was started with), no depth-to-colour offset (refinement prepares without one) and the
+        same odometry config. The loop detector hands the refinement the new keyframe's own
+        object (``LoopDetector._unpacked``), so every candidate of it then skips ~7 ms of
+        preparation at 640x480; the result is the same (a preparation depends only on those)."""
+        prepared = step.prepared
+        if (prepared is None or prepared.T_color_depth is not None or self._refine_odometry is None
+                or getattr(self.tracker, "odometry", None) is None
+                or self.tracker.odometry.cfg != self._refine_odometry.cfg
+                or getattr(self.tracker.odometry, "depth_range", None) != getattr(self._refine_odometry, "depth_range", None)
+                or prepared.method != self._refine_odometry.method
+                or prepared.index != step.new_keyframe.frame.index):
+            return
+        self._refine_cache.get(step.new_keyframe.id, lambda: prepared)
 
     def _prepared(self, kf):
         """Odometry preparation of a keyframe, from a small cache."""

@@ -421,6 +421,38 @@ def test_prepare_ahead_gives_the_trackers_own_preparation(room):
     assert not off.available
 
 
+def test_loop_refinement_takes_the_trackers_preparation_of_the_new_keyframe(room, tmp_path, monkeypatch):
+    """The tracker's preparation of a new keyframe, handed to the loop refinement's cache, equals
+    the one the refinement would make of the keyframe itself, level by level, bit for bit; a run
+    that makes its own gives byte-identical outputs."""
+    from dynslam.pipeline import Pipeline
+
+    overrides = ["mapping.enabled=false", "loops.skip_recent=2", "loops.vocabulary_keyframes=3"]
+    seeded = Pipeline._seed_refine
+    checked = []
+
+    def check(self, step):
+        seeded(self, step)
+        kf, mine = step.new_keyframe, step.prepared
+        if self._refine_cache._items.get(kf.id) is not mine:
+            return
+        fresh = self._refine_odometry.prepare(kf.frame, kf.mask)
+        assert mine.valid_fraction == fresh.valid_fraction and len(mine.levels) == len(fresh.levels)
+        for a, b in zip(mine.levels, fresh.levels):
+            for name in ("gray", "depth", "usable", "stack", "blocked"):
+                x, y = getattr(a, name), getattr(b, name)
+                assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), name
+        checked.append(kf.id)
+
+    monkeypatch.setattr(Pipeline, "_seed_refine", check)
+    _run(room, str(tmp_path / "seeded"), overrides)
+    assert len(checked) >= 5
+    monkeypatch.setattr(Pipeline, "_seed_refine", lambda self, step: None)
+    _run(room, str(tmp_path / "own"), overrides)
+    for name in ("trajectory.txt", "keyframes.txt", "loops.json"):
+        assert open(tmp_path / "seeded" / name, "rb").read() == open(tmp_path / "own" / name, "rb").read(), name
+
+
 def test_records_pack_for_checkpoints_exactly(rng):
     """The per-frame records go into checkpoints as arrays (fast to pickle) and come back equal."""
     from dynslam.pipeline import FrameResult, pack_records, unpack_records
