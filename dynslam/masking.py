@@ -83,6 +83,7 @@ behind is visible now, the object has left that place).
 from __future__ import annotations
 
 import functools
+import threading
 import time
 from dataclasses import dataclass
 
@@ -97,6 +98,15 @@ _RELEASE_SHARE = 0.9  # share of a region's pixels that must agree with every vi
 _POSES_KEPT = 1000  # camera poses remembered (to place the keyframe in the motion check)
 _PENDING = 255  # age of a moving region not yet confirmed (seen once, supported by nothing else);
 # 254, 253, ...: the same, carried that many frames without new evidence (motion_pending_frames)
+
+
+@dataclass(frozen=True)
+class _LazyTracks:
+    """The tracks of a motion-checked frame, not yet split into regions (``Masker._track_list``)."""
+
+    confirmed: np.ndarray
+    z: np.ndarray
+    T_world_cam: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -178,6 +188,198 @@ def _median(a: np.ndarray):
     return (p[k - 1] + p[k]) / 2
 
 
+# ---- the motion check's per-view comparison (compiled with numba) --------------------------------
+# One pass over the pixels per view instead of ~25 numpy passes (the 4 views cost 2.3 ms per frame
+# in numpy). The same float32 operations in the same order as the numpy formulas they replaced:
+# every result is rounded to float32 after each operation (a single +, -, *, / in float64 rounded
+# to float32 is the float32 result), thresholds are float32 as NumPy makes a Python float against
+# a float32 array; masks are bit-identical (BENCHMARKS.md).
+
+def _view_project(Q, z, z_near, exclude, movers, w, c0, c2, r, thr, valid, masked, idx, rv):
+    """Kernel of ``Masker._front_residual``: Q (3, n) = K [R | t] applied to the source points,
+    z (n,) source depth, z_near (n,) the view's near depth, exclude / movers (n,) bool or empty;
+    fills r, thr, valid, masked, idx (n,) and rv with the robust-scale sample (free pixels of
+    every other row and column, row-major). Returns (free pixels, sample size)."""
+    n = z.size
+    h = n // w
+    has_ex = exclude.size > 0
+    has_mv = movers.size > 0
+    zmin = np.float32(0.05)
+    n_free = 0
+    n_rv = 0
+    for row in range(h):
+        for col in range(w):
+            i = row * w + col
+            Z = Q[2, i]
+            t = np.float32(c2 * Z)
+            thr[i] = np.float32(c0 + np.float32(t * Z))
+            r[i] = 0.0
+            valid[i] = False
+            masked[i] = False
+            idx[i] = 0
+            if not (z[i] > 0 and Z > zmin):
+                continue
+            x = np.rint(np.float32(Q[0, i] / Z))
+            y = np.rint(np.float32(Q[1, i] / Z))
+            if not (x >= 0 and x < w and y >= 0 and y < h):
+                continue
+            j = int(y) * w + int(x)
+            d = z_near[j]
+            if not d < np.inf:
+                continue
+            valid[i] = True
+            idx[i] = j
+            m = has_ex and exclude[j]
+            masked[i] = m
+            ri = np.float32(d - Z)
+            r[i] = ri
+            if m or (has_mv and movers[i]):
+                continue
+            n_free += 1
+            if (row & 1) == 0 and (col & 1) == 0:
+                rv[n_rv] = ri
+                n_rv += 1
+    return n_free, n_rv
+
+
+def _view_fit(r, thr, valid, masked):
+    """(compared unmasked pixels, those of them whose depth agrees: |r| < thr / 2)."""
+    n_free = 0
+    n_close = 0
+    for i in range(r.size):
+        if valid[i] and not masked[i]:
+            n_free += 1
+            if abs(r[i]) < np.float32(0.5 * thr[i]):
+                n_close += 1
+    return n_free, n_close
+
+
+def _view_accumulate(r, thr, valid, masked, idx, g, g_v, has_gray, t_int, t_static,
+                     flagged, agree, score, n_still, n_cmp):
+    """One view's flags (in front by more than thr, or by half of it with an intensity change
+    above t_int > 0), verified-static pixels (depth and intensity, t_static, agree), the largest
+    r / thr and the per-pixel counts of compared / depth-agreeing views, accumulated in place."""
+    for i in range(r.size):
+        if not valid[i]:
+            continue
+        ri = r[i]
+        ti = thr[i]
+        half = np.float32(0.5 * ti)
+        near = abs(ri) < half
+        free = not masked[i]
+        hit = ri > ti
+        if has_gray:
+            dI = abs(np.float32(g[i] - g_v[idx[i]]))
+            if t_int > 0 and ri > half and dI > t_int:
+                hit = True
+            if free and near and dI < t_static:
+                agree[i] = True
+        if near:
+            n_still[i] += 1
+        n_cmp[i] += 1
+        if free:
+            if hit:
+                flagged[i] = True
+            ratio = np.float32(ri / ti)
+            if ratio > score[i]:
+                score[i] = ratio
+
+
+_VIEW_KERNELS = None
+_VIEW_LOCK = threading.Lock()
+
+
+def _view_kernels():
+    """The compiled (project, fit, accumulate) kernels: numba is imported and they are compiled
+    (or loaded from numba's on-disk cache) on first use, so importing dynslam stays fast."""
+    global _VIEW_KERNELS
+    if _VIEW_KERNELS is None:
+        with _VIEW_LOCK:
+            if _VIEW_KERNELS is None:
+                import numba
+
+                jit = numba.njit(cache=True, nogil=True)
+                _VIEW_KERNELS = (jit(_view_project), jit(_view_fit), jit(_view_accumulate))
+    return _VIEW_KERNELS
+
+
+def _splat(t, zq, a, conf_src, still_src, src, has_conf, zbuf, age, conf, still, seed):
+    """Forward splat of a track's pixels onto target pixels t: per target the nearest depth zq,
+    the youngest age a, any confident support and the fewest still frames (conf_src / still_src
+    at the source pixels src, when has_conf); seed marks the targets."""
+    for k in range(t.size):
+        j = t[k]
+        if not seed[j]:
+            seed[j] = True
+            zbuf[j] = zq[k]
+            age[j] = a[k]
+            if has_conf:
+                conf[j] = conf_src[src[k]]
+                still[j] = still_src[src[k]]
+        else:
+            if zq[k] < zbuf[j]:
+                zbuf[j] = zq[k]
+            if a[k] < age[j]:
+                age[j] = a[k]
+            if has_conf:
+                if conf_src[src[k]]:
+                    conf[j] = True
+                if still_src[src[k]] < still[j]:
+                    still[j] = still_src[src[k]]
+
+
+_SPLAT_KERNEL = None
+
+
+def _splat_kernel():
+    global _SPLAT_KERNEL
+    if _SPLAT_KERNEL is None:
+        with _VIEW_LOCK:
+            if _SPLAT_KERNEL is None:
+                import numba
+
+                _SPLAT_KERNEL = numba.njit(cache=True, nogil=True)(_splat)
+    return _SPLAT_KERNEL
+
+
+def _refit(reg, ring, zloc, depth, Y0, X0, f, tol, out):
+    """Kernel of ``Masker._to_full`` for an integer factor f: the small crop reg (uint8) at full
+    resolution in out[Y0:, X0:], where ring (the boundary band) is set decided by the
+    full-resolution depth: a pixel with depth belongs when it is within tol of the local depth
+    zloc (> 0), one without keeps the small pixel's value."""
+    h, w = reg.shape
+    for y in range(h):
+        for x in range(w):
+            inside = reg[y, x] != 0
+            if ring[y, x] != 0:
+                zl = zloc[y, x]
+                for oy in range(f):
+                    for ox in range(f):
+                        d = depth[Y0 + y * f + oy, X0 + x * f + ox]
+                        if d <= 0:
+                            out[Y0 + y * f + oy, X0 + x * f + ox] = inside
+                        else:
+                            out[Y0 + y * f + oy, X0 + x * f + ox] = zl > 0 and abs(np.float32(d - zl)) < tol
+            elif inside:
+                for oy in range(f):
+                    for ox in range(f):
+                        out[Y0 + y * f + oy, X0 + x * f + ox] = True
+
+
+_REFIT_KERNEL = None
+
+
+def _refit_kernel():
+    global _REFIT_KERNEL
+    if _REFIT_KERNEL is None:
+        with _VIEW_LOCK:
+            if _REFIT_KERNEL is None:
+                import numba
+
+                _REFIT_KERNEL = numba.njit(cache=True, nogil=True)(_refit)
+    return _REFIT_KERNEL
+
+
 def depth_edges(depth: np.ndarray, d_obj: float) -> np.ndarray:
     """Pixels whose 3x3 neighbourhood spans a depth jump (object boundaries), HxW bool.
 
@@ -249,7 +451,7 @@ class Masker:
         v, u = np.mgrid[0:self._small_shape[0], 0:self._small_shape[1]].astype(np.float32)
         c = self._small_cam
         self._rays_small = np.stack([(u - c.cx) / c.fx, (v - c.cy) / c.fy], axis=-1)
-        self._tracks: list[dict] = []
+        self._tracks: list[dict] | _LazyTracks = []
         self._dets: dict[int, tuple] = {}
         self._last_index: int | None = None
         # Motion-check state (frame order, see combine): earlier frames at the motion resolution
@@ -448,26 +650,23 @@ class Masker:
         b = (K @ T[:3, 3]).astype(np.float32)
         Q = A @ xyz
         Q += b[:, None]
-        Zr = Q[2].reshape(h, w)
-        valid = (z > 0) & (Zr > 0.05)
-        Zs = np.where(valid, Zr, np.float32(1.0)).ravel()
-        u = np.rint(Q[0] / Zs).astype(np.int32)
-        v = np.rint(Q[1] / Zs).astype(np.int32)
-        # Inside the image: as unsigned, negative coordinates are huge.
-        valid &= ((u.view(np.uint32) < w) & (v.view(np.uint32) < h)).reshape(h, w)
-        idx = v * w + u
-        idx[~valid.ravel()] = 0
-        d_meas = np.take(z_near.ravel(), idx).reshape(h, w)  # (np.take: cheaper than fancy indexing)
-        valid &= d_meas < np.inf  # no destination depth near there: nothing to compare
-        idx[~valid.ravel()] = 0
-        masked = (valid & np.take(exclude_dst.ravel(), idx).reshape(h, w)) if exclude_dst is not None \
-            else np.zeros((h, w), bool)
-        r = np.where(valid, d_meas - Zr, np.float32(0.0))
-        thr = cfg.motion_depth_threshold + cfg.motion_depth_quadratic * Zr * Zr
-        free = valid & ~masked
-        if movers_src is not None:
-            free &= ~movers_src
-        if cfg.motion_mad_factor > 0 and np.count_nonzero(free) > 100:
+        n = h * w
+        r = np.empty(n, np.float32)
+        thr = np.empty(n, np.float32)
+        valid = np.empty(n, bool)
+        masked = np.empty(n, bool)
+        idx = np.empty(n, np.int32)
+        rv = np.empty(n, np.float32)
+        none = np.zeros(0, bool)
+        # The threshold grows with the point's depth there (c + q Z^2); which pixels can be
+        # compared (in front of the camera, inside the image, a view depth nearby); which land on
+        # the view's mask; the residual; and the robust-scale sample (see _view_project).
+        n_free, n_rv = _view_kernels()[0](
+            Q, z.ravel(), z_near.ravel(), none if exclude_dst is None else exclude_dst.ravel(),
+            none if movers_src is None else movers_src.ravel(), w, np.float32(cfg.motion_depth_threshold),
+            np.float32(cfg.motion_depth_quadratic), r, thr, valid, masked, idx, rv)
+        r, thr, valid, masked = r.reshape(h, w), thr.reshape(h, w), valid.reshape(h, w), masked.reshape(h, w)
+        if cfg.motion_mad_factor > 0 and n_free > 100:
             # Residuals must stay large RELATIVE to the frame's: when the first pose estimate is
             # off, static pixels have large residuals too, and the threshold rises with them
             # (robust scale: 1.4826 x the median absolute residual, Hampel 1974; from every
@@ -475,10 +674,10 @@ class Masker:
             # movers are left out: a person covering a fifth of the image, whose residuals are
             # large by nature, raised the threshold over the rest of him (synth people s4: the
             # person was lost for 8 frames under a first pose 3 mm / 0.4 deg off).
-            rv = r[::2, ::2][free[::2, ::2]]
+            rv = rv[:n_rv]
             if rv.size > 25:
                 scale = 1.4826 * float(_median(np.abs(rv - _median(rv))))
-                thr = np.maximum(thr, cfg.motion_mad_factor * scale)
+                np.maximum(thr, np.float32(cfg.motion_mad_factor * scale), out=thr)
         return r, thr, valid, masked, idx.reshape(h, w)
 
     def _points(self, z: np.ndarray) -> np.ndarray:
@@ -581,42 +780,38 @@ class Masker:
         fit_keyframe = None
         n_cmp = np.zeros((h, w), np.uint8)
         n_still = np.zeros((h, w), np.uint8)
+        _, view_fit, view_accumulate = _view_kernels()
+        t_int = np.float32(cfg.motion_intensity_threshold)
+        t_static = np.float32(cfg.motion_static_intensity)
+        g_flat = g.ravel()
+        per_pixel = (flagged.ravel(), agree.ravel(), score.ravel(), n_still.ravel(), n_cmp.ravel())
         for z_v, g_v, mask_v, T_v_cur in views:
             r, thr, valid, masked, idx = self._front_residual(z, z_v, T_v_cur, mask_v, xyz,
                                                               movers if movers.any() else None)
-            free = valid & ~masked
             # A view is only as good as its placement. The keyframe comes with the tracker's own
             # estimate; an older view is placed through the world poses, which jump where the
             # estimate of a frame in between was off and later corrected (synth people s1, frame
             # 54: 12 cm, 3 deg). Then most static pixels of that view disagree (a bias along the
             # rays, which the robust scale does not see) and it flags the whole desk. Such a view
-            # is left out: its share of depth-agreeing pixels is far below the keyframe's.
-            half = 0.5 * thr
-            near = np.abs(r) < half
-            close = free & near
-            n_free = np.count_nonzero(free)
-            fit = np.count_nonzero(close) / n_free if n_free else 0.0
+            # is left out: its share of depth-agreeing pixels (|r| < thr / 2) is far below the
+            # keyframe's.
+            n_free, n_close = view_fit(r.ravel(), thr.ravel(), valid.ravel(), masked.ravel())
+            fit = n_close / n_free if n_free else 0.0
             if fit_keyframe is None:
                 fit_keyframe = fit
             elif fit < cfg.motion_view_fit * fit_keyframe:
                 continue
-            hit = r > thr
-            if g_v is not None:
-                dI = np.abs(g - np.take(g_v.ravel(), idx))
-                if cfg.motion_intensity_threshold > 0:
-                    hit |= (r > half) & (dI > cfg.motion_intensity_threshold)
-                # Verified static: depth AND colour agree with an earlier view that saw this place
-                # unmasked. A region does not grow over these (a person's feet touch the floor at
-                # the same depth, but the floor matches the earlier views). Agreeing with a masked
-                # place proves nothing: a mover overlapping its own old place agrees with itself.
-                agree |= close & (dI < cfg.motion_static_intensity)
-            # For releasing false detections: the depth agrees, masked places included (intensity
-            # is too strict a test across all views in fast, blurred rotations).
-            n_still += valid & near
-            n_cmp += valid
-            flagged |= hit & free
-            ratio = np.where(free, r / thr, np.float32(0.0))  # (thr > 0; np.divide(where=) costs 4x more)
-            np.maximum(score, ratio, out=score)
+            # Flags: in front of the view's surface by more than the threshold, or by half of it
+            # with a large intensity change, on places the view saw unmasked. Verified static:
+            # depth AND colour agree with an earlier view that saw this place unmasked. A region
+            # does not grow over these (a person's feet touch the floor at the same depth, but the
+            # floor matches the earlier views). Agreeing with a masked place proves nothing: a
+            # mover overlapping its own old place agrees with itself. For releasing false
+            # detections, n_still / n_cmp count the views whose depth agrees, masked places
+            # included (intensity is too strict a test across all views in fast, blurred
+            # rotations). score: the largest r / thr over the views.
+            view_accumulate(r.ravel(), thr.ravel(), valid.ravel(), masked.ravel(), idx.ravel(), g_flat,
+                            g_flat if g_v is None else g_v.ravel(), g_v is not None, t_int, t_static, *per_pixel)
         static = agree & ~flagged
         # Close the small gaps (blurred texture, depth noise) in the static surfaces: a region
         # grows over connected pixels, so it would leak through any gap into the desk behind.
@@ -743,23 +938,15 @@ class Masker:
         good &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
         u, v, zq, a = u[good], v[good], Q[good, 2].astype(np.float32), last["age"][vs[good], us[good]]
         zbuf = np.full((h, w), np.inf, np.float32)
-        vg, ug = vs[good], us[good]
         # Several old pixels may land on one new pixel: per new pixel the nearest depth, the
-        # youngest age, any confident support and the fewest still frames (one sort by target
-        # pixel and reductions over its runs: the same values as np.minimum.at etc., cheaper).
-        t = v * w + u
-        order = np.argsort(t, kind="stable")
-        ts = t[order]
-        if ts.size:
-            starts = np.flatnonzero(np.r_[True, ts[1:] != ts[:-1]])
-            tgt = ts[starts]
-            zbuf.ravel()[tgt] = np.minimum.reduceat(zq[order], starts)
-            age.ravel()[tgt] = np.minimum.reduceat(a[order], starts)
-            if "conf" in last:
-                conf = np.zeros((h, w), bool)
-                conf.ravel()[tgt] = np.maximum.reduceat(last["conf"][vg, ug][order].view(np.uint8), starts).view(bool)
-                still.ravel()[tgt] = np.minimum.reduceat(last["still"][vg, ug][order], starts)
-        seed.ravel()[t] = True
+        # youngest age, any confident support and the fewest still frames (one compiled pass;
+        # the same values as np.minimum.at etc.).
+        src = vs[good] * w + us[good]
+        has_conf = "conf" in last
+        none_b, none_u = np.zeros(0, bool), np.zeros(0, np.uint8)
+        _splat_kernel()(v * w + u, zq, a, last["conf"].ravel() if has_conf else none_b,
+                        last["still"].ravel() if has_conf else none_u, src, has_conf,
+                        zbuf.ravel(), age.ravel(), conf.ravel(), still.ravel(), seed.ravel())
         # Forward splatting leaves holes when the region comes nearer: close them.
         closed = cv2.morphologyEx(seed.view(np.uint8), cv2.MORPH_CLOSE, _disk(1)).astype(bool)
         fill = closed & ~seed
@@ -891,7 +1078,6 @@ class Masker:
         Y0, Y1, X0, X1 = int(y0 * s), min(H, int(round(y1 * s))), int(x0 * s), min(W, int(round(x1 * s)))
         size = (X1 - X0, Y1 - Y0)
         reg = region[y0:y1, x0:x1].view(np.uint8)
-        sub = _upsample(reg, size)
         # The region's local depth: normalised convolution of its valid depth (3x3 at small scale).
         zc = z[y0:y1, x0:x1]
         wgt = (reg & (zc > 0)).astype(np.float32)
@@ -905,21 +1091,11 @@ class Masker:
         tol = self.cfg.motion_refine_tolerance
         f = int(round(s))
         if f == s and size == (f * (x1 - x0), f * (y1 - y0)):
-            # An integer factor: only the f x f blocks of the band's small pixels are decided (the
-            # same pixels as below, without resizing the local depth and the band over the crop).
-            sub = sub.view(bool)
-            ys, xs = np.nonzero(ring_s)
-            if ys.size:
-                oy, ox = np.divmod(np.arange(f * f), f)
-                yy = (ys[:, None] * f + oy).ravel()
-                xx = (xs[:, None] * f + ox).ravel()
-                d = depth[Y0 + yy, X0 + xx]
-                zl = np.repeat(zloc[ys, xs], f * f)
-                hole = d <= 0
-                fits = ~hole & (zl > 0) & (np.abs(d - zl) < tol)
-                sub[yy, xx] = fits | (hole & np.repeat(reg[ys, xs].view(bool), f * f))
-            full[Y0:Y1, X0:X1] = sub
+            # An integer factor: each small pixel becomes its f x f block, decided pixel by pixel
+            # in the band only (one compiled pass; the same pixels as below).
+            _refit_kernel()(reg, ring_s, zloc, depth, Y0, X0, f, np.float32(tol), full)
             return full
+        sub = _upsample(reg, size)
         ring = _upsample(ring_s, size).view(bool)
         zl = _upsample(zloc, size)
         d = depth[Y0:Y1, X0:X1]
@@ -965,7 +1141,9 @@ class Masker:
             final = stash["final"]
             self._remember(int(frame_index), stash["z"], stash["gray"], stash["region"], stash["age"], T_world_cam,
                            stash["conf"], stash["still"])
-            self._tracks = self._new_tracks(stash["confirmed"], stash["z"], T_world_cam, True)
+            # Its tracks are only needed when a later frame is not motion-checked (_carry) or
+            # for a checkpoint: built then, from what they are made of (read only from here on).
+            self._tracks = _LazyTracks(stash["confirmed"], stash["z"], T_world_cam.copy())
             return final
         z_small = self._small(depth, nearest=True) if depth is not None else None
         out = self._carry(sem, mot, gap, T_world_cam, z_small)
@@ -1000,7 +1178,7 @@ class Masker:
         mot_small = self._small(mot.view(np.uint8), nearest=True).astype(bool)
         # 1. the earlier regions, warped into this camera
         warped_tracks = []
-        for tr in self._tracks:
+        for tr in self._track_list():
             age = tr["age"] + gap
             if age > (cfg.carry_frames if tr["confirmed"] else 2):
                 continue
@@ -1040,6 +1218,12 @@ class Masker:
         self._tracks = (kept + self._new_tracks(obs_small, z_small, T_world_cam, True)
                         + self._new_tracks(mot_small & ~mot_ok, z_small, T_world_cam, False))
         return obs | carried
+
+    def _track_list(self) -> list[dict]:
+        if isinstance(self._tracks, _LazyTracks):
+            lazy = self._tracks
+            self._tracks = self._new_tracks(lazy.confirmed, lazy.z, lazy.T_world_cam, True)
+        return self._tracks
 
     def _new_tracks(self, obs_small: np.ndarray, z_small: np.ndarray | None, T_world_cam: np.ndarray,
                     confirmed: bool) -> list[dict]:
@@ -1100,7 +1284,7 @@ class Masker:
         return {
             "last_index": -1 if self._last_index is None else int(self._last_index),
             "tracks": [{"uv": t["uv"].copy(), "z": t["z"].copy(), "T_world_cam": t["T_world_cam"].copy(),
-                        "age": int(t["age"]), "confirmed": bool(t["confirmed"])} for t in self._tracks],
+                        "age": int(t["age"]), "confirmed": bool(t["confirmed"])} for t in self._track_list()],
             "history": [{k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in e.items()}
                         for e in self._history.values()],
             "poses": {int(k): v.copy() for k, v in self._poses.items()},
