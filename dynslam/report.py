@@ -55,6 +55,11 @@ def write_report(pipeline, summary: dict, metrics: dict | None) -> None:
             f"{a['pairs']} pairs) |",
             f"| RPE, 1 frame | {r['trans_rmse']:.4f} m, {r['rot_rmse_deg']:.3f} deg |",
         ]
+    elif pipeline.seq.groundtruth is not None:
+        # The sequence has ground truth, so a reader looks for the ATE: say why there is none.
+        why = next((w[len("no metrics: "):] for w in pipeline.warnings if w.startswith("no metrics: ")),
+                   "fewer than 3 frames have a pose")
+        lines.append(f"| ATE, RPE | not computed: {why} |")
     if summary.get("map"):
         stats = summary["map"]
         lines.append("| map | " + ", ".join(f"{k} {v}" for k, v in stats.items()) + " |")

@@ -26,7 +26,7 @@ def test_foreign_folder_is_refused_and_overwrite_keeps_foreign_files(tmp_path):
 
 
 def test_earlier_run_needs_resume_or_overwrite(tmp_path):
-    write_marker(str(tmp_path), "complete", frames=3)
+    write_marker(str(tmp_path), "interrupted", frames=3)
     assert is_run_folder(str(tmp_path))
     assert read_marker(str(tmp_path))["frames"] == 3
     with pytest.raises(OutputError, match="--resume"):
@@ -34,6 +34,32 @@ def test_earlier_run_needs_resume_or_overwrite(tmp_path):
     prepare_run_folder(str(tmp_path), resume=True)  # allowed: continues it
     prepare_run_folder(str(tmp_path), overwrite=True)
     assert not is_run_folder(str(tmp_path))
+
+
+def test_complete_run_has_nothing_to_resume(tmp_path):
+    write_marker(str(tmp_path), "complete", frames=3)
+    with pytest.raises(OutputError) as err:
+        prepare_run_folder(str(tmp_path), resume=True)
+    text = str(err.value)
+    assert "\n" not in text and str(tmp_path) in text and "complete, nothing to resume" in text
+    assert "--overwrite" in text
+    assert is_run_folder(str(tmp_path))  # refused before anything was touched
+
+
+def test_input_sequence_folder_is_never_the_output(tmp_path):
+    seq = tmp_path / "seq"
+    (seq / "masks").mkdir(parents=True)
+    (seq / "masks" / "0001.png").write_bytes(b"truth")
+    (seq / "rgb.txt").write_text("1.0 rgb/0001.png\n")
+    for kwargs in ({}, {"overwrite": True}):
+        with pytest.raises(OutputError) as err:
+            prepare_run_folder(str(seq), input_folder=str(seq), **kwargs)
+        assert "\n" not in str(err.value) and str(seq) in str(err.value) and "input sequence folder" in str(err.value)
+    with pytest.raises(OutputError, match="input sequence folder"):  # the same folder by another path
+        prepare_run_folder(str(seq / ".." / "seq"), input_folder=str(seq), overwrite=True)
+    assert (seq / "masks" / "0001.png").read_bytes() == b"truth"
+    prepare_run_folder(str(seq / "run"), input_folder=str(seq))  # a subfolder is fine
+    assert (seq / "run").is_dir()
 
 
 def test_resume_needs_a_run(tmp_path):

@@ -9,6 +9,7 @@ that need them, so `dynslam --help` starts fast.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import os
 import sys
@@ -41,25 +42,80 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _Terminate:
+    """SIGTERM (kill, timeout, a job scheduler, docker stop) is taken as Ctrl-C: a run stops after
+    the frame in progress, checkpointed and marked interrupted, so --resume continues it (the
+    default action would end the process at once, with the run folder still marked running).
+
+    The handler passes the signal on to the SIGINT handler in place (a run's handler defers it to
+    the next frame boundary; Python's default raises KeyboardInterrupt). Where SIGINT is ignored
+    (a background job) there is no handler to defer it, and an exception in the middle of a frame
+    could checkpoint a half-updated state: the default action is taken then (the process ends,
+    the last checkpoint stays valid). Installed only in the main thread and only over the
+    default SIGTERM action.
+    """
+
+    def __init__(self):
+        self.received = False
+        self._previous = None
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
+            self._previous = signal.signal(signal.SIGTERM, self._handler)
+        return self
+
+    def _handler(self, signum, frame):
+        import signal
+
+        handler = signal.getsignal(signal.SIGINT)
+        if not callable(handler):
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGTERM)
+            return
+        self.received = True
+        handler(signal.SIGINT, frame)
+
+    def __exit__(self, *exc):
+        import signal
+
+        if self._previous is not None:
+            signal.signal(signal.SIGTERM, self._previous)
+            self._previous = None
+        return False
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    try:
-        return int(args.func(args) or 0)
-    except DynSlamError as exc:
-        print(f"dynslam: error: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("dynslam: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:
-        # Output piped into a closed reader (e.g. `| head`): not an error of ours.
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
-        return 0
+    with _Terminate() as terminate:
+        try:
+            return int(args.func(args) or 0)
+        except DynSlamError as exc:
+            print(f"dynslam: error: {exc}", file=sys.stderr)
+            return 1
+        except KeyboardInterrupt:
+            print("dynslam: terminated" if terminate.received else "dynslam: interrupted", file=sys.stderr)
+            return 143 if terminate.received else 130
+        except BrokenPipeError:
+            # Output piped into a closed reader (e.g. `| head`): not an error of ours.
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            return 0
+        except OSError as exc:
+            if exc.filename is None and exc.errno in _STDOUT_ERRNOS:  # printing failed, not a file of ours
+                print(f"dynslam: error: cannot write the output ({exc.strerror})", file=sys.stderr)
+                return 1
+            raise
+
+
+# Errors of print() itself (stdout on a full disk, a vanished terminal), as opposed to a file's.
+_STDOUT_ERRNOS = {errno.ENOSPC, errno.EIO, errno.EDQUOT, errno.EFBIG}
 
 
 if __name__ == "__main__":  # pragma: no cover

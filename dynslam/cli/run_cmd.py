@@ -42,6 +42,8 @@ def run(args) -> int:
 
     if args.max_frames is not None and args.max_frames < 1:
         raise ConfigError(f"--max-frames {args.max_frames}: expected a positive number of frames")
+    if args.resume and args.max_frames is not None:
+        _check_resume_frames(args.out, args.max_frames)
     setup_logging(args.quiet)
     cfg = load_config(args.config, args.overrides)
     summary = run_sequence(args.sequence, args.out, cfg, max_frames=args.max_frames, save_masks=args.save_masks,
@@ -49,4 +51,29 @@ def run(args) -> int:
                            progress=not args.quiet and sys.stderr.isatty())
     if not args.quiet:
         print_summary(args.out, summary)
+    if summary["frames"] and not summary["processed"]:
+        # Every frame was skipped (bad files; see the warnings in report.md): the run folder holds
+        # an empty trajectory, which must not pass for a result.
+        from dynslam.errors import InputError
+
+        first = summary["warnings"][0] if summary["warnings"] else "see report.md"
+        raise InputError(args.sequence, f"no frame could be used, all {summary['frames']} were skipped "
+                                        f"(first: {first})")
     return 0
+
+
+def _check_resume_frames(out: str, max_frames: int) -> None:
+    """--resume --max-frames N below the frames an interrupted run has done would 'complete' it
+    at the frames already done, not at N: refuse that instead."""
+    import os
+
+    from dynslam.errors import ConfigError
+    from dynslam.io.run_folder import is_run_folder, read_marker
+
+    if not is_run_folder(os.path.abspath(out)):
+        return  # prepare_run_folder says why there is nothing to resume
+    marker = read_marker(os.path.abspath(out))
+    done = marker.get("next_frame") if marker.get("status") == "interrupted" else None
+    if isinstance(done, int) and max_frames < done:
+        raise ConfigError(f"--max-frames {max_frames}: the run in {out} has already processed {done} frames "
+                          f"(expected at least {done}; it was started for {marker.get('frames', '?')})")

@@ -38,22 +38,31 @@ def read_marker(path: str) -> dict:
         raise OutputError(f"{os.path.join(path, MARKER)}: unreadable run marker ({exc})") from None
 
 
-def prepare_run_folder(path: str, overwrite: bool = False, resume: bool = False) -> None:
+def prepare_run_folder(path: str, overwrite: bool = False, resume: bool = False,
+                       input_folder: str | None = None) -> None:
     """Make ``path`` ready for a run, or refuse with a one-line reason.
 
     - missing or empty folder: created;
-    - a dynslam run folder: resume continues it, overwrite clears the run's own outputs,
-      otherwise refuse (the earlier run's results are not to be lost by accident);
+    - a dynslam run folder: resume continues it (unless it is complete), overwrite clears the
+      run's own outputs, otherwise refuse (the earlier run's results are not to be lost by accident);
     - any other non-empty folder: refuse unless overwrite (and then only dynslam's files are
-      replaced; other files are left alone).
+      replaced; other files are left alone);
+    - the input sequence's own folder (``input_folder``): always refused, as overwriting would
+      replace or delete the sequence's files of the same names (a generated sequence's masks/).
     """
     path = os.path.abspath(path)
     if os.path.exists(path) and not os.path.isdir(path):
         raise OutputError(f"{path}: exists and is not a folder (expected an output folder)")
+    if input_folder is not None and os.path.isdir(path) and os.path.samefile(path, input_folder):
+        raise OutputError(f"{path}: is the input sequence folder (expected a separate output folder, "
+                          "e.g. a subfolder of it)")
     if os.path.isdir(path) and os.listdir(path):
         if resume:
             if not is_run_folder(path):
                 raise OutputError(f"{path}: nothing to resume (no {MARKER}; expected a folder written by dynslam run)")
+            if read_marker(path).get("status") == "complete":
+                raise OutputError(f"{path}: the run there is complete, nothing to resume (use --overwrite to "
+                                  "run it again, or another --out)")
             return
         if not overwrite:
             if is_run_folder(path):

@@ -613,7 +613,8 @@ class TumSequence:
             raise
         frame = RGBDFrame(r.index, r.timestamp, rgb, depth, rgb_path, depth_path, r.depth_timestamp)
         if not allow_empty_depth and not depth.any():  # depth is never negative
-            exc = BadFrameError(depth_path, "depth image has no valid reading (all zeros)", kind="empty_depth",
+            what = "all zeros" if depth_range is None else f"all zeros or outside {depth_range[0]:g}..{depth_range[1]:g} m"
+            exc = BadFrameError(depth_path, f"depth image has no valid reading ({what})", kind="empty_depth",
                                 index=r.index)
             exc.frame = frame  # the caller may still use it (e.g. as a tracking-loss frame)
             raise exc
@@ -705,8 +706,14 @@ class SequenceCheck:
         return text
 
 
+def _no_usable_frame(first: BadFrameError, count: int, how: str) -> None:
+    """Raise the InputError of a sequence none of whose frames can be used, named by its first bad file."""
+    every = "it is the only frame" if count == 1 else f"all {count} {how} frames are unusable"
+    raise InputError(first.path, f"{first.reason} ({every}: the sequence has no frame to run on)")
+
+
 def validate_sequence(seq: TumSequence | str, check_images: bool | str = "first", on_bad_frame: str = "report",
-                      max_gap: float = 0.1) -> SequenceCheck:
+                      max_gap: float = 0.1, depth_range: tuple[float, float] | None = None) -> SequenceCheck:
     """Check a sequence before a run, so that a bad input fails in a second, not after an hour.
 
     Always (cheap, no image decoding): the list files parse (done when the sequence opens), every
@@ -714,8 +721,11 @@ def validate_sequence(seq: TumSequence | str, check_images: bool | str = "first"
     check_images: False = no decoding; "first" (default) = decode the first frame whose files
     exist and check its sizes against each other and the camera; "all" = decode every frame.
     on_bad_frame: "report" (or "skip") collects per-frame problems in the result; "stop" raises
-    the first one. Raises InputError for problems of the whole sequence, including images whose
-    size is not the camera's (every frame would fail).
+    the first one. depth_range (min, max metres): depth readings outside it do not count as
+    readings (a run uses input.min_depth/max_depth). Raises InputError for problems of the whole
+    sequence: images whose size is not the camera's (every frame would fail), and a sequence
+    with no usable frame (every listed file missing, or, when the first frame is bad, every frame
+    of a sample spread over the sequence bad too: a run would skip or lose every frame).
     """
     if check_images not in (False, None, "first", "all"):
         raise ValueError(f"check_images must be False, 'first' or 'all', got {check_images!r}")
@@ -738,6 +748,9 @@ def validate_sequence(seq: TumSequence | str, check_images: bool | str = "first"
                 found(BadFrameError(path, f"image file not found (listed in {listed})", kind="missing", index=r.index))
                 break
 
+    if len(bad) == len(seq):
+        _no_usable_frame(bad[0], len(seq), "listed")
+
     # 2. Decode the first frame (or all): sizes against each other and the camera. Colour
     #    images of another size than the camera's mean a wrong calibration, not a bad frame.
     decoded = 0
@@ -754,14 +767,30 @@ def validate_sequence(seq: TumSequence | str, check_images: bool | str = "first"
                 raise InputError(path, f"colour image is {_shape_text(shape)}, but the camera "
                                        f"({seq.intrinsics_source}) is {_shape_text(seq.shape)}: the calibration "
                                        "does not fit this sequence (add a camera.yaml or choose input.camera)")
-        if check_images == "first":
-            indices = indices[:1]
-        for i in indices:
+        usable = 0
+        for i in indices[:1] if check_images == "first" else indices:
             try:
-                seq.frame(i)
+                seq.frame(i, depth_range=depth_range)
+                usable += 1
             except BadFrameError as exc:
                 found(exc)
             decoded += 1
+        if check_images == "first" and indices and not usable:
+            # The first frame is bad: one bad frame, or all of them (depth saved as 8-bit, the
+            # wrong depth factor, no depth at all)? A sample spread over the rest tells, so that a
+            # run does not skip or lose every frame and call it complete.
+            rest = indices[1:]
+            sample = [rest[round(k * (len(rest) - 1) / 7)] for k in range(8)] if len(rest) > 8 else rest
+            for i in dict.fromkeys(sample):
+                decoded += 1
+                try:
+                    seq.frame(i, depth_range=depth_range)
+                    usable += 1
+                    break
+                except BadFrameError as exc:
+                    found(exc)
+        if indices and not usable:
+            _no_usable_frame(bad[indices[0]], decoded, "checked")
 
     # 3. Ground truth parses and overlaps the frames.
     warnings = []
