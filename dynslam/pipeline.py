@@ -1127,14 +1127,16 @@ def run_sequence(sequence_path: str, out_dir: str, cfg: DynSlamConfig, max_frame
 
     seq = open_sequence(sequence_path, cfg)
     # Fail in a second, not after an hour: list files, files present, first frame's sizes, ground truth.
-    check = validate_sequence(seq, check_images="first", on_bad_frame=cfg.input.on_bad_frame)
-    prepare_run_folder(out_dir, overwrite=overwrite, resume=resume)
+    check = validate_sequence(seq, check_images="first", on_bad_frame=cfg.input.on_bad_frame,
+                              depth_range=(cfg.input.min_depth, cfg.input.max_depth))
+    prepare_run_folder(out_dir, overwrite=overwrite, resume=resume, input_folder=seq.folder)
     for text in check.warnings:
         log.warning(text)
     if check.bad_frames:
         log.warning(f"{len(check.bad_frames)} frame(s) have missing or unreadable files and will be skipped "
                     f"(first: {check.bad_frames[0]})")
     pipeline = Pipeline(cfg, seq, out_dir, save_masks=save_masks, progress=progress)
+    pipeline.warnings.extend(check.warnings)  # also in report.md and run.json, not on stderr only
     if resume:
         pipeline.resume()
     return pipeline.run(max_frames=max_frames)
