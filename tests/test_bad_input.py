@@ -467,3 +467,194 @@ def test_damaged_png_is_reported_without_decoder_noise(seq_dir, capfd, damage):
     expected = {"truncated": "past the end of the file", "crc": "CRC mismatch", "no_iend": "without the IEND"}
     check_message(exc, path, "corrupt or truncated colour image", expected[damage])
     assert capfd.readouterr().err == ""
+
+
+# ---- a sequence none of whose frames can be used -------------------------------------------
+
+def _cli(*args, timeout=120):
+    proc = subprocess.run([sys.executable, "-m", "dynslam", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout)
+    lines = proc.stderr.strip().splitlines()
+    return proc.returncode, lines, proc
+
+
+def _one_line_error(lines, proc, *words):
+    assert len(lines) == 1 and lines[0].startswith("dynslam: error: "), proc.stderr
+    assert "Traceback" not in proc.stderr
+    for word in words:
+        assert str(word) in lines[0], lines[0]
+
+
+@pytest.mark.parametrize("damage, expected", [
+    ("depth_8bit", "depth image is uint8, expected single-channel 16-bit"),
+    ("colour_16bit", "colour image is uint16, expected 8-bit"),
+    ("depth_zero", "depth image has no valid reading (all zeros"),
+    ("depth_saturated", "outside 0.1..6 m"),
+])
+def test_no_usable_frame_in_the_whole_sequence_is_an_error(tmp_path, damage, expected):
+    """Every frame bad in the same way (depth saved as a picture, no depth at all) is a problem of
+    the sequence: a run would skip or lose every frame and still say 'complete'."""
+    import cv2
+
+    folder, _, _ = make_sequence(tmp_path / "seq", n=12, size=(H, W))
+    for i in range(12):
+        if damage == "colour_16bit":
+            cv2.imwrite(str(image_path(folder, "rgb", i)), np.full((H, W, 3), 1000, np.uint16))
+        else:
+            value = {"depth_8bit": 50, "depth_zero": 0, "depth_saturated": 65535}[damage]
+            cv2.imwrite(str(image_path(folder, "depth", i)),
+                        np.full((H, W), value, np.uint8 if damage == "depth_8bit" else np.uint16))
+    kind = "rgb" if damage == "colour_16bit" else "depth"
+    with pytest.raises(InputError) as err:
+        validate_sequence(str(folder), depth_range=(0.1, 6.0))
+    assert not isinstance(err.value, BadFrameError)
+    check_message(err.value, image_path(folder, kind, 0), expected, "all 9 checked frames are unusable",
+                  "no frame to run on")
+    code, lines, proc = _cli("run", folder, "--out", tmp_path / "run", "--quiet")
+    assert code == 1
+    _one_line_error(lines, proc, image_path(folder, kind, 0), expected, "no frame to run on")
+    assert not (tmp_path / "run").exists()  # refused before the run folder was made
+
+
+def test_bad_first_frame_alone_is_skipped_not_fatal(tmp_path):
+    import cv2
+
+    folder, _, _ = make_sequence(tmp_path / "seq", n=12, size=(H, W))
+    for i in range(11):  # only the last frame is good: the sample spread over the rest reaches it
+        cv2.imwrite(str(image_path(folder, "depth", i)), np.full((H, W), 50, np.uint8))
+    check = validate_sequence(str(folder))
+    assert check.bad_indices[0] == 0 and 11 not in check.bad_indices
+    assert check.images_checked == 9  # the first frame and the 8 spread over the rest
+
+
+def test_every_listed_image_missing_is_an_error(tmp_path):
+    folder, _, _ = make_sequence(tmp_path / "seq", n=4, size=(H, W))
+    os.rename(folder / "rgb", folder / "color")  # the images are in other folders than listed
+    with pytest.raises(InputError) as err:
+        validate_sequence(str(folder), check_images=False)
+    check_message(err.value, image_path(folder, "rgb", 0), "image file not found", "listed in rgb.txt line 3",
+                  "all 4 listed frames are unusable")
+
+
+def test_run_that_skips_every_frame_it_processes_fails(tmp_path):
+    import cv2
+
+    folder, _, _ = make_sequence(tmp_path / "seq", n=4, size=(H, W))
+    for i in range(3):
+        cv2.imwrite(str(image_path(folder, "depth", i)), np.full((H, W), 50, np.uint8))
+    code, lines, proc = _cli("run", folder, "--out", tmp_path / "run", "--max-frames", 3, "--quiet")
+    assert code == 1
+    _one_line_error(lines, proc, folder, "no frame could be used, all 3 were skipped",
+                    image_path(folder, "depth", 0), "expected single-channel 16-bit")
+
+
+# ---- the run folder on the command line ------------------------------------------------------
+
+def test_run_into_the_sequence_folder_is_refused_even_with_overwrite(tmp_path):
+    folder, _, _ = make_sequence(tmp_path / "seq", n=4, size=(H, W))
+    (folder / "masks").mkdir()
+    (folder / "masks" / "truth.png").write_bytes(b"the sequence's true masks")
+    for extra in ([], ["--overwrite"], ["--overwrite", "--save-masks"]):
+        code, lines, proc = _cli("run", folder, "--out", folder, "--quiet", *extra)
+        assert code == 1
+        _one_line_error(lines, proc, folder, "is the input sequence folder")
+    assert (folder / "masks" / "truth.png").read_bytes() == b"the sequence's true masks"
+    assert not (folder / "run.json").exists()
+
+
+def test_resume_with_fewer_frames_than_already_done_is_refused(tmp_path):
+    from dynslam.io.run_folder import write_marker
+
+    folder, _, _ = make_sequence(tmp_path / "seq", n=4, size=(H, W))
+    out = tmp_path / "run"
+    out.mkdir()
+    write_marker(str(out), "interrupted", frames=4, next_frame=3)
+    code, lines, proc = _cli("run", folder, "--out", out, "--resume", "--max-frames", 2, "--quiet")
+    assert code == 1
+    _one_line_error(lines, proc, "--max-frames 2", out, "already processed 3 frames", "expected at least 3")
+    write_marker(str(out), "complete", frames=4, next_frame=4)
+    code, lines, proc = _cli("run", folder, "--out", out, "--resume", "--quiet")
+    assert code == 1
+    _one_line_error(lines, proc, out, "complete, nothing to resume")
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_output_that_cannot_be_written_is_one_line(tmp_path):
+    from dynslam.io.tum import write_trajectory
+    from dynslam.types import Trajectory
+
+    traj = Trajectory(np.arange(5.0), np.tile(np.eye(4), (5, 1, 1)), "t")
+    traj.poses[:, 0, 3] = np.arange(5.0) ** 2
+    traj.poses[:, 1, 3] = np.arange(5.0)
+    write_trajectory(str(tmp_path / "t.txt"), traj)
+    with open("/dev/full", "w") as full:
+        proc = subprocess.run([sys.executable, "-m", "dynslam", "eval", "ate", str(tmp_path / "t.txt"),
+                               str(tmp_path / "t.txt")], stdout=full, stderr=subprocess.PIPE, text=True, timeout=60)
+    assert proc.returncode == 1
+    _one_line_error(proc.stderr.strip().splitlines(), proc, "cannot write the output", "No space left")
+
+
+# ---- interruptions and reports of a real (tiny) run ----------------------------------------
+
+@pytest.fixture(scope="module")
+def tiny_room(tmp_path_factory):
+    from dynslam.synth import generate_room
+
+    out = tmp_path_factory.mktemp("seq") / "room"
+    generate_room(str(out), frames=24, loop=True, movers=1, seed=5, scale=0.25)
+    return out
+
+
+RUN_FAST = ["--set", "mapping.enabled=false", "--set", "run.threads=1", "--set", "run.checkpoint_every=5", "--quiet"]
+
+
+def test_sigterm_stops_a_run_like_ctrl_c_and_it_resumes_to_the_same_trajectory(tiny_room, tmp_path, monkeypatch):
+    import json
+    import signal
+
+    from dynslam.cli import main
+    from dynslam.pipeline import Pipeline
+
+    full, part = tmp_path / "full", tmp_path / "part"
+    assert main(["run", str(tiny_room), "--out", str(full), *RUN_FAST]) == 0
+    original = Pipeline._process
+
+    def terminated(self, frame, semantic):
+        if frame.index == 12:
+            os.kill(os.getpid(), signal.SIGTERM)  # delivered while this frame is being processed
+        return original(self, frame, semantic)
+
+    monkeypatch.setattr(Pipeline, "_process", terminated)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # what a terminal gives
+    try:
+        assert main(["run", str(tiny_room), "--out", str(part), *RUN_FAST]) == 143
+        assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # handler restored
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    monkeypatch.setattr(Pipeline, "_process", original)
+    marker = json.load(open(part / "run.json"))
+    assert marker["status"] == "interrupted" and marker["next_frame"] == 13  # the frame in progress finished
+    assert len(read_trajectory(str(part / "trajectory.txt"))) == 13
+    assert main(["run", str(tiny_room), "--out", str(part), "--resume", *RUN_FAST]) == 0
+    a, b = read_trajectory(str(full / "trajectory.txt")), read_trajectory(str(part / "trajectory.txt"))
+    assert len(a) == len(b) == 24 and np.array_equal(a.timestamps, b.timestamps)
+    np.testing.assert_allclose(b.poses, a.poses, atol=1e-9, rtol=0)
+
+
+def test_report_says_why_there_is_no_ate(tiny_room, tmp_path):
+    import json
+    import shutil
+
+    from dynslam.cli import main
+
+    seq = tmp_path / "room"
+    shutil.copytree(tiny_room, seq)
+    rows = [line.split() for line in open(seq / "groundtruth.txt") if not line.startswith("#")]
+    (seq / "groundtruth.txt").write_text("".join(f"{float(r[0]) - 100:.6f} {' '.join(r[1:])}\n" for r in rows))
+    assert main(["run", str(seq), "--out", str(tmp_path / "run"), *RUN_FAST]) == 0
+    assert not (tmp_path / "run" / "metrics.json").exists()
+    report = (tmp_path / "run" / "report.md").read_text()
+    assert "| ATE, RPE | not computed: no matching timestamps" in report
+    warnings = json.load(open(tmp_path / "run" / "run.json"))["summary"]["warnings"]
+    assert any("groundtruth.txt: no frame lies within the ground truth" in w for w in warnings)
+    assert "no frame lies within the ground truth" in report
