@@ -1093,7 +1093,10 @@ class Masker:
         if f == s and size == (f * (x1 - x0), f * (y1 - y0)):
             # An integer factor: each small pixel becomes its f x f block, decided pixel by pixel
             # in the band only (one compiled pass; the same pixels as below).
-            _refit_kernel()(reg, ring_s, zloc, depth, Y0, X0, f, np.float32(tol), full)
+            # (contiguous arguments: one compiled version of the kernel, not one per layout; a
+            # second one compiled mid-run cost a pipeline run ~4 ms per frame)
+            _refit_kernel()(np.ascontiguousarray(reg), ring_s, zloc, np.ascontiguousarray(depth, np.float32),
+                            Y0, X0, f, np.float32(tol), full)
             return full
         sub = _upsample(reg, size)
         ring = _upsample(ring_s, size).view(bool)
