@@ -491,3 +491,24 @@ def test_warm_start_converges_to_the_same_pose_in_fewer_iterations(warm_levels):
     far = odo.track(pref, grown_cur, T_init=guess @ se3_exp(np.array([0, 0, 0, 0.8, 0, 0])),
                     T_start=first.T_ref_cur)
     assert not far.ok and "implausible" in far.reason
+
+
+def test_clean_depth_equals_the_reference_mask_bit_for_bit():
+    """_clean_depth (cv2.inRange + copyTo) gives the bits of np.where(isfinite & in range, d, 0):
+    NaN, +-inf, -0.0, the range ends and the floats next to them, negative and huge depths."""
+    from dynslam.odometry import _clean_depth
+
+    rng = np.random.default_rng(5)
+    lo, hi = 0.1, 6.0
+    d = rng.normal(2.0, 3.0, (61, 83)).astype(np.float32)
+    d[::7, ::5], d[::11, ::3], d[::13, ::2] = np.nan, np.inf, -np.inf
+    ends = [lo, hi, np.nextafter(np.float32(lo), np.float32(0)), np.nextafter(np.float32(hi), np.float32(9)),
+            np.nextafter(np.float32(lo), np.float32(9)), np.nextafter(np.float32(hi), np.float32(0)), -0.0, 0.0,
+            1e-30, 3e38, -5.0]
+    d[5, :len(ends)] = ends
+    for depth, r in ((d, (lo, hi)), (d.astype(np.float64), (lo, hi)), (np.abs(d), (0.5, 4.0)), (d[::2, ::3], (lo, hi))):
+        x = np.asarray(depth, dtype=np.float32)
+        ref = np.where(np.isfinite(x) & (x >= r[0]) & (x <= r[1]), x, np.float32(0.0))
+        out = _clean_depth(depth, r)
+        assert out.dtype == np.float32 and out.shape == x.shape and out.tobytes() == ref.tobytes()
+        assert out is not depth
