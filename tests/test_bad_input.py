@@ -658,3 +658,30 @@ def test_report_says_why_there_is_no_ate(tiny_room, tmp_path):
     warnings = json.load(open(tmp_path / "run" / "run.json"))["summary"]["warnings"]
     assert any("groundtruth.txt: no frame lies within the ground truth" in w for w in warnings)
     assert "no frame lies within the ground truth" in report
+
+
+# ---- synth: the source sequence is never the output ------------------------------------------
+
+def test_synth_never_writes_into_its_source_sequence(tmp_path):
+    import cv2
+
+    folder, _, _ = make_sequence(tmp_path / "seq", n=4, size=(H, W))
+    (folder / "groundtruth.txt").write_text("".join(f"{999.9 + 0.1 * k:.6f} 0 0 0 0 0 0 1\n" for k in range(5)))
+    cutout = np.zeros((40, 20, 4), np.uint8)
+    cutout[..., 3] = 255
+    cv2.imwrite(str(tmp_path / "person.png"), cutout)
+    before = {p: p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+    for args in (["people", folder, folder, "--cutout", tmp_path / "person.png"],
+                 ["damage", folder, tmp_path / "seq" / ".." / "seq", "--start", 1]):
+        code, lines, proc = _cli("synth", *args, "--overwrite")
+        assert code == 1
+        _one_line_error(lines, proc, "is the source sequence folder", "expected a new output folder")
+    assert {p: p.read_bytes() for p in folder.rglob("*") if p.is_file()} == before
+
+
+def test_synth_people_missing_cutout_is_one_line_without_decoder_noise(tmp_path):
+    folder, _, _ = make_sequence(tmp_path / "seq", n=4, size=(H, W))
+    (folder / "groundtruth.txt").write_text("".join(f"{999.9 + 0.1 * k:.6f} 0 0 0 0 0 0 1\n" for k in range(5)))
+    code, lines, proc = _cli("synth", "people", folder, tmp_path / "out", "--cutout", tmp_path / "nobody.png")
+    assert code == 1
+    _one_line_error(lines, proc, tmp_path / "nobody.png", "missing or unreadable cut-out", "expected an RGBA PNG")

@@ -35,9 +35,7 @@ def damage_sequence(src, out_dir, start: int, length: int = 30, overwrite: bool 
     if not 0 <= start < n:
         raise DynSlamError(f"synth damage: start {start} is outside the sequence {seq.folder} (frames 0..{n - 1})")
     end = min(start + length, n)
-    out_dir = prepare_output(out_dir, overwrite)
-    if os.path.abspath(out_dir) == os.path.abspath(seq.folder):
-        raise DynSlamError(f"synth damage: output {out_dir} is the source folder (expected a new folder)")
+    out_dir = prepare_output(out_dir, overwrite, source=seq.folder)
     writer = SequenceWriter(out_dir, seq.intrinsics, with_masks=seq.has_true_masks)
     h, w = seq.shape
     black = np.zeros((h, w, 3), np.uint8)

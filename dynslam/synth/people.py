@@ -46,7 +46,10 @@ def load_cutout(path: str) -> np.ndarray:
     """A person cut-out as HxWx4 float32: RGB in 0..255 and alpha in 0..1."""
     import cv2
 
-    img = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
+    try:  # read, then decode: cv2.imread prints its own warning for a missing file
+        img = cv2.imdecode(np.fromfile(os.fspath(path), dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    except (OSError, cv2.error):
+        img = None
     if img is None:
         raise InputError(path, "missing or unreadable cut-out (expected an RGBA PNG, alpha 255 = person)")
     if img.ndim != 3 or img.shape[2] != 4:
@@ -452,9 +455,10 @@ def insert_people(src, out_dir, people: int = 1, seed: int = 0, cutouts: list[st
         raise InputError(gt_path, "missing: synth people needs the ground-truth camera poses")
     poses, valid = at
     images = [load_cutout(p) for p in cutouts]
+    # Before the path search (seconds to minutes), so a wrong OUT is told at once.
+    out_dir = prepare_output(out_dir, overwrite, source=seq.folder)
     sensor = sensor or SensorModel()
     plan, report = plan_people(seq, people, seed, images, poses, valid, floor_z, **(plan_options or {}))
-    out_dir = prepare_output(out_dir, overwrite)
     cam = seq.intrinsics
     writer = SequenceWriter(out_dir, cam, with_masks=True)
     rays = _pixel_rays(cam)

@@ -17,12 +17,17 @@ from dynslam.io.tum import write_associations, write_camera_yaml, write_file_lis
 from dynslam.types import CameraIntrinsics, Trajectory
 
 
-def prepare_output(out_dir, overwrite: bool = False) -> str:
-    """Create ``out_dir`` (must be new or empty unless ``overwrite``) and return it as str."""
+def prepare_output(out_dir, overwrite: bool = False, source: str | None = None) -> str:
+    """Create ``out_dir`` (must be new or empty unless ``overwrite``) and return it as str.
+
+    ``source``: the folder the sequence is made from, which is never the output (overwrite
+    would replace its frames with the edited ones)."""
     out_dir = os.fspath(out_dir)
     if os.path.exists(out_dir):
         if not os.path.isdir(out_dir):
             raise OutputError(f"{out_dir}: exists and is not a folder (expected a new output folder)")
+        if source is not None and os.path.samefile(out_dir, source):
+            raise OutputError(f"{out_dir}: is the source sequence folder (expected a new output folder)")
         if os.listdir(out_dir) and not overwrite:
             raise OutputError(f"{out_dir}: folder is not empty (choose a new folder, or overwrite)")
     try:
