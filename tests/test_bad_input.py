@@ -130,6 +130,16 @@ def test_no_pairs_within_the_association_tolerance(tmp_path):
     check_message(err.value, folder / "rgb.txt", "no rgb/depth pairs within 0.02 s", "depth.txt spans")
 
 
+def test_colour_images_without_depth_are_counted_in_a_warning(tmp_path):
+    folder, _, depth = make_sequence(tmp_path / "seq", n=6)
+    write_file_list(str(folder / "depth.txt"), depth[:4], "depth maps")  # the last 2 colour images pair nothing
+    seq = TumSequence(str(folder))
+    assert len(seq) == 4 and seq.unpaired_rgb == 2
+    check = validate_sequence(seq, check_images=False, on_bad_frame="report")
+    assert check.warnings == (f"{folder / 'rgb.txt'}: 2 of 6 colour images have no depth image within 0.02 s "
+                              "and are not used",)
+
+
 def test_malformed_associations_file(seq_dir):
     path = seq_dir / "associations.txt"
     path.write_text("1000.0 rgb/a.png 1000.0\n")

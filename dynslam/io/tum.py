@@ -551,6 +551,8 @@ class TumSequence:
                 raise InputError(folder, f"depth factor {depth_factor!r}: expected a positive number")
             cam = replace(cam, depth_factor=float(depth_factor))
         self.intrinsics: CameraIntrinsics = cam
+        self.max_difference = max_difference
+        self.unpaired_rgb = 0  # colour images of rgb.txt that no depth image pairs with (set by _associate)
         self.records: list[FrameRecord] = self._associate(max_difference, offset, use_associations)
         self._groundtruth: Trajectory | None | bool = False  # False = not read yet
 
@@ -573,6 +575,7 @@ class TumSequence:
             raise InputError(rgb_path, f"no rgb/depth pairs within {max_difference} s of each other "
                                        f"(rgb.txt spans {span(rgb)}, depth.txt spans {span(depth)}"
                                        f"{f', offset {offset} s' if offset else ''})")
+        self.unpaired_rgb = len(rgb) - len(pairs)
         return [FrameRecord(k, rgb[i][0], rgb[i][1], depth[j][0], depth[j][1],
                             f"rgb.txt line {rgb_lines[i]}", f"depth.txt line {depth_lines[j]}")
                 for k, (i, j) in enumerate(pairs)]
@@ -794,6 +797,10 @@ def validate_sequence(seq: TumSequence | str, check_images: bool | str = "first"
 
     # 3. Ground truth parses and overlaps the frames.
     warnings = []
+    if seq.unpaired_rgb:
+        n_rgb = len(seq) + seq.unpaired_rgb
+        warnings.append(f"{os.path.join(seq.folder, 'rgb.txt')}: {seq.unpaired_rgb} of {n_rgb} colour images have "
+                        f"no depth image within {seq.max_difference} s and are not used")
     gt = seq.groundtruth
     coverage = float("nan")
     if gt is not None:
