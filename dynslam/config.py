@@ -648,7 +648,7 @@ def config_from_yaml(text: str, overrides: list[str] | None = None, base: DynSla
         _apply(cfg, data, "", source)
     for item in overrides or []:
         _apply(cfg, parse_override(item), "", "--set")
-    _validate(cfg)
+    _validate(cfg, [name for name, given in ((source, data is not None), ("--set", overrides)) if given])
     return cfg
 
 
@@ -672,10 +672,12 @@ def load_config(path: str | None = None, overrides: list[str] | None = None,
     return config_from_yaml(text, overrides, base, source=str(path))
 
 
-def _validate(cfg: DynSlamConfig) -> None:
-    """Checks that involve more than one key."""
+def _validate(cfg: DynSlamConfig, sources: list[str] = ()) -> None:
+    """Checks that involve more than one key; ``sources`` (the YAML file, --set) name where the
+    values came from in the message."""
+    where = f"{' and '.join(sources)}: " if sources else ""
     if cfg.input.min_depth >= cfg.input.max_depth:
-        raise ConfigError(f"config keys input.min_depth ({cfg.input.min_depth}) and input.max_depth "
+        raise ConfigError(f"{where}config keys input.min_depth ({cfg.input.min_depth}) and input.max_depth "
                           f"({cfg.input.max_depth}): min_depth must be below max_depth")
 
 
