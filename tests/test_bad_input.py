@@ -420,6 +420,18 @@ def test_cli_reports_config_errors_in_one_line(args, expected):
     assert "Traceback" not in proc.stderr
 
 
+def test_cli_cross_key_config_error_names_the_file(tmp_path):
+    path = tmp_path / "depths.yaml"
+    path.write_text("input:\n  min_depth: 5\n  max_depth: 1\n")
+    code, lines, proc = _cli("config", "--config", path)
+    assert code == 1
+    _one_line_error(lines, proc, f"{path}: config keys input.min_depth (5.0) and input.max_depth (1.0)",
+                    "min_depth must be below max_depth")
+    code, lines, proc = _cli("config", "--config", path, "--set", "input.max_depth=4")
+    assert code == 1
+    _one_line_error(lines, proc, f"{path} and --set: config keys input.min_depth (5.0)")
+
+
 def test_errors_survive_pickling_and_copying():
     import copy
     import pickle
