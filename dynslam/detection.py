@@ -319,6 +319,9 @@ class Detector:
             raise ConfigError("config key detection.model: no model given (a YOLO ONNX file is needed "
                               "for semantic masking)")
         self.model_path = resolve_model_path(cfg.model)
+        if os.path.isdir(self.model_path):
+            raise InputError(self.model_path, "detection.model: is a folder, expected an ONNX model file in it "
+                                              "(e.g. yolo-fastestv2_352.onnx)")
         if not os.path.isfile(self.model_path):
             raise InputError(self.model_path, "detection.model: ONNX model file not found (relative paths "
                                               "are resolved against the working directory)")
