@@ -104,3 +104,16 @@ def test_report_lists_only_the_keys_a_user_changed():
     assert _changed_keys(resolve_config(load_config(None, ["loops.enabled=false"]))) == ["`loops.enabled` = `False`"]
     assert _changed_keys(resolve_config(load_config(None, ["loops.enabled=false", "keyframes.reuse=true"]))) == [
         "`keyframes.reuse` = `True`", "`loops.enabled` = `False`"]
+
+
+def test_overwrite_removes_every_output_a_run_writes(tmp_path):
+    """A file of the earlier run left beside the new run's would pass for the new run's."""
+    from dynslam.io.run_folder import RUN_OUTPUTS
+
+    write_marker(str(tmp_path), "complete", frames=3)
+    for name in ("trajectory.txt", "trajectory_raw.txt", "keyframes.txt", "metrics.json", "report.md"):
+        assert name in RUN_OUTPUTS
+        (tmp_path / name).write_text("old run")
+    (tmp_path / "notes.txt").write_text("mine")
+    prepare_run_folder(str(tmp_path), overwrite=True)
+    assert sorted(os.listdir(tmp_path)) == ["notes.txt"]

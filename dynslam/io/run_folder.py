@@ -20,9 +20,9 @@ MARKER = "run.json"
 
 # Files and folders a run writes; --overwrite removes only these.
 RUN_OUTPUTS = (
-    MARKER, "trajectory.txt", "keyframes.txt", "frames.csv", "config.yaml", "timings.json", "metrics.json",
-    "loops.json", "map_mesh.ply", "map_points.ply", "map.png", "report.md", "trajectory.png", "errors.png",
-    "pose_graph.g2o", "masks", "checkpoint",
+    MARKER, "trajectory.txt", "trajectory_raw.txt", "keyframes.txt", "frames.csv", "config.yaml", "timings.json",
+    "metrics.json", "loops.json", "map_mesh.ply", "map_points.ply", "map.png", "report.md", "trajectory.png",
+    "errors.png", "pose_graph.g2o", "masks", "checkpoint",
 )
 
 
