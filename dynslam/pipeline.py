@@ -1119,8 +1119,8 @@ def run_sequence(sequence_path: str, out_dir: str, cfg: DynSlamConfig, max_frame
                  overwrite: bool = False) -> dict:
     """Library entry point of `dynslam run`: check the input, prepare the folder, (resume,) run.
 
-    The sequence is opened and checked BEFORE the run folder is touched, so bad input leaves
-    no empty or half-made run folder behind.
+    The sequence is opened and checked, and the stages built, BEFORE the run folder is touched,
+    so bad input leaves no empty or half-made run folder behind and --overwrite loses nothing.
     """
     from dynslam.io.run_folder import prepare_run_folder
     from dynslam.io.tum import validate_sequence
@@ -1129,13 +1129,15 @@ def run_sequence(sequence_path: str, out_dir: str, cfg: DynSlamConfig, max_frame
     # Fail in a second, not after an hour: list files, files present, first frame's sizes, ground truth.
     check = validate_sequence(seq, check_images="first", on_bad_frame=cfg.input.on_bad_frame,
                               depth_range=(cfg.input.min_depth, cfg.input.max_depth))
+    # The stages are built (detector model, ground truth they need) before the folder is touched,
+    # so that --overwrite never deletes an earlier run for a run that cannot start.
+    pipeline = Pipeline(cfg, seq, out_dir, save_masks=save_masks, progress=progress)
     prepare_run_folder(out_dir, overwrite=overwrite, resume=resume, input_folder=seq.folder)
     for text in check.warnings:
         log.warning(text)
     if check.bad_frames:
         log.warning(f"{len(check.bad_frames)} frame(s) have missing or unreadable files and will be skipped "
                     f"(first: {check.bad_frames[0]})")
-    pipeline = Pipeline(cfg, seq, out_dir, save_masks=save_masks, progress=progress)
     pipeline.warnings.extend(check.warnings)  # also in report.md and run.json, not on stderr only
     if resume:
         pipeline.resume()
