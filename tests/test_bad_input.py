@@ -707,3 +707,21 @@ def test_synth_people_missing_cutout_is_one_line_without_decoder_noise(tmp_path)
     code, lines, proc = _cli("synth", "people", folder, tmp_path / "out", "--cutout", tmp_path / "nobody.png")
     assert code == 1
     _one_line_error(lines, proc, tmp_path / "nobody.png", "missing or unreadable cut-out", "expected an RGBA PNG")
+
+
+@pytest.mark.parametrize("model, expected", [("missing.onnx", "ONNX model file not found"),
+                                             (".", "is a folder, expected an ONNX model file")])
+def test_overwrite_keeps_the_earlier_run_when_the_new_one_cannot_start(tmp_path, model, expected):
+    from dynslam.io.run_folder import write_marker
+
+    folder, _, _ = make_sequence(tmp_path / "seq", n=4, size=(H, W))
+    out = tmp_path / "run"
+    out.mkdir()
+    write_marker(str(out), "complete", frames=4)
+    (out / "trajectory.txt").write_text("the earlier run's trajectory\n")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    code, lines, proc = _cli("run", folder, "--out", out, "--overwrite", "--quiet", "--set", "masking.mode=semantic",
+                             "--set", f"detection.model={tmp_path / model}")
+    assert code == 1
+    _one_line_error(lines, proc, "detection.model", expected)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
