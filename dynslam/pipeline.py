@@ -1135,9 +1135,14 @@ def run_sequence(sequence_path: str, out_dir: str, cfg: DynSlamConfig, max_frame
     prepare_run_folder(out_dir, overwrite=overwrite, resume=resume, input_folder=seq.folder)
     for text in check.warnings:
         log.warning(text)
-    if check.bad_frames:
-        log.warning(f"{len(check.bad_frames)} frame(s) have missing or unreadable files and will be skipped "
-                    f"(first: {check.bad_frames[0]})")
+    skipped = [e for e in check.bad_frames if e.kind != "empty_depth"]
+    blank = [e for e in check.bad_frames if e.kind == "empty_depth"]  # tracked as lost, not skipped
+    if skipped:
+        log.warning(f"{len(skipped)} frame(s) have missing or unreadable files and will be skipped "
+                    f"(first: {skipped[0]})")
+    if blank:
+        log.warning(f"{len(blank)} frame(s) checked have no depth reading and will be tracked as lost "
+                    f"(first: {blank[0]})")
     pipeline.warnings.extend(check.warnings)  # also in report.md and run.json, not on stderr only
     if resume:
         pipeline.resume()
