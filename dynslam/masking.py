@@ -458,6 +458,7 @@ class Masker:
         # (index -> depth, gray, final mask, T_world_cam), camera poses by frame index, the last
         # frame's regions (the tracks) and what motion() found for the frame being processed.
         self._history: dict[int, dict] = {}
+        self._ref_small: tuple | None = None  # (keyframe, its near depth, gray) when not in the history
         self._poses: dict[int, np.ndarray] = {}
         self._last: dict | None = None
         self._stash: dict | None = None
@@ -709,8 +710,11 @@ class Masker:
         e = self._history.get(int(ref_frame.index))
         if e is not None and e["gray"] is not None:
             z_near, gray = e["z_near"], e["gray"]  # the keyframe was remembered when it was processed
+        elif self._ref_small is not None and self._ref_small[0] is ref_frame:
+            z_near, gray = self._ref_small[1:]  # an older keyframe (a reused one), made small once
         else:
             z_near, gray = self._near_depth(self._small(ref_frame.depth, nearest=True)), self._gray_small(ref_frame.rgb)
+            self._ref_small = (ref_frame, z_near, gray)
         views = [(z_near, gray, mask, np.asarray(T_ref_cur, np.float64))]
         T_world_ref = self._poses.get(int(ref_frame.index))
         if T_world_ref is None:
