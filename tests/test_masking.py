@@ -112,6 +112,33 @@ def test_grabcut_without_depth_still_finds_the_person(data):
     assert np.mean(recalls) > 0.75 and np.mean(precisions) > 0.75
 
 
+def test_grabcut_crop_is_capped_and_still_finds_the_person(data, monkeypatch):
+    """masking.grabcut_max_pixels: GrabCut's crop of a large box holds at most ~that many pixels
+    (its cost grows with them) and the person is still found, as well as without the cap."""
+    import cv2
+
+    import dynslam.masking as masking
+
+    seq, _, person, _ = data
+    sizes = []
+    grabcut = cv2.grabCut
+
+    def counted(img, *args, **kwargs):
+        sizes.append(img.shape[0] * img.shape[1])
+        return grabcut(img, *args, **kwargs)
+
+    monkeypatch.setattr(masking.cv2, "grabCut", counted)
+    scores = {}
+    for cap in (0, 2500):
+        sizes.clear()
+        masker = make_masker(seq, mode="motion", grabcut_scale=0.5, grabcut_max_pixels=cap)
+        scores[cap] = box_mask_scores(masker, seq, person, PLACEMENTS[:3], no_depth=True), max(sizes)
+    (recalls, precisions), largest = scores[2500]
+    assert scores[0][1] > 3 * 2500  # without the cap these crops are far larger
+    assert largest <= 1.05 * 2500  # (each side is rounded)
+    assert np.mean(recalls) > 0.75 and np.mean(precisions) > 0.75
+
+
 def test_semantic_finds_pasted_person(data):
     seq, _, person, model = data
     masker = make_masker(seq, mode="semantic", model=model, detect_every=1)
