@@ -564,6 +564,8 @@ def test_run_that_skips_every_frame_it_processes_fails(tmp_path):
     folder, _, _ = make_sequence(tmp_path / "seq", n=4, size=(H, W))
     for i in range(3):
         cv2.imwrite(str(image_path(folder, "depth", i)), np.full((H, W), 50, np.uint8))
+    # A validation warning comes first in the run's warnings; the message names the skipped frame.
+    (folder / "groundtruth.txt").write_text("5.0 0 0 0 0 0 0 1\n6.0 0 0 0 0 0 0 1\n")
     code, lines, proc = _cli("run", folder, "--out", tmp_path / "run", "--max-frames", 3, "--quiet")
     assert code == 1
     _one_line_error(lines, proc, folder, "no frame could be used, all 3 were skipped",

@@ -56,7 +56,7 @@ def run(args) -> int:
         # an empty trajectory, which must not pass for a result.
         from dynslam.errors import InputError
 
-        first = summary["warnings"][0] if summary["warnings"] else "see report.md"
+        first = next((w for w in summary["warnings"] if w.startswith("skipped frame")), "see report.md")
         raise InputError(args.sequence, f"no frame could be used, all {summary['frames']} were skipped "
                                         f"(first: {first})")
     return 0
