@@ -130,7 +130,11 @@ def test_bad_input_is_one_line_and_exit_1(files, rng, tmp_path, capsys):
         (["eval", "ate", files["gt"], str(bad)], f"{bad}:2"),
         (["eval", "rpe", files["gt"], str(two)], "at least 3"),
         (["eval", "ate", files["gt"], str(late)], "no matching timestamps"),
-        (["eval", "rpe", files["gt"], files["orb"], "--delta", "500"], "leaves no pose pair"),
+        (["eval", "rpe", files["gt"], files["orb"], "--delta", "500"], "leaves no pose pair among its 120 matched "
+                                                                           "poses (use a smaller delta)"),
+        # Too small in seconds: no two poses ~1 ms apart, the poses are 1/30 s apart.
+        (["eval", "rpe", files["gt"], files["orb"], "--delta", "0.001", "--delta-unit", "seconds"],
+         "(use a larger delta: the matched poses are 0.0333 s apart (median))"),
         (["compare", files["gt"], files["orb"], str(late), "--out", str(tmp_path / "c")], str(late)),
     ]
     for argv, fragment in cases:

@@ -312,9 +312,14 @@ def rpe(gt, est, delta: float = 1, delta_unit: str = "frames", align: str = "non
     aligned = matched.transformed(T, s) if align != "none" else matched
     pairs = delta_pairs(matched.timestamps, delta, delta_unit)
     if pairs.shape[0] == 0:
+        t = matched.timestamps
+        span = (t[-1] - t[0]) if delta_unit == "seconds" else len(t) - 1
+        step = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+        hint = ("use a smaller delta" if delta > span else
+                f"use a larger delta: the matched poses are {step:.3g} s apart (median)")
         raise EvaluationError(
             f"{est_label}: delta {delta} {delta_unit} leaves no pose pair among its {len(assoc)} matched poses "
-            "(use a smaller delta)")
+            f"({hint})")
     i, j = pairs[:, 0], pairs[:, 1]
     Q_rel = _relative(ref.poses, i, j)
     P_rel = _relative(aligned.poses, i, j)
