@@ -117,3 +117,15 @@ def test_overwrite_removes_every_output_a_run_writes(tmp_path):
     (tmp_path / "notes.txt").write_text("mine")
     prepare_run_folder(str(tmp_path), overwrite=True)
     assert sorted(os.listdir(tmp_path)) == ["notes.txt"]
+
+
+def test_atomic_write_under_a_file_names_that_file(tmp_path):
+    from dynslam.io.files import write_text
+
+    (tmp_path / "cmp").write_text("a file where a folder is expected")
+    for target in (tmp_path / "cmp" / "table.md", tmp_path / "cmp" / "sub" / "table.md"):
+        with pytest.raises(OutputError) as err:
+            write_text(str(target), "x")
+        text = str(err.value)
+        assert "\n" not in text and text.startswith(f"{tmp_path / 'cmp'}: exists and is not a folder")
+        assert str(target) in text

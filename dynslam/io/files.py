@@ -41,6 +41,12 @@ def atomic_open(path, mode: str = "w", encoding: str | None = "utf-8"):
         os.makedirs(folder, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
     except OSError as exc:
+        # The nearest existing ancestor that is a file, not a folder, is the usual cause: name it.
+        blocker = folder
+        while blocker and not os.path.exists(blocker):
+            blocker = os.path.dirname(blocker)
+        if blocker and not os.path.isdir(blocker):
+            raise OutputError(f"{blocker}: exists and is not a folder (cannot write {path} inside it)") from None
         raise OutputError(f"{folder}: cannot write here ({exc.strerror})") from None
     try:
         try:
