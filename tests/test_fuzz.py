@@ -222,6 +222,64 @@ def test_image_readers_decode_or_raise_dynslam_error(fuzz_dir, data, keep):
             assert img.ndim in (2, 3)
 
 
+DAMAGES = ("ok", "missing_rgb", "truncated_depth", "depth_8bit", "zero_depth", "saturated_depth", "colour_16bit")
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(damages=st.lists(st.sampled_from(DAMAGES), min_size=1, max_size=14))
+def test_validating_damaged_frames_reports_them_or_rejects_a_sequence_without_a_usable_frame(tmp_path_factory,
+                                                                                             damages):
+    """Any mix of damaged frames: validation lists only damaged frames as bad, and raises (one
+    line, not a per-frame error) exactly when no frame it checks can be used."""
+    import cv2
+
+    from dynslam.errors import BadFrameError, InputError
+    from dynslam.io.tum import validate_sequence, write_camera_yaml, write_file_list
+    from dynslam.types import CameraIntrinsics
+
+    folder = tmp_path_factory.mktemp("damaged")
+    (folder / "rgb").mkdir()
+    (folder / "depth").mkdir()
+    h, w = 6, 8
+    rgb, depth = [], []
+    for i, damage in enumerate(damages):
+        t = 100.0 + i / 30
+        rgb.append((t, f"rgb/{i}.png"))
+        depth.append((t, f"depth/{i}.png"))
+        colour = np.full((h, w, 3), 1000, np.uint16) if damage == "colour_16bit" else np.full((h, w, 3), 90, np.uint8)
+        if damage != "missing_rgb":
+            cv2.imwrite(str(folder / rgb[-1][1]), colour)
+        values = {"zero_depth": 0, "saturated_depth": 65535}.get(damage, 5000)
+        image = np.full((h, w), 50, np.uint8) if damage == "depth_8bit" else np.full((h, w), values, np.uint16)
+        cv2.imwrite(str(folder / depth[-1][1]), image)
+        if damage == "truncated_depth":
+            data = (folder / depth[-1][1]).read_bytes()
+            (folder / depth[-1][1]).write_bytes(data[: len(data) // 2])
+    write_file_list(str(folder / "rgb.txt"), rgb, "rgb")
+    write_file_list(str(folder / "depth.txt"), depth, "depth")
+    write_camera_yaml(str(folder / "camera.yaml"), CameraIntrinsics(10.0, 10.0, 3.5, 2.5, w, h))
+    good = [i for i, d in enumerate(damages) if d == "ok"]
+    try:
+        check = validate_sequence(str(folder), depth_range=(0.1, 6.0))
+    except BadFrameError:
+        raise AssertionError("a per-frame error escaped in report mode")
+    except InputError as exc:
+        event("rejected")
+        assert "\n" not in str(exc) and "no frame to run on" in str(exc)
+        assert damages[0] != "ok"
+        if len(damages) <= 9:  # every frame was checked
+            assert not good
+        return
+    event("accepted")
+    assert good, "a sequence without a usable frame was accepted"
+    assert set(check.bad_indices) <= {i for i, d in enumerate(damages) if d != "ok"}
+    kinds = {"missing_rgb": "missing", "truncated_depth": "corrupt", "depth_8bit": "format", "colour_16bit": "format",
+             "zero_depth": "empty_depth", "saturated_depth": "empty_depth"}
+    assert all(e.kind == kinds[damages[e.index]] for e in check.bad_frames)
+    # Missing files are found for every frame (stat only), whatever was decoded.
+    assert {i for i, d in enumerate(damages) if d == "missing_rgb"} <= set(check.bad_indices)
+
+
 # ---- config ---------------------------------------------------------------------------------
 
 KEYS = all_keys()
