@@ -69,8 +69,10 @@ class MaskingConfig:
     grabcut_every: int = _f(10, "refine box masks with GrabCut on every Nth frame (0 = never, 1 = always); "
                                 "other frames use depth segmentation", min=0)
     grabcut_scale: float = _f(0.3, "GrabCut runs on the box crop resized by this factor", min=0.05, max=1.0)
-    grabcut_max_pixels: int = _f(8000, "GrabCut's crop is made smaller when it would hold more than this many pixels "
-                                       "(its cost grows with them: 2-7 us CPU each; 0 = no limit)", min=0)
+    grabcut_max_pixels: int = _f(0, "GrabCut's crop is made smaller when it would hold more than this many pixels "
+                                    "(its cost grows with them: 2-7 us CPU each; 0 = no limit, the default: 8000 saved "
+                                    "0.4 ms per frame but moved synth people s1's recall 0.909 -> 0.891, BENCHMARKS.md)",
+                                 min=0)
     grabcut_iterations: int = _f(1, "GrabCut iterations (it starts from the depth prior: a second one moved recall and precision by <= 0.0006 on synth people, BENCHMARKS.md)", min=1)
     motion_scale: float = _f(0.2, "the motion check compares depths at this fraction of the resolution",
                              min=0.05, max=1.0)

@@ -560,10 +560,10 @@ class Masker:
         s = float(cfg.grabcut_scale)
         h, w = depth.shape
         if cfg.grabcut_max_pixels > 0:
-            # GrabCut costs 2-7 us CPU per crop pixel here (colour models, graph, max-flow): a large
-            # box (a person near the camera) is refined at a lower resolution, so no box costs more
-            # than ~grabcut_max_pixels of them (synth people s1-s9, replayed: 0.40 ms per frame
-            # saved, recall / precision per seed within 0.004, BENCHMARKS.md).
+            # GrabCut costs 2-7 us CPU per crop pixel here (colour models, graph, max-flow): with a
+            # budget, a large box (a person near the camera) is refined at a lower resolution, so
+            # no box costs more than ~grabcut_max_pixels of them (off by default: 8000 saved 0.4
+            # ms per frame on synth people but cost s1 1.8 points of recall, BENCHMARKS.md).
             s = min(s, (cfg.grabcut_max_pixels / float(h * w)) ** 0.5)
         sw, sh = max(8, int(round(w * s))), max(8, int(round(h * s)))
         small = cv2.resize(rgb, (sw, sh), interpolation=cv2.INTER_AREA)[..., ::-1].copy()  # GrabCut wants BGR
