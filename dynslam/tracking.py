@@ -50,6 +50,9 @@ from dynslam.types import CameraIntrinsics, Keyframe, LoopConstraint, OdometryEs
 __all__ = ["Tracker", "TrackStep", "LocalConstraints", "FrameMeasurements"]
 
 STATE_VERSION = 2  # 2: the keyframe images kept for reuse (keyframes.reuse)
+# A keyframe (the first, or a restart after loss) is made only on a frame with depth on at least
+# this share of its pixels.
+_MIN_DEPTH_SHARE = 0.1
 
 
 @dataclass(frozen=True)
@@ -211,6 +214,14 @@ class Tracker:
     def estimate(self, frame: RGBDFrame, mask: np.ndarray | None = None) -> OdometryEstimate:
         """Odometry of ``frame`` against the current keyframe (T_ref_cur = T_kf_cur); no state change."""
         if self._current is None:
+            # Keyframe 0 only on a frame that can be tracked against (as for a restart after
+            # loss): a blind or depth-less first frame would make every later frame fail.
+            share = np.count_nonzero(frame.depth) / frame.depth.size
+            if share < _MIN_DEPTH_SHARE:
+                return OdometryEstimate(np.eye(4), np.zeros((6, 6)), ok=False, converged=False,
+                                        residual=float("inf"), valid_fraction=float(share),
+                                        reason=f"no keyframe yet and only {100 * share:.1f} % of the "
+                                               f"pixels have depth (< {100 * _MIN_DEPTH_SHARE:.0f} %)")
             self._prepare(frame, mask)
             return OdometryEstimate(np.eye(4), np.zeros((6, 6)), ok=True, converged=True, residual=0.0,
                                     valid_fraction=1.0, iterations=0, reason="first frame: becomes keyframe 0")
@@ -309,6 +320,9 @@ class Tracker:
 
     def _commit(self, frame: RGBDFrame, mask: np.ndarray | None, estimate: OdometryEstimate) -> TrackStep:
         if self._current is None:
+            if not estimate.ok:  # no keyframe to track against yet: the frame gets no pose
+                return TrackStep(frame.index, frame.timestamp, self._T_world_first.copy(), np.eye(4), -1,
+                                 None, None, True, estimate)
             return self._start_keyframe(frame, mask, estimate, edge=None, T_world=self._T_world_first)
         if not estimate.ok:
             self._lost_count += 1
@@ -316,7 +330,7 @@ class Tracker:
             limit = self.cfg.keyframes.reset_after_lost
             # Never restart on a frame that cannot be tracked against (blank or depth-less, as
             # when the sensor is covered): a keyframe there would make every later frame fail.
-            if limit and self._lost_count >= limit and np.count_nonzero(frame.depth) >= 0.1 * frame.depth.size:
+            if limit and self._lost_count >= limit and np.count_nonzero(frame.depth) >= _MIN_DEPTH_SHARE * frame.depth.size:
                 # Start over at the last known pose; the edge says only "somewhere near".
                 edge_T = self._T_kf_last.copy()
                 step = self._start_keyframe(

@@ -530,3 +530,20 @@ def test_a_reestimate_is_skipped_when_the_grown_mask_holds_few_matched_points():
             assert dt < 3e-3 and dr < 2e-3, (dt, dr)
         tracker.commit(f, m, est2)
         ref.commit(f, m, full)
+
+
+def test_blind_first_frames_get_no_pose_and_the_first_frame_with_depth_becomes_keyframe_0(sequence):
+    """A run that starts with the sensor covered: keyframe 0 must not be a frame without depth
+    (it was, and every later frame failed against it until a reset)."""
+    frames, poses = sequence
+    tracker = Tracker(_cfg(), CAM)
+    blind = [RGBDFrame(k, k / 30, frames[k].rgb, np.zeros_like(frames[k].depth)) for k in range(2)]
+    out = _track(tracker, blind)
+    assert all(s.lost and s.keyframe_id == -1 and s.new_keyframe is None for s in out)
+    assert all("depth" in s.estimate.reason for s in out)
+    steps = _track(tracker, frames[2:10])
+    assert steps[0].new_keyframe is not None and steps[0].new_keyframe.id == 0 and steps[0].edge is None
+    for s, T in zip(steps, poses[2:10]):
+        assert not s.lost
+        dt, dr = _err(s.T_world_cam, inverse(poses[2]) @ T)  # the first keyframe is the world origin
+        assert dt < 3e-3 and dr < 1.5e-3, (s.frame_index, dt, dr)
