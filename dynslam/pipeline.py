@@ -475,7 +475,13 @@ class Pipeline:
         self.thread_times["process"] = {"wall_s": time.perf_counter() - started["main"]["wall"],
                                         "cpu_s": time.process_time() - process_start}
         self.elapsed_s = time.perf_counter() - start
-        summary = self._finish(n)
+        try:
+            summary = self._finish(n)
+        except BaseException:
+            # Ctrl-C or an error in the end-of-run work: the checkpoint is only removed when the
+            # finish is done, so the run resumes from it; say so instead of leaving "running".
+            write_marker(self.out, "interrupted")
+            raise
         write_marker(self.out, "complete", next_frame=self.next_index, summary=summary)
         return summary
 
@@ -962,9 +968,10 @@ class Pipeline:
             "lost": sum(1 for r in self.records if r.status == "lost"),
             "keyframes": len(self.keyframe_times), "loops": len(self.loop_log["accepted"]),
             "keyframe_reuses": self.reuse_count,
-            "fps": timings["fps"], "warnings": self.warnings[:50],
+            "fps": timings["fps"],
         }
         metrics = self._metrics()
+        summary["warnings"] = self.warnings[:50]  # after the metrics: they may add "no metrics: ..."
         if metrics is not None:
             write_json(os.path.join(self.out, "metrics.json"), metrics)
             summary["ate_rmse"] = metrics["ate"]["rmse"]

@@ -110,6 +110,32 @@ def test_interrupted_run_resumes_to_the_same_trajectory(room, tmp_path, monkeypa
     assert open(os.path.join(full, "keyframes.txt")).read() == open(os.path.join(part, "keyframes.txt")).read()
 
 
+def test_ctrl_c_in_the_end_of_run_work_leaves_a_resumable_interrupted_run(room, tmp_path, monkeypatch):
+    """Ctrl-C while the run finishes (map, smoothing, report) marked nothing: run.json said
+    "running" for a dead run. Now "interrupted", and --resume gives the uninterrupted result."""
+    import dynslam.report
+
+    overrides = ["masking.mode=motion", "run.checkpoint_every=10", "mapping.enabled=false"]
+    full = str(tmp_path / "full")
+    _run(room, full, overrides)
+    part = str(tmp_path / "part")
+
+    def ctrl_c(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(dynslam.report, "write_report", ctrl_c)
+        with pytest.raises(KeyboardInterrupt):
+            _run(room, part, overrides)
+    assert json.load(open(os.path.join(part, "run.json")))["status"] == "interrupted"
+    run_sequence(room, part, load_config(None, FAST + overrides), resume=True)
+    assert json.load(open(os.path.join(part, "run.json")))["status"] == "complete"
+    a = read_trajectory(os.path.join(full, "trajectory.txt"))
+    b = read_trajectory(os.path.join(part, "trajectory.txt"))
+    assert len(a) == len(b) == 48
+    np.testing.assert_allclose(b.poses, a.poses, atol=1e-9, rtol=0)
+
+
 def test_killed_process_resumes_to_the_same_trajectory(room, tmp_path):
     """SIGKILL (no chance to clean up) after a checkpoint; --resume must finish identically."""
     args = ["--set", "masking.mode=motion", "--set", "run.checkpoint_every=8", "--set", "mapping.enabled=false",
