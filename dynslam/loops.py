@@ -29,7 +29,6 @@ consistency step). All randomness is seeded from the keyframe ids, so a resumed 
 
 from __future__ import annotations
 
-import threading
 import time
 from dataclasses import dataclass, field
 
@@ -40,6 +39,7 @@ from dynslam.cache import BoundedCache, SpillStore
 from dynslam.config import LoopConfig
 from dynslam.errors import DynSlamError
 from dynslam.geometry import hat, inverse, make_transform, rotation_angle, se3_log
+from dynslam.jit import LazyKernel
 from dynslam.types import CameraIntrinsics, Keyframe, LoopConstraint, OdometryEstimate, RGBDFrame
 
 STATE_VERSION = 4  # 2: keyframe images apart from their metadata (SpillStore); 3: depth as zlib, not PNG;
@@ -285,7 +285,7 @@ class Vocabulary:
         desc = np.ascontiguousarray(desc, dtype=np.uint64)
         if desc.ndim != 2 or desc.shape[1] != 4:
             raise LoopError(f"descriptors of shape {desc.shape}, expected (N, 4) uint64 (256-bit ORB)")
-        return _transform_kernel()(desc, self.centers, self.children, self.words)
+        return _TRANSFORM(desc, self.centers, self.children, self.words)
 
     def transform_numpy(self, desc: np.ndarray) -> np.ndarray:
         """``transform`` in numpy, level by level (the reference the compiled one is tested against)."""
@@ -348,21 +348,7 @@ def _transform_words(desc, centers, children, words):
     return out
 
 
-_TRANSFORM = None
-_TRANSFORM_LOCK = threading.Lock()
-
-
-def _transform_kernel():
-    """The compiled ``_transform_words`` (numba imported and the kernel compiled, or loaded from
-    its on-disk cache, on first use, so that importing dynslam stays fast)."""
-    global _TRANSFORM
-    if _TRANSFORM is None:
-        with _TRANSFORM_LOCK:
-            if _TRANSFORM is None:
-                import numba
-
-                _TRANSFORM = numba.njit(cache=True, nogil=True)(_transform_words)
-    return _TRANSFORM
+_TRANSFORM = LazyKernel(_transform_words)
 
 
 class InvertedIndex:

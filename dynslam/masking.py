@@ -83,7 +83,6 @@ behind is visible now, the object has left that place).
 from __future__ import annotations
 
 import functools
-import threading
 import time
 from dataclasses import dataclass
 
@@ -91,6 +90,7 @@ import cv2
 import numpy as np
 
 from dynslam.errors import ConfigError, InputError
+from dynslam.jit import LazyKernel
 from dynslam.types import CameraIntrinsics, Detection, RGBDFrame
 
 MODES = ("none", "semantic", "motion", "semantic+motion")
@@ -285,22 +285,9 @@ def _view_accumulate(r, thr, valid, masked, idx, g, g_v, has_gray, t_int, t_stat
                 score[i] = ratio
 
 
-_VIEW_KERNELS = None
-_VIEW_LOCK = threading.Lock()
-
-
-def _view_kernels():
-    """The compiled (project, fit, accumulate) kernels: numba is imported and they are compiled
-    (or loaded from numba's on-disk cache) on first use, so importing dynslam stays fast."""
-    global _VIEW_KERNELS
-    if _VIEW_KERNELS is None:
-        with _VIEW_LOCK:
-            if _VIEW_KERNELS is None:
-                import numba
-
-                jit = numba.njit(cache=True, nogil=True)
-                _VIEW_KERNELS = (jit(_view_project), jit(_view_fit), jit(_view_accumulate))
-    return _VIEW_KERNELS
+_VIEW_PROJECT = LazyKernel(_view_project)
+_VIEW_FIT = LazyKernel(_view_fit)
+_VIEW_ACCUMULATE = LazyKernel(_view_accumulate)
 
 
 def _splat(t, zq, a, conf_src, still_src, src, has_conf, zbuf, age, conf, still, seed):
@@ -328,18 +315,7 @@ def _splat(t, zq, a, conf_src, still_src, src, has_conf, zbuf, age, conf, still,
                     still[j] = still_src[src[k]]
 
 
-_SPLAT_KERNEL = None
-
-
-def _splat_kernel():
-    global _SPLAT_KERNEL
-    if _SPLAT_KERNEL is None:
-        with _VIEW_LOCK:
-            if _SPLAT_KERNEL is None:
-                import numba
-
-                _SPLAT_KERNEL = numba.njit(cache=True, nogil=True)(_splat)
-    return _SPLAT_KERNEL
+_SPLAT = LazyKernel(_splat)
 
 
 def _refit(reg, ring, zloc, depth, Y0, X0, f, tol, out):
@@ -366,18 +342,7 @@ def _refit(reg, ring, zloc, depth, Y0, X0, f, tol, out):
                         out[Y0 + y * f + oy, X0 + x * f + ox] = True
 
 
-_REFIT_KERNEL = None
-
-
-def _refit_kernel():
-    global _REFIT_KERNEL
-    if _REFIT_KERNEL is None:
-        with _VIEW_LOCK:
-            if _REFIT_KERNEL is None:
-                import numba
-
-                _REFIT_KERNEL = numba.njit(cache=True, nogil=True)(_refit)
-    return _REFIT_KERNEL
+_REFIT = LazyKernel(_refit)
 
 
 def depth_edges(depth: np.ndarray, d_obj: float) -> np.ndarray:
@@ -668,7 +633,7 @@ class Masker:
         # The threshold grows with the point's depth there (c + q Z^2); which pixels can be
         # compared (in front of the camera, inside the image, a view depth nearby); which land on
         # the view's mask; the residual; and the robust-scale sample (see _view_project).
-        n_free, n_rv = _view_kernels()[0](
+        n_free, n_rv = _VIEW_PROJECT(
             Q, z.ravel(), z_near.ravel(), none if exclude_dst is None else exclude_dst.ravel(),
             none if movers_src is None else movers_src.ravel(), w, np.float32(cfg.motion_depth_threshold),
             np.float32(cfg.motion_depth_quadratic), r, thr, valid, masked, idx, rv)
@@ -790,7 +755,7 @@ class Masker:
         fit_keyframe = None
         n_cmp = np.zeros((h, w), np.uint8)
         n_still = np.zeros((h, w), np.uint8)
-        _, view_fit, view_accumulate = _view_kernels()
+        view_fit, view_accumulate = _VIEW_FIT, _VIEW_ACCUMULATE
         t_int = np.float32(cfg.motion_intensity_threshold)
         t_static = np.float32(cfg.motion_static_intensity)
         g_flat = g.ravel()
@@ -954,7 +919,7 @@ class Masker:
         src = vs[good] * w + us[good]
         has_conf = "conf" in last
         none_b, none_u = np.zeros(0, bool), np.zeros(0, np.uint8)
-        _splat_kernel()(v * w + u, zq, a, last["conf"].ravel() if has_conf else none_b,
+        _SPLAT(v * w + u, zq, a, last["conf"].ravel() if has_conf else none_b,
                         last["still"].ravel() if has_conf else none_u, src, has_conf,
                         zbuf.ravel(), age.ravel(), conf.ravel(), still.ravel(), seed.ravel())
         # Forward splatting leaves holes when the region comes nearer: close them.
@@ -1105,7 +1070,7 @@ class Masker:
             # in the band only (one compiled pass; the same pixels as below).
             # (contiguous arguments: one compiled version of the kernel, not one per layout; a
             # second one compiled mid-run cost a pipeline run ~4 ms per frame)
-            _refit_kernel()(np.ascontiguousarray(reg), ring_s, zloc, np.ascontiguousarray(depth, np.float32),
+            _REFIT(np.ascontiguousarray(reg), ring_s, zloc, np.ascontiguousarray(depth, np.float32),
                             Y0, X0, f, np.float32(tol), full)
             return full
         sub = _upsample(reg, size)
