@@ -27,7 +27,7 @@ import numpy as np
 
 from dynslam.cache import BoundedCache
 from dynslam.config import DynSlamConfig, dump_config, resolve_config
-from dynslam.errors import DynSlamError, InputError, TrackingError
+from dynslam.errors import ConfigError, DynSlamError, InputError, TrackingError
 from dynslam.io.checkpoint import CheckpointStore
 from dynslam.io.files import atomic_open, write_json, write_png, write_text
 from dynslam.io.run_folder import write_marker
@@ -397,6 +397,12 @@ class Pipeline:
     def run(self, max_frames: int | None = None) -> dict:
         """Process the sequence (from the checkpoint, if resumed) and write every output."""
         n = len(self.seq) if max_frames is None else min(len(self.seq), max_frames)
+        if self.next_index > n:
+            # A resumed checkpoint beyond the frames asked for would "complete" the run at the
+            # frames already done, not at n (the CLI checks run.json too, but a killed run's says
+            # only "running"): refuse, and leave the run folder as it is.
+            raise ConfigError(f"--max-frames {max_frames}: the run in {self.out} has already processed "
+                              f"{self.next_index} frames (its checkpoint); expected at least {self.next_index}")
         write_text(os.path.join(self.out, "config.yaml"), dump_config(self.cfg))
         write_marker(self.out, "running", sequence=os.path.abspath(self.seq.folder), frames=n)
         bar = self._progress_bar(n)

@@ -136,6 +136,33 @@ def test_ctrl_c_in_the_end_of_run_work_leaves_a_resumable_interrupted_run(room, 
     np.testing.assert_allclose(b.poses, a.poses, atol=1e-9, rtol=0)
 
 
+def test_resume_with_fewer_frames_than_the_checkpoint_is_refused(room, tmp_path, monkeypatch):
+    """A resumed checkpoint at frame 20 with max_frames 12 'completed' the run at 20 frames (the
+    CLI's check reads run.json, which a killed run leaves at "running"); now a one-line error,
+    and the run still resumes to the uninterrupted result."""
+    from dynslam.errors import ConfigError
+
+    overrides = ["masking.mode=motion", "run.checkpoint_every=10", "mapping.enabled=false"]
+    full = str(tmp_path / "full")
+    _run(room, full, overrides)
+    part = str(tmp_path / "part")
+    interrupt_run(monkeypatch, 26, lambda: _run(room, part, overrides))
+    marker = os.path.join(part, "run.json")
+    data = json.load(open(marker))
+    data.update(status="running")  # as a SIGKILL leaves it
+    data.pop("next_frame", None)
+    with open(marker, "w") as fh:
+        json.dump(data, fh)
+    with pytest.raises(ConfigError, match="already processed 26 frames") as exc:
+        run_sequence(room, part, load_config(None, FAST + overrides), resume=True, max_frames=12)
+    assert "\n" not in str(exc.value)
+    run_sequence(room, part, load_config(None, FAST + overrides), resume=True)
+    a = read_trajectory(os.path.join(full, "trajectory.txt"))
+    b = read_trajectory(os.path.join(part, "trajectory.txt"))
+    assert len(a) == len(b) == 48
+    np.testing.assert_allclose(b.poses, a.poses, atol=1e-9, rtol=0)
+
+
 def test_killed_process_resumes_to_the_same_trajectory(room, tmp_path):
     """SIGKILL (no chance to clean up) after a checkpoint; --resume must finish identically."""
     args = ["--set", "masking.mode=motion", "--set", "run.checkpoint_every=8", "--set", "mapping.enabled=false",
