@@ -8,7 +8,9 @@ with the reason.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -71,3 +73,29 @@ def interrupt_run(monkeypatch, calls: int, run) -> None:
     with pytest.raises(KeyboardInterrupt):
         run()
     monkeypatch.setattr(Pipeline, "_process", original)
+
+
+@contextlib.contextmanager
+def signal_at_frame(monkeypatch, index: int, signum: int):
+    """Inside the block, the pipeline's per-frame step sends this process ``signum`` while frame
+    ``index`` is being processed (a real signal, as from a terminal or a process manager), and
+    SIGINT has Python's default handler, as a terminal gives (a test process started in the
+    background has SIGINT ignored, and a run installs its Ctrl-C handler only over the default
+    one). Both are restored afterwards, so the test can resume the run."""
+    from dynslam.pipeline import Pipeline
+
+    original = Pipeline._process
+
+    def signalling(self, frame, semantic):
+        if frame.index == index:
+            os.kill(os.getpid(), signum)  # delivered while this frame is being processed
+        return original(self, frame, semantic)
+
+    monkeypatch.setattr(Pipeline, "_process", signalling)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        monkeypatch.setattr(Pipeline, "_process", original)
+

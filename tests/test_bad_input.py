@@ -636,26 +636,14 @@ def test_sigterm_stops_a_run_like_ctrl_c_and_it_resumes_to_the_same_trajectory(t
     import json
     import signal
 
+    from conftest import signal_at_frame
     from dynslam.cli import main
-    from dynslam.pipeline import Pipeline
 
     full, part = tmp_path / "full", tmp_path / "part"
     assert main(["run", str(tiny_room), "--out", str(full), *RUN_FAST]) == 0
-    original = Pipeline._process
-
-    def terminated(self, frame, semantic):
-        if frame.index == 12:
-            os.kill(os.getpid(), signal.SIGTERM)  # delivered while this frame is being processed
-        return original(self, frame, semantic)
-
-    monkeypatch.setattr(Pipeline, "_process", terminated)
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # what a terminal gives
-    try:
+    with signal_at_frame(monkeypatch, 12, signal.SIGTERM):
         assert main(["run", str(tiny_room), "--out", str(part), *RUN_FAST]) == 143
         assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # handler restored
-    finally:
-        signal.signal(signal.SIGINT, previous)
-    monkeypatch.setattr(Pipeline, "_process", original)
     marker = json.load(open(part / "run.json"))
     assert marker["status"] == "interrupted" and marker["next_frame"] == 13  # the frame in progress finished
     assert len(read_trajectory(str(part / "trajectory.txt"))) == 13

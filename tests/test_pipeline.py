@@ -18,7 +18,7 @@ from dynslam.errors import DynSlamError
 from dynslam.io.tum import read_trajectory
 from dynslam.pipeline import Pipeline, open_sequence, run_sequence
 
-from conftest import interrupt_run
+from conftest import interrupt_run, signal_at_frame
 
 FAST = ["mapping.voxel_size=0.04", "run.threads=1"]
 
@@ -192,17 +192,7 @@ def test_killed_process_resumes_to_the_same_trajectory(room, tmp_path):
 
 def test_resume_refuses_another_config(room, tmp_path, monkeypatch):
     part = str(tmp_path / "part")
-    original = Pipeline._process
-
-    def dying(self, frame, semantic):
-        if frame.index == 12:
-            raise KeyboardInterrupt
-        return original(self, frame, semantic)
-
-    monkeypatch.setattr(Pipeline, "_process", dying)
-    with pytest.raises(KeyboardInterrupt):
-        _run(room, part, ["odometry.method=groundtruth", "mapping.enabled=false"])
-    monkeypatch.setattr(Pipeline, "_process", original)
+    interrupt_run(monkeypatch, 12, lambda: _run(room, part, ["odometry.method=groundtruth", "mapping.enabled=false"]))
     cfg = load_config(None, FAST + ["odometry.method=groundtruth", "mapping.enabled=true"])
     with pytest.raises(DynSlamError, match="another config"):
         run_sequence(room, part, cfg, resume=True)
@@ -390,24 +380,10 @@ def test_ctrl_c_stops_after_the_frame_and_resumes_to_the_same_trajectory(room, t
     full = str(tmp_path / "full")
     _run(room, full, overrides)
     part = str(tmp_path / "part")
-    original = Pipeline._process
-
-    def interrupted(self, frame, semantic):
-        if frame.index == 26:
-            os.kill(os.getpid(), signal.SIGINT)  # delivered while this frame is being processed
-        return original(self, frame, semantic)
-
-    monkeypatch.setattr(Pipeline, "_process", interrupted)
-    # The run installs its Ctrl-C handler only over Python's default one (what a terminal gives);
-    # a test process started in the background has SIGINT ignored, so give it the default here.
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
+    with signal_at_frame(monkeypatch, 26, signal.SIGINT):
         with pytest.raises(KeyboardInterrupt):
             _run(room, part, overrides)
         assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
-    finally:
-        signal.signal(signal.SIGINT, previous)
-    monkeypatch.setattr(Pipeline, "_process", original)
     marker = json.load(open(os.path.join(part, "run.json")))
     assert marker["status"] == "interrupted" and marker["next_frame"] == 27
     assert len(read_trajectory(os.path.join(part, "trajectory.txt"))) == 27
