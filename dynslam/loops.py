@@ -280,7 +280,7 @@ class Vocabulary:
 
     def transform(self, desc: np.ndarray) -> np.ndarray:
         """Word id of each (N, 4) descriptor: descend the tree to the nearest child each level
-        (the lowest child index on equal distances), in one compiled loop (``_transform_kernel``;
+        (the lowest child index on equal distances), in one compiled loop (``_TRANSFORM``;
         ~0.05 instead of ~2.6 ms for 1,000 descriptors in numpy, same words)."""
         desc = np.ascontiguousarray(desc, dtype=np.uint64)
         if desc.ndim != 2 or desc.shape[1] != 4:
@@ -315,7 +315,7 @@ class Vocabulary:
 
 
 def _transform_words(desc, centers, children, words):
-    """Vocabulary.transform's descent, one descriptor at a time (compiled by ``_transform_kernel``).
+    """Vocabulary.transform's descent, one descriptor at a time (compiled as ``_TRANSFORM``).
 
     Hamming distance by a 64-bit popcount (the SWAR bit count, Hacker's Delight 5-2); a child
     wins only when strictly nearer, so ties go to the lowest child index as np.argmin gives.

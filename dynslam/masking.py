@@ -920,8 +920,8 @@ class Masker:
         has_conf = "conf" in last
         none_b, none_u = np.zeros(0, bool), np.zeros(0, np.uint8)
         _SPLAT(v * w + u, zq, a, last["conf"].ravel() if has_conf else none_b,
-                        last["still"].ravel() if has_conf else none_u, src, has_conf,
-                        zbuf.ravel(), age.ravel(), conf.ravel(), still.ravel(), seed.ravel())
+               last["still"].ravel() if has_conf else none_u, src, has_conf,
+               zbuf.ravel(), age.ravel(), conf.ravel(), still.ravel(), seed.ravel())
         # Forward splatting leaves holes when the region comes nearer: close them.
         closed = cv2.morphologyEx(seed.view(np.uint8), cv2.MORPH_CLOSE, _disk(1)).astype(bool)
         fill = closed & ~seed
@@ -1071,7 +1071,7 @@ class Masker:
             # (contiguous arguments: one compiled version of the kernel, not one per layout; a
             # second one compiled mid-run cost a pipeline run ~4 ms per frame)
             _REFIT(np.ascontiguousarray(reg), ring_s, zloc, np.ascontiguousarray(depth, np.float32),
-                            Y0, X0, f, np.float32(tol), full)
+                   Y0, X0, f, np.float32(tol), full)
             return full
         sub = _upsample(reg, size)
         ring = _upsample(ring_s, size).view(bool)
