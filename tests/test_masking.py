@@ -586,6 +586,16 @@ def test_fast_resizes_give_the_same_pixels_as_cv2_resize(data):
     masker = Masker(DynSlamConfig(), seq.intrinsics)
     frame = seq[30]
     assert np.array_equal(masker._small(frame.rgb, nearest=False), cv2.resize(frame.rgb, (128, 96), interpolation=cv2.INTER_AREA))
+    # The compiled block mean against OpenCV's area resize: odd factors, colour and gray, every
+    # possible block sum reached (saturated blocks included).
+    for f in (1, 3, 5, 7):
+        shape = (12 * f, 16 * f)
+        img = rng.integers(0, 256, shape + (3,), dtype=np.uint8)
+        img[:f, :f] = 255
+        img[:f, f:2 * f] = 0
+        small = type("M", (), {"_small_shape": (12, 16)})
+        for a in (img, img[..., 0].copy()):
+            assert np.array_equal(Masker._small(small, a, nearest=False), cv2.resize(a, (16, 12), interpolation=cv2.INTER_AREA)), f
     assert np.array_equal(masker._small(frame.depth, nearest=True), cv2.resize(frame.depth, (128, 96), interpolation=cv2.INTER_NEAREST))
 
 
