@@ -1101,6 +1101,7 @@ class Pipeline:
                                    "--config/--set as the interrupted run)")
         if state["sequence"] != os.path.abspath(self.seq.folder):
             raise InputError(path, f"the checkpoint belongs to sequence {state['sequence']}")
+        self._check_same_frames(state["records"], state["next_index"])
         self.next_index = state["next_index"]
         self.reuse_count = state.get("reuse_count", 0)
         self.elapsed_s = state["elapsed_s"]
@@ -1126,6 +1127,22 @@ class Pipeline:
         del state
         self._checkpoints.release_unreferenced()
 
+    def _check_same_frames(self, done: dict, next_index: int) -> None:
+        """The frames a checkpoint has processed must still be the sequence's first frames (an
+        edited rgb.txt would shift every later index and the run would go on with other frames);
+        frames added after them are fine (a recording that grew)."""
+        frames = len(self.seq)
+        where = f"the interrupted run in {self.out} has already processed {next_index}"
+        advice = f"expected the same first {next_index} frames; start again with --overwrite"
+        if frames < next_index:
+            raise InputError(self.seq.folder, f"now has {frames} frames, but {where} (its checkpoint): the "
+                                              f"sequence changed since ({advice})")
+        for i, t in zip(done["index"].tolist(), done["timestamp"].tolist()):
+            now = self.seq.records[i].timestamp
+            if now != t:
+                raise InputError(self.seq.folder, f"frame {i} is now at {now:.6f} s, but {where} frames and "
+                                                  f"had it at {t:.6f} s: the sequence changed since ({advice})")
+
 
 def run_sequence(sequence_path: str, out_dir: str, cfg: DynSlamConfig, max_frames: int | None = None,
                  save_masks: bool = False, resume: bool = False, progress: bool = False,
@@ -1135,7 +1152,7 @@ def run_sequence(sequence_path: str, out_dir: str, cfg: DynSlamConfig, max_frame
     The sequence is opened and checked, and the stages built, BEFORE the run folder is touched,
     so bad input leaves no empty or half-made run folder behind and --overwrite loses nothing.
     """
-    from dynslam.io.run_folder import prepare_run_folder
+    from dynslam.io.run_folder import prepare_run_folder, release_run_folder
     from dynslam.io.tum import validate_sequence
 
     seq = open_sequence(sequence_path, cfg)
@@ -1145,7 +1162,14 @@ def run_sequence(sequence_path: str, out_dir: str, cfg: DynSlamConfig, max_frame
     # The stages are built (detector model, ground truth they need) before the folder is touched,
     # so that --overwrite never deletes an earlier run for a run that cannot start.
     pipeline = Pipeline(cfg, seq, out_dir, save_masks=save_masks, progress=progress)
-    prepare_run_folder(out_dir, overwrite=overwrite, resume=resume, input_folder=seq.folder)
+    prepare_run_folder(out_dir, overwrite=overwrite, resume=resume, input_folder=seq.folder)  # locks it
+    try:
+        return _run_prepared(pipeline, check, resume, max_frames)
+    finally:
+        release_run_folder(out_dir)
+
+
+def _run_prepared(pipeline: "Pipeline", check, resume: bool, max_frames: int | None) -> dict:
     for text in check.warnings:
         log.warning(text)
     skipped = [e for e in check.bad_frames if e.kind != "empty_depth"]

@@ -715,3 +715,44 @@ def test_overwrite_keeps_the_earlier_run_when_the_new_one_cannot_start(tmp_path,
     assert code == 1
     _one_line_error(lines, proc, "detection.model", expected)
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+def _drop_list_rows(folder, keep):
+    """Keep only the data rows ``keep`` (a slice or list of row numbers) of the sequence's list files."""
+    for name in ("rgb.txt", "depth.txt", "associations.txt"):
+        path = folder / name
+        if not path.exists():
+            continue
+        lines = path.read_text().splitlines()
+        head = [line for line in lines if line.startswith("#")]
+        data = [line for line in lines if line and not line.startswith("#")]
+        data = data[keep] if isinstance(keep, slice) else [data[k] for k in keep]
+        path.write_text("\n".join(head + data) + "\n")
+
+
+@pytest.mark.parametrize("edit, expected", [
+    ("removed_early", "frame 5 is now at"),  # every later index shifts: the run would go on with other frames
+    ("truncated", "now has 10 frames, but the interrupted run"),
+])
+def test_resume_refuses_a_sequence_whose_processed_frames_changed(tiny_room, tmp_path, monkeypatch, capsys, edit,
+                                                                   expected):
+    import shutil
+
+    from conftest import interrupt_run
+    from dynslam.cli import main
+    from dynslam.config import load_config
+    from dynslam.pipeline import run_sequence
+
+    seq, out = tmp_path / "room", tmp_path / "run"
+    shutil.copytree(tiny_room, seq)
+    cfg = load_config(None, [v for v in RUN_FAST if "=" in v])
+    interrupt_run(monkeypatch, 12, lambda: run_sequence(str(seq), str(out), cfg))
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    n = len(TumSequence(str(seq)))
+    _drop_list_rows(seq, [k for k in range(n) if k != 5] if edit == "removed_early" else slice(0, 10))
+    capsys.readouterr()
+    assert main(["run", str(seq), "--out", str(out), "--resume", *RUN_FAST]) == 1
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"dynslam: error: {seq}: {expected}"), lines
+    assert "already processed 12" in lines[0] and "the sequence changed since" in lines[0]
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before  # left as it was

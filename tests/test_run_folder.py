@@ -129,3 +129,36 @@ def test_atomic_write_under_a_file_names_that_file(tmp_path):
         text = str(err.value)
         assert "\n" not in text and text.startswith(f"{tmp_path / 'cmp'}: exists and is not a folder")
         assert str(target) in text
+
+
+@pytest.mark.skipif(os.name != "posix", reason="flock")
+@pytest.mark.parametrize("how", ["new", "overwrite", "resume"])
+def test_a_folder_another_run_is_writing_into_is_refused(tmp_path, how):
+    import fcntl
+
+    from dynslam.io.run_folder import release_run_folder
+
+    out = tmp_path / "run"
+    out.mkdir()
+    if how != "new":
+        write_marker(str(out), "interrupted" if how == "resume" else "complete", frames=4)
+        write_text(str(out / "trajectory.txt"), "the other run's trajectory\n")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    other = os.open(out, os.O_RDONLY)  # another run holds the folder's lock (as prepare_run_folder takes it)
+    try:
+        fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(OutputError) as err:
+            prepare_run_folder(str(out), overwrite=how == "overwrite", resume=how == "resume")
+        assert str(err.value) == (f"{out}: another dynslam run is writing into this folder now (expected a folder no "
+                                  "other run uses: wait for that run to end, or choose another --out)")
+        assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # nothing read, removed or written
+    finally:
+        os.close(other)
+    prepare_run_folder(str(out), overwrite=how == "overwrite", resume=how == "resume")  # the other run ended
+    try:  # ... and this one holds the lock now
+        again = os.open(out, os.O_RDONLY)
+        with pytest.raises(BlockingIOError):
+            fcntl.flock(again, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        os.close(again)
+    finally:
+        release_run_folder(str(out))

@@ -7,6 +7,7 @@ deletes anything it did not write. Every file is written atomically (dynslam.io.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -48,7 +49,9 @@ def prepare_run_folder(path: str, overwrite: bool = False, resume: bool = False,
     - any other non-empty folder: refuse unless overwrite (and then only dynslam's files are
       replaced; other files are left alone);
     - the input sequence's own folder (``input_folder``): always refused, as overwriting would
-      replace or delete the sequence's files of the same names (a generated sequence's masks/).
+      replace or delete the sequence's files of the same names (a generated sequence's masks/);
+    - a folder another run is writing into (its lock, see lock_run_folder): refused. The caller
+      releases the lock with release_run_folder when its run ends.
     """
     path = os.path.abspath(path)
     if os.path.exists(path) and not os.path.isdir(path):
@@ -56,7 +59,25 @@ def prepare_run_folder(path: str, overwrite: bool = False, resume: bool = False,
     if input_folder is not None and os.path.isdir(path) and os.path.samefile(path, input_folder):
         raise OutputError(f"{path}: is the input sequence folder (expected a separate output folder, "
                           "e.g. a subfolder of it)")
-    if os.path.isdir(path) and os.listdir(path):
+    if resume and not (os.path.isdir(path) and os.listdir(path)):
+        raise OutputError(f"{path}: nothing to resume (folder missing or empty)")
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"{path}: output folder is not writable ({exc.strerror})") from None
+    # Locked before anything is read or removed, so that a second run into the same folder (at
+    # the same time, or with --overwrite while the first runs) is refused instead of mixing or
+    # deleting the first run's files.
+    lock_run_folder(path)
+    try:
+        _check_and_clear(path, overwrite, resume)
+    except BaseException:
+        release_run_folder(path)
+        raise
+
+
+def _check_and_clear(path: str, overwrite: bool, resume: bool) -> None:
+    if os.listdir(path):
         if resume:
             if not is_run_folder(path):
                 raise OutputError(f"{path}: nothing to resume (no {MARKER}; expected a folder written by dynslam run)")
@@ -76,16 +97,47 @@ def prepare_run_folder(path: str, overwrite: bool = False, resume: bool = False,
                 shutil.rmtree(target)
             elif os.path.exists(target):
                 os.unlink(target)
-    elif resume:
-        raise OutputError(f"{path}: nothing to resume (folder missing or empty)")
     try:
-        os.makedirs(path, exist_ok=True)
         probe = os.path.join(path, ".dynslam_write_test")
         with open(probe, "w") as fh:
             fh.write("")
         os.unlink(probe)
     except OSError as exc:
         raise OutputError(f"{path}: output folder is not writable ({exc.strerror})") from None
+
+
+# Run folders this process holds locked: path -> open descriptor of the folder (flock is per open
+# file description; the kernel drops the lock when the process ends, so a killed run leaves none).
+_LOCKS: dict[str, int] = {}
+
+
+def lock_run_folder(path: str) -> None:
+    """Take the run folder's exclusive lock for this process (until release_run_folder), or refuse
+    with a one-line OutputError when another run holds it. Where the file system has no locks
+    (some network mounts, non-POSIX systems), the run goes on unlocked."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        return
+    path = os.path.abspath(path)
+    if path in _LOCKS:
+        return
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        os.close(fd)
+        if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+            raise OutputError(f"{path}: another dynslam run is writing into this folder now (expected a folder "
+                              "no other run uses: wait for that run to end, or choose another --out)") from None
+        return
+    _LOCKS[path] = fd
+
+
+def release_run_folder(path: str) -> None:
+    fd = _LOCKS.pop(os.path.abspath(path), None)
+    if fd is not None:
+        os.close(fd)
 
 
 def write_marker(path: str, status: str, **info) -> None:
