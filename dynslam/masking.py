@@ -130,10 +130,23 @@ def _disk(radius: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
 
 
-def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
-    if radius <= 0 or not mask.any():
+def _dilate(mask: np.ndarray, radius: int, window: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """``mask`` dilated by the disk of ``radius``. window = (y0, y1, x0, x1): a box known to hold
+    every set pixel; only it, grown by the radius, is dilated (the same pixels: outside it the
+    result is empty; a full-resolution mask of one person is ~5x cheaper so)."""
+    if radius <= 0:
         return mask
-    return cv2.dilate(mask.view(np.uint8), _disk(radius)).astype(bool)
+    if window is None:
+        if not mask.any():
+            return mask
+        return cv2.dilate(mask.view(np.uint8), _disk(radius)).astype(bool)
+    y0, y1, x0, x1 = window
+    H, W = mask.shape
+    y0, y1, x0, x1 = max(0, y0 - radius), min(H, y1 + radius), max(0, x0 - radius), min(W, x1 + radius)
+    out = np.zeros(mask.shape, bool)
+    if y1 > y0 and x1 > x0:
+        out[y0:y1, x0:x1] = cv2.dilate(mask[y0:y1, x0:x1].view(np.uint8), _disk(radius)).view(bool)
+    return out
 
 
 def _upsample(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -571,7 +584,7 @@ class Masker:
         if fg is None or refine:
             fg = self._grabcut(frame.rgb[wy0:wy1, wx0:wx1], depth, in_box, fg, d_obj)
         out[wy0:wy1, wx0:wx1] = fg
-        return _dilate(out, cfg.margin_px)
+        return _dilate(out, cfg.margin_px, (wy0, wy1, wx0, wx1))
 
     def _grabcut(self, rgb, depth, in_box, depth_fg, d_obj) -> np.ndarray:
         """GrabCut on a reduced crop, initialised from the box and the depth prior."""
@@ -894,10 +907,11 @@ class Masker:
         region, age, confirmed, conf_out, still_out = self._regions(
             z, static, colour, motion_seed, sem_seed, track_seed, track_age, conf, still, track_still)
         # 4. full resolution
-        full = _dilate(self._to_full(region, z, cur_frame.depth), cfg.margin_px)
+        full, window = self._to_full(region, z, cur_frame.depth)
+        full = _dilate(full, cfg.margin_px, window)
         final = full
         if (region & ~confirmed).any():  # pending regions help this frame's pose, not its final mask
-            final = full & _dilate(_upsample(confirmed.view(np.uint8), (W, H)).view(bool), cfg.margin_px)
+            final = full & _dilate(_upsample(confirmed.view(np.uint8), (W, H)).view(bool), cfg.margin_px, window)
         # For combine (the final mask, the frame as a later view, the tracks).
         self._stash = {"index": int(cur_frame.index), "z": z, "gray": g, "region": region, "age": age,
                        "confirmed": confirmed, "final": final, "conf": conf_out, "still": still_out}
@@ -1094,14 +1108,15 @@ class Masker:
                 conf_out[new] = conf[grown].any()
         return region, age, confirmed, conf_out, still_out
 
-    def _to_full(self, region: np.ndarray, z: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    def _to_full(self, region: np.ndarray, z: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, tuple]:
         """A motion-resolution region at full resolution: upsampled, then its boundary band re-fitted
         to the full-resolution depth (a boundary pixel belongs to the region when its depth is
-        within ``motion_refine_tolerance`` of the region's local depth)."""
+        within ``motion_refine_tolerance`` of the region's local depth). Returns (the mask, a box
+        (y0, y1, x0, x1) holding it and the region's full-resolution pixels)."""
         H, W = self._shape
         full = np.zeros((H, W), bool)
         if not region.any():
-            return full
+            return full, (0, 0, 0, 0)
         h, w = region.shape
         s = W / w
         bx, by, bw, bh = cv2.boundingRect(region.view(np.uint8))
@@ -1130,7 +1145,7 @@ class Masker:
             # second one compiled mid-run cost a pipeline run ~4 ms per frame)
             _REFIT(np.ascontiguousarray(reg), ring_s, zloc, np.ascontiguousarray(depth, np.float32),
                    Y0, X0, f, np.float32(tol), full)
-            return full
+            return full, (Y0, Y1, X0, X1)
         sub = _upsample(reg, size)
         ring = _upsample(ring_s, size).view(bool)
         zl = _upsample(zloc, size)
@@ -1139,7 +1154,7 @@ class Masker:
         fits = ~hole & (zl > 0) & (np.abs(d - zl) < tol)
         sub = np.where(ring, fits | (hole & sub.view(bool)), sub.view(bool))
         full[Y0:Y1, X0:X1] = sub
-        return full
+        return full, (Y0, Y1, X0, X1)
 
     # ---- 3. temporal carry ------------------------------------------------------------------
 

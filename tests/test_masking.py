@@ -599,6 +599,22 @@ def test_fast_resizes_give_the_same_pixels_as_cv2_resize(data):
     assert np.array_equal(masker._small(frame.depth, nearest=True), cv2.resize(frame.depth, (128, 96), interpolation=cv2.INTER_NEAREST))
 
 
+def test_dilate_in_a_window_gives_the_full_dilation():
+    import cv2
+
+    from dynslam.masking import _dilate
+
+    rng = np.random.default_rng(5)
+    for radius in (1, 2, 4):
+        for y0, y1, x0, x1 in [(0, 30, 0, 40), (10, 47, 33, 64), (20, 21, 5, 6), (0, 0, 0, 0)]:
+            m = np.zeros((48, 64), bool)
+            m[y0:y1, x0:x1] = rng.random((y1 - y0, x1 - x0)) < 0.3
+            m[y0:y1, x0] = y1 > y0 and x1 > x0  # set pixels on the window's border too
+            full = cv2.dilate(m.view(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1,) * 2))
+            assert np.array_equal(_dilate(m, radius, (y0, y1, x0, x1)), full.astype(bool))
+            assert np.array_equal(_dilate(m, radius), full.astype(bool))
+
+
 def test_semantic_seed_leaves_out_static_coloured_pixels(box_texture):
     # A detection's depth segment that spilled onto a static desk at the person's depth (the desk
     # is masked on every frame, so no earlier view ever verifies it static): the desk's colour is
