@@ -32,6 +32,7 @@ import numpy as np
 from dynslam.config import BackendConfig
 from dynslam.errors import DynSlamError, InputError
 from dynslam.geometry import inverse, matrix_to_quat_xyzw, orthonormalize, quat_xyzw_to_matrix, se3_log
+from dynslam.jit import LazyKernel
 from dynslam.types import LoopConstraint
 
 STATE_VERSION = 1
@@ -102,6 +103,9 @@ class PoseGraph:
         self._delta_last = np.zeros(0)
         self._key_vector = None
         self._keys_read: list[int] = []
+        self._key_list: list[int] = []  # gtsam keys of _ids_sorted
+        self._ids_array = np.zeros(0, np.int64)  # _ids_sorted as an array (first N rows) ...
+        self._moved_rows = np.zeros(0, bool)  # ... and the rows read as changed since the outlier check
         self._relinearized = True
         self._published: dict[int, np.ndarray] = {}
         self.last_read: dict = {}  # of the last read-out: full or not, how many poses were recomputed
@@ -302,9 +306,8 @@ class PoseGraph:
             poses[id] = p.matrix()
         # 2. a loop that already agrees with the estimate joins the first step.
         direct, hard = [], []
-        for n in loops:
+        for n, own in zip(loops, self._chi2_many(loops, poses)):
             f = self._factors[n]
-            own = self._chi2(n, poses[f["i"]], poses[f["j"]])
             f["gate_chi2"] = own
             (direct if own <= self.cfg.warm_start_chi2 or not self.cfg.loop_warm_start else hard).append(n)
         for n in rest + direct:
@@ -448,7 +451,9 @@ class PoseGraph:
         self._read_estimate()
         if len(self._active) == 0:
             return []
-        chi2 = self._active.chi2(self._estimate_array, np.asarray(self._ids_sorted))
+        n = len(self._ids_sorted)
+        chi2 = self._active.chi2(self._estimate_array, self._ids_array[:n], self._moved_rows[:n])
+        self._moved_rows[:n] = False
         removed = [int(n) for n in self._active.n[chi2 > gate]]
         if removed:
             import gtsam
@@ -470,6 +475,26 @@ class PoseGraph:
             Ti = values.atPose3(_key(f["i"])).matrix()
             Tj = values.atPose3(_key(f["j"])).matrix()
         return self._chi2(n, Ti, Tj)
+
+    def _chi2_many(self, indices: list[int], poses: dict) -> list[float]:
+        """``_chi2`` of the loops ``indices`` at ``poses`` (id -> T_world_kf), in one compiled pass
+        (the tracker's local constraints bring three or more per keyframe: ~0.1 ms each in numpy)."""
+        if not indices:
+            return []
+        m = len(indices)
+        Minv, info = np.empty((m, 4, 4)), np.empty((m, 6, 6))
+        P = np.empty((2 * m, 4, 4))
+        for k, n in enumerate(indices):
+            f = self._factors[n]
+            Minv[k], info[k] = _loop_arrays(f)
+            P[2 * k], P[2 * k + 1] = poses[f["i"]], poses[f["j"]]
+        out = np.empty(m)
+        rows = np.arange(2 * m, dtype=np.int64)
+        _LOOP_CHI2(Minv, info, rows[0::2].copy(), rows[1::2].copy(), P, np.arange(m, dtype=np.int64), out)
+        for k in np.flatnonzero(np.isnan(out)).tolist():
+            n = indices[k]
+            out[k] = self._chi2(n, P[2 * k], P[2 * k + 1])
+        return out.tolist()
 
     def _chi2(self, n: int, Ti: np.ndarray, Tj: np.ndarray) -> float:
         f = self._factors[n]
@@ -493,7 +518,8 @@ class PoseGraph:
         a new delta (and new keyframes) are recomputed (calculateEstimatePose3, the same
         retraction calculateEstimate applies to all). At 1,000 keyframes reading every pose
         (calculateEstimate + extraction + the id map) cost ~3 ms, more than the update itself.
-        After a relinearisation, or when most poses moved (a loop), everything is read.
+        After a relinearisation, or when most poses moved (a loop), everything is read. The rows
+        that changed are marked in _moved_rows for the outlier check.
         """
         import gtsam
 
@@ -503,19 +529,28 @@ class PoseGraph:
             # A keyframe id inserted among older ones: the rows shifted, start over.
             self._relinearized, self._key_vector, k = True, None, 0
             self._estimate, self._published = {}, {}
+            self._key_list = []
+            self._active.forget_rows()
         if self._key_vector is None:
             self._key_vector = gtsam.KeyVector([_key(i) for i in self._ids_sorted])
         else:
             self._key_vector.extend([_key(i) for i in self._ids_sorted[len(self._key_vector):]])
+        self._key_list.extend(_key(i) for i in self._ids_sorted[len(self._key_list):])
         delta = self._isam.getDelta().vector(self._key_vector)
         if delta.shape[0] != 6 * n:
             raise BackendError(f"iSAM2 holds {delta.shape[0] // 6} poses but {n} keyframes were added")
         if n > self._est_buf.shape[0]:
-            buf = np.zeros((max(64, 2 * n), 4, 4))
+            cap = max(64, 2 * n)
+            buf = np.zeros((cap, 4, 4))
             buf[:k] = self._est_buf[:k]
             buf[:, 3, 3] = 1.0
             self._est_buf = buf
             self._estimate = {}  # views of the old buffer
+            moved, ids = np.ones(cap, bool), np.zeros(cap, np.int64)
+            moved[: self._moved_rows.shape[0]] = self._moved_rows
+            ids[: self._ids_array.shape[0]] = self._ids_array
+            self._moved_rows, self._ids_array = moved, ids
+        self._ids_array[k:n] = self._ids_sorted[k:n]
         rows = None
         if not self._relinearized:
             moved = np.any((delta[: 6 * k] != self._delta_last[: 6 * k]).reshape(k, 6), axis=1)
@@ -533,8 +568,10 @@ class PoseGraph:
             moved = np.any(self._est_buf[:k] != old, axis=(1, 2))
             rows = np.concatenate([np.flatnonzero(moved), np.arange(k, n)])
         else:
+            keys = self._key_list
             for r in rows.tolist():
-                self._est_buf[r] = self._isam.calculateEstimatePose3(_key(self._ids_sorted[r])).matrix()
+                self._est_buf[r] = self._isam.calculateEstimatePose3(keys[r]).matrix()
+        self._moved_rows[rows] = True
         self._estimate_array = self._est_buf[:n]
         if len(self._estimate) != k:
             self._estimate = dict(zip(self._ids_sorted, self._estimate_array))
@@ -547,11 +584,12 @@ class PoseGraph:
             block = self._estimate_array.copy()
             block.setflags(write=False)
             self._published = dict(zip(self._ids_sorted, block))
-        else:
-            for r in rows.tolist():
-                T = self._estimate_array[r].copy()
-                T.setflags(write=False)
-                self._published[self._ids_sorted[r]] = T
+        elif rows.shape[0]:
+            # One read-only copy of the changed poses, handed out as views: it lives while one of
+            # them is still published or held (at most the changed rows of one update each).
+            block = self._estimate_array[rows]
+            block.setflags(write=False)
+            self._published.update(zip(self._ids_array[rows].tolist(), block))
         self._delta_last = delta
         self._est_rows = n
         self._keys_read = list(self._ids_sorted)
@@ -800,8 +838,10 @@ class _ActiveLoops:
         self._size = 0
         self.n = np.zeros(0, np.int64)  # factor indices (views of the first _size rows below)
         self._buf = {"n": np.zeros(0, np.int64), "i": np.zeros(0, np.int64), "j": np.zeros(0, np.int64),
+                     "ri": np.zeros(0, np.int64), "rj": np.zeros(0, np.int64),
                      "Minv": np.zeros((0, 4, 4)), "info": np.zeros((0, 6, 6)), "chi2": np.zeros(0),
                      "fresh": np.zeros(0, bool)}
+        self._rows_n = 0  # the first _rows_n loops have ri / rj (their keyframes' rows) computed
         self._last_poses = np.zeros((0, 4, 4))  # the poses of the last check ...
         self._last_ids = np.zeros(0, np.int64)  # ... and their keyframe ids
 
@@ -817,8 +857,7 @@ class _ActiveLoops:
                 self._buf[k] = grown
         k = self._size
         self._buf["n"][k], self._buf["i"][k], self._buf["j"][k] = n, f["i"], f["j"]
-        self._buf["Minv"][k] = inverse(f["T"])
-        self._buf["info"][k] = np.linalg.inv(f["cov"])
+        self._buf["Minv"][k], self._buf["info"][k] = _loop_arrays(f)
         self._buf["fresh"][k] = False
         self._size += 1
         self.n = self._buf["n"][: self._size]
@@ -826,33 +865,117 @@ class _ActiveLoops:
     def remove(self, ns) -> None:
         keep = ~np.isin(self.n, np.asarray(list(ns), np.int64))
         m = int(keep.sum())
+        self._rows_n = int(keep[: self._rows_n].sum())
         for k, a in self._buf.items():
             a[:m] = a[: self._size][keep]
         self._size = m
         self.n = self._buf["n"][: self._size]
 
-    def chi2(self, poses: np.ndarray, ids_sorted: np.ndarray) -> np.ndarray:
+    def forget_rows(self) -> None:
+        """A keyframe id was inserted among older ones: every keyframe's row may have shifted."""
+        self._rows_n = 0
+
+    def chi2(self, poses: np.ndarray, ids_sorted: np.ndarray, moved: np.ndarray | None = None) -> np.ndarray:
         """Squared whitened residual of every loop; poses (N, 4, 4) are T_world_kf of ids_sorted.
 
         A loop's residual depends on its two poses only, and iSAM2 leaves the poses outside the
         cliques an update touched exactly as they were (and below the wildfire threshold it does not
         propagate tiny changes), so only the loops with a pose that changed since the last check
         are recomputed; the others keep their value, which is then exactly what it would be.
+        ``moved`` (N bools): the rows that changed since the last check, as the graph's read-out
+        knows them; None compares the poses with those of the last check. Rows (positions in
+        ids_sorted) are kept per loop: ids are appended, and the graph calls forget_rows when not.
         """
         m = self._size
-        ri = np.searchsorted(ids_sorted, self._buf["i"][:m])
-        rj = np.searchsorted(ids_sorted, self._buf["j"][:m])
-        k = self._last_ids.shape[0]
-        moved = np.ones(poses.shape[0], bool)
-        if k <= ids_sorted.shape[0] and np.array_equal(ids_sorted[:k], self._last_ids):
-            moved[:k] = np.any(poses[:k] != self._last_poses, axis=(1, 2))
-        todo = ~self._buf["fresh"][:m] | moved[ri] | moved[rj]
-        if todo.any():
-            e = _se3_log_batch(self._buf["Minv"][:m][todo] @ _inverse_batch(poses[ri[todo]]) @ poses[rj[todo]])
-            self._buf["chi2"][:m][todo] = np.einsum("ni,nij,nj->n", e, self._buf["info"][:m][todo], e)
+        if self._rows_n < m:
+            a = self._rows_n
+            self._buf["ri"][a:m] = np.searchsorted(ids_sorted, self._buf["i"][a:m])
+            self._buf["rj"][a:m] = np.searchsorted(ids_sorted, self._buf["j"][a:m])
+            self._rows_n = m
+        ri, rj = self._buf["ri"][:m], self._buf["rj"][:m]
+        if moved is None:
+            k = self._last_ids.shape[0]
+            moved = np.ones(poses.shape[0], bool)
+            if k <= ids_sorted.shape[0] and np.array_equal(ids_sorted[:k], self._last_ids):
+                moved[:k] = np.any(poses[:k] != self._last_poses, axis=(1, 2))
+            self._last_poses, self._last_ids = poses.copy(), ids_sorted.copy()
+        todo = np.flatnonzero(~self._buf["fresh"][:m] | moved[ri] | moved[rj])
+        if todo.shape[0]:
+            # One compiled pass over the loops to redo (numpy's batch of small matrix products
+            # cost ~1 ms per 1,000 loops, and an update without a loop still moves ~150 poses at
+            # 1,000 keyframes, ~1,000 loops). Rotations near pi come back as NaN: the scalar path.
+            chi2 = self._buf["chi2"]
+            _LOOP_CHI2(self._buf["Minv"], self._buf["info"], ri, rj, poses, todo, chi2)
+            for k in todo[np.isnan(chi2[todo])].tolist():
+                e = se3_log(self._buf["Minv"][k] @ inverse(poses[ri[k]]) @ poses[rj[k]])
+                chi2[k] = e @ self._buf["info"][k] @ e
             self._buf["fresh"][:m] = True
-        self._last_poses, self._last_ids = poses.copy(), ids_sorted.copy()
         return self._buf["chi2"][:m].copy()
+
+
+def _loop_arrays(f: dict) -> tuple[np.ndarray, np.ndarray]:
+    """A loop factor's measured T^-1 and information (inverse covariance), made once per factor."""
+    if "Minv" not in f:
+        f["Minv"], f["info"] = inverse(f["T"]), np.linalg.inv(f["cov"])
+    return f["Minv"], f["info"]
+
+
+def _loop_chi2_kernel(Minv, info, ri, rj, poses, todo, out):
+    """out[k] = e' info[k] e with e = log(Minv[k] poses[ri[k]]^-1 poses[rj[k]]) for k in todo.
+
+    The same closed forms as _se3_log_batch; a rotation with cos theta <= -0.99 gets NaN (the
+    caller takes the scalar se3_log there).
+    """
+    A = np.empty((3, 3))
+    b = np.empty(3)
+    e = np.empty(6)
+    for k in todo:
+        Pi, Pj, M = poses[ri[k]], poses[rj[k]], Minv[k]
+        # A = Ri^T Rj, b = Ri^T (tj - ti): the relative pose X_i^-1 X_j
+        for r in range(3):
+            for c in range(3):
+                A[r, c] = Pi[0, r] * Pj[0, c] + Pi[1, r] * Pj[1, c] + Pi[2, r] * Pj[2, c]
+            b[r] = (Pi[0, r] * (Pj[0, 3] - Pi[0, 3]) + Pi[1, r] * (Pj[1, 3] - Pi[1, 3])
+                    + Pi[2, r] * (Pj[2, 3] - Pi[2, 3]))
+        # T = Minv X_i^-1 X_j
+        R = np.empty((3, 3))
+        t = np.empty(3)
+        for r in range(3):
+            for c in range(3):
+                R[r, c] = M[r, 0] * A[0, c] + M[r, 1] * A[1, c] + M[r, 2] * A[2, c]
+            t[r] = M[r, 0] * b[0] + M[r, 1] * b[1] + M[r, 2] * b[2] + M[r, 3]
+        v0, v1, v2 = R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]
+        sin_t = 0.5 * math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        cos_t = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+        if cos_t <= -0.99:
+            out[k] = np.nan
+            continue
+        theta = math.atan2(sin_t, cos_t)
+        if theta < 1e-4:
+            f = 0.5 * (1.0 + theta * theta / 6.0)
+            c2 = 1.0 / 12.0 + theta * theta / 720.0
+        else:
+            f = theta / (2.0 * sin_t)
+            c2 = 1.0 / (theta * theta) - (1.0 + cos_t) / (2.0 * theta * sin_t)
+        w0, w1, w2 = f * v0, f * v1, f * v2
+        # v = (I - W/2 + c2 W^2) t, W = [w]x
+        Wt0, Wt1, Wt2 = w1 * t[2] - w2 * t[1], w2 * t[0] - w0 * t[2], w0 * t[1] - w1 * t[0]
+        WWt0, WWt1, WWt2 = w1 * Wt2 - w2 * Wt1, w2 * Wt0 - w0 * Wt2, w0 * Wt1 - w1 * Wt0
+        e[0], e[1], e[2] = w0, w1, w2
+        e[3] = t[0] - 0.5 * Wt0 + c2 * WWt0
+        e[4] = t[1] - 0.5 * Wt1 + c2 * WWt1
+        e[5] = t[2] - 0.5 * Wt2 + c2 * WWt2
+        H = info[k]
+        acc = 0.0
+        for r in range(6):
+            s = 0.0
+            for c in range(6):
+                s += H[r, c] * e[c]
+            acc += e[r] * s
+        out[k] = acc
+
+
+_LOOP_CHI2 = LazyKernel(_loop_chi2_kernel)
 
 
 def _inverse_batch(T: np.ndarray) -> np.ndarray:

@@ -209,6 +209,31 @@ def test_batched_loop_residuals_equal_scalar(scene, rng):
     cached = graph._active.chi2(graph._estimate_array, np.asarray(graph._ids_sorted))
     order = {int(n): k for k, n in enumerate(graph._active.n)}
     assert np.allclose([cached[order[n]] for n in active], [graph.loop_chi2(n) for n in active], rtol=1e-9, atol=1e-12)
+    # The compiled residual pass equals the scalar chi2 for residuals T[k] (rotations from 1e-9 rad
+    # to nearly pi, where it hands over to the scalar path), and so does _chi2_many (the warm-start
+    # check).
+    from dynslam.backend import _ActiveLoops
+
+    poses = np.stack([se3_exp(np.r_[rng.normal(size=3), rng.normal(size=3)]) for _ in range(len(T) + 1)])
+    loops_ = _ActiveLoops()
+    cov = np.diag(rng.uniform(1e-5, 1e-3, 6))
+    A = np.linalg.cholesky(np.linalg.inv(cov))
+    info_ = A @ A.T
+    factors = []
+    for k, dT in enumerate(T):
+        f = {"i": k + 1, "j": 0, "T": inverse(poses[k + 1]) @ poses[0] @ np.linalg.inv(dT), "cov": np.linalg.inv(info_)}
+        factors.append(f)
+        loops_.add(k, f)
+    got = loops_.chi2(poses, np.arange(len(poses)))
+    want = []
+    for f in factors:
+        e = se3_log(inverse(f["T"]) @ inverse(poses[f["i"]]) @ poses[f["j"]])
+        want.append(e @ np.linalg.solve(f["cov"], e))
+    assert np.allclose(got, want, rtol=1e-8, atol=1e-9)
+    graph._factors.extend(dict(f, kind="loop") for f in factors)
+    first = len(graph._factors) - len(factors)
+    many = graph._chi2_many(list(range(first, len(graph._factors))), dict(enumerate(poses)))
+    assert np.allclose(many, want, rtol=1e-8, atol=1e-9)
 
 
 def test_robust_odometry_edge_gives_way_to_the_cycles_through_it():
