@@ -575,6 +575,10 @@ def _apply(obj, data, prefix: str, source: str) -> None:
     for key, value in data.items():
         dotted = f"{prefix}{key}"
         if not isinstance(key, str) or key not in fields:
+            section, _, name = str(key).partition(".")
+            if not prefix and name and f"{section}.{name}" in all_keys():
+                raise ConfigError(f"{source}: unknown config key {dotted!r} (YAML sections are nested: write "
+                                  f"'{section}:' and under it '  {name}: ...')")
             raise ConfigError(f"{source}: unknown config key {dotted!r}{_suggest(str(dotted))}")
         f = fields[key]
         current = getattr(obj, key)
@@ -632,8 +636,10 @@ def parse_override(text: str) -> dict:
 def _read_yaml(text: str, source: str):
     import yaml
 
+    from dynslam.io.files import load_yaml  # safe_load, with a key given twice an error
+
     try:
-        return yaml.safe_load(text)
+        return load_yaml(text)
     except yaml.YAMLError as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise ConfigError(f"{source}: not valid YAML ({first})") from None

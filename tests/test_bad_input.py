@@ -394,6 +394,11 @@ def test_validate_sequence_shared_sequence(shared):
     ("- 1\n- 2\n", "expected a mapping"),
     ("fx: [500\n", "not valid YAML"),
     ("1: 2\nfx: 1\n", "missing keys"),
+    ("fx: 500\nfy: 500\ncx: 320\ncy: 240\nwidth: 640\nheight: 480\nfx: 250\n",
+     "not valid YAML (duplicate key 'fx' on lines 1 and 7 (expected each key once per mapping))"),
+    ("fx: 500\nfy: 500\ncx: 5000\ncy: 240\nwidth: 640\nheight: 480\n",
+     "cx is 5000.0, expected a pixel position inside the image (0..640, as width is 640)"),
+    ("fx: 500\nfy: 500\ncx: 320\ncy: -2\nwidth: 640\nheight: 480\n", "cy is -2.0, expected a pixel position inside"),
 ])
 def test_bad_camera_yaml(seq_dir, text, expected):
     path = seq_dir / "camera.yaml"
@@ -756,3 +761,22 @@ def test_resume_refuses_a_sequence_whose_processed_frames_changed(tiny_room, tmp
     assert len(lines) == 1 and lines[0].startswith(f"dynslam: error: {seq}: {expected}"), lines
     assert "already processed 12" in lines[0] and "the sequence changed since" in lines[0]
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before  # left as it was
+
+
+@pytest.mark.parametrize("text, expected", [
+    # PyYAML keeps the last of two equal keys: the first section's keys would be dropped silently
+    ("odometry:\n  method: dvo\nodometry:\n  levels: 3\n", "duplicate key 'odometry' on lines 1 and 3"),
+    ("odometry:\n  levels: 3\n  levels: 4\n", "duplicate key 'levels' on lines 2 and 3"),
+    ("odometry.method: dvo\n", "unknown config key 'odometry.method' (YAML sections are nested: write "
+                               "'odometry:' and under it '  method: ...')"),
+])
+def test_config_yaml_with_duplicate_or_dotted_keys(tmp_path, text, expected):
+    from dynslam.config import load_config
+    from dynslam.errors import ConfigError
+
+    path = tmp_path / "cfg.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as err:
+        load_config(str(path))
+    assert str(err.value).startswith(f"{path}: ") and expected in str(err.value) and "\n" not in str(err.value)
+    assert load_config(None, ["odometry.levels=3"]).odometry.levels == 3  # --set keys stay dotted

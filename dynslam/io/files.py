@@ -7,6 +7,7 @@ Every output is written to a temporary file in the same folder and renamed over 
 from __future__ import annotations
 
 import errno
+import functools
 import json
 import os
 import tempfile
@@ -96,3 +97,39 @@ def write_png(path, image) -> None:
     if not ok:
         raise OutputError(f"{path}: could not encode PNG (expected uint8/uint16, 1, 3 or 4 channels)")
     write_bytes(path, buf.tobytes())
+
+
+def load_yaml(text):
+    """yaml.safe_load, except that a key given twice in one mapping is an error: PyYAML keeps the
+    last one silently, so a second ``odometry:`` section would drop the first one's keys. Raises
+    yaml.YAMLError (its first line says 'duplicate key 'K' on lines A and B')."""
+    import yaml
+
+    return yaml.load(text, Loader=_unique_key_loader())
+
+
+@functools.lru_cache(maxsize=1)
+def _unique_key_loader():
+    import yaml
+
+    class UniqueKeyLoader(yaml.SafeLoader):
+        pass
+
+    def construct_mapping(loader, node, deep=False):
+        seen = {}
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":  # '<<: *anchor' keys may be overridden
+                continue
+            key = loader.construct_object(key_node, deep=True)
+            try:
+                first = seen.setdefault(key, key_node.start_mark.line + 1)
+            except TypeError:  # an unhashable key: SafeLoader's own error says so
+                break
+            if first != key_node.start_mark.line + 1:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicate key {key!r} on lines {first} and {key_node.start_mark.line + 1} "
+                                "(expected each key once per mapping)", key_node.start_mark)
+        return yaml.SafeLoader.construct_mapping(loader, node, deep)
+
+    UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, construct_mapping)
+    return UniqueKeyLoader

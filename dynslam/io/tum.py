@@ -19,7 +19,7 @@ import numpy as np
 
 from dynslam.errors import BadFrameError, InputError
 from dynslam.geometry import interpolate_poses, matrix_to_quat_xyzw, quat_xyzw_to_matrix
-from dynslam.io.files import atomic_open
+from dynslam.io.files import atomic_open, load_yaml
 from dynslam.types import CameraIntrinsics, RGBDFrame, Trajectory
 
 # ---- camera calibrations -------------------------------------------------------------------
@@ -62,7 +62,7 @@ def read_camera_yaml(path: str) -> CameraIntrinsics:
     expected = f"expected a mapping with {', '.join(required)} and optionally depth_factor"
     try:
         with open(path, encoding="utf-8-sig") as fh:
-            data = yaml.safe_load(fh)
+            data = load_yaml(fh)
     except OSError as exc:
         raise InputError(path, f"cannot read ({exc.strerror})") from None
     except UnicodeDecodeError:
@@ -96,9 +96,15 @@ def read_camera_yaml(path: str) -> CameraIntrinsics:
             return int(value)
         return float(value)
 
-    return CameraIntrinsics(number("fx"), number("fy"), number("cx"), number("cy"),
-                            number("width", integer=True), number("height", integer=True),
-                            number("depth_factor", 5000.0))
+    width, height = number("width", integer=True), number("height", integer=True)
+    cx, cy = number("cx"), number("cy")
+    # A principal point off the image is a typo or another camera's values (cx = 5000 on a 320-wide
+    # image tracked "fine" to a 1.36 m ATE, 250x the right calibration's): refuse it.
+    for key, value, size in (("cx", cx, width), ("cy", cy, height)):
+        if not 0 <= value <= size:
+            raise InputError(path, f"{key} is {value!r}, expected a pixel position inside the image "
+                                   f"(0..{size}, as {'width' if key == 'cx' else 'height'} is {size})")
+    return CameraIntrinsics(number("fx"), number("fy"), cx, cy, width, height, number("depth_factor", 5000.0))
 
 
 def write_camera_yaml(path: str, cam: CameraIntrinsics) -> None:
