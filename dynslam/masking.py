@@ -303,24 +303,36 @@ _VIEW_FIT = LazyKernel(_view_fit)
 _VIEW_ACCUMULATE = LazyKernel(_view_accumulate)
 
 
-def _splat(t, zq, a, conf_src, still_src, src, has_conf, zbuf, age, conf, still, seed):
-    """Forward splat of a track's pixels onto target pixels t: per target the nearest depth zq,
-    the youngest age a, any confident support and the fewest still frames (conf_src / still_src
-    at the source pixels src, when has_conf); seed marks the targets."""
-    for k in range(t.size):
-        j = t[k]
+def _splat(Q, src, fx, fy, cx, cy, w, h, age_src, conf_src, still_src, has_conf, zbuf, age, conf, still, seed):
+    """Kernel of ``Masker._track_prior``: the last frame's region points Q (n, 3, float64, in the
+    current camera) projected (pinhole fx fy cx cy, image w x h; the float64 operations of the
+    NumPy formulas they replaced) and splatted forward onto the target pixels: per target the
+    nearest depth (as float32), the youngest age, any confident support and the fewest still
+    frames (age_src / conf_src / still_src at the source pixels src; conf and still when
+    has_conf); seed marks the targets."""
+    for k in range(Q.shape[0]):
+        Z = Q[k, 2]
+        if not Z > 0.05:
+            continue
+        uf = np.rint(fx * Q[k, 0] / Z + cx)
+        vf = np.rint(fy * Q[k, 1] / Z + cy)
+        if not (uf >= 0 and uf < w and vf >= 0 and vf < h):
+            continue
+        j = int(vf) * w + int(uf)
+        zq = np.float32(Z)
+        a = age_src[src[k]]
         if not seed[j]:
             seed[j] = True
-            zbuf[j] = zq[k]
-            age[j] = a[k]
+            zbuf[j] = zq
+            age[j] = a
             if has_conf:
                 conf[j] = conf_src[src[k]]
                 still[j] = still_src[src[k]]
         else:
-            if zq[k] < zbuf[j]:
-                zbuf[j] = zq[k]
-            if a[k] < age[j]:
-                age[j] = a[k]
+            if zq < zbuf[j]:
+                zbuf[j] = zq
+            if a < age[j]:
+                age[j] = a
             if has_conf:
                 if conf_src[src[k]]:
                     conf[j] = True
@@ -977,22 +989,16 @@ class Masker:
         c = self._small_cam
         P = np.stack([(us - c.cx) / c.fx * zs, (vs - c.cy) / c.fy * zs, zs], axis=1)
         T = np.linalg.inv(T_world_cur) @ last["T_world_cam"]  # T_cur_last
-        Q = P @ T[:3, :3].T + T[:3, 3]
-        good = Q[:, 2] > 0.05
-        Qz = np.where(good, Q[:, 2], 1.0)
-        u = np.rint(c.fx * Q[:, 0] / Qz + c.cx).astype(np.int64)
-        v = np.rint(c.fy * Q[:, 1] / Qz + c.cy).astype(np.int64)
-        good &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        u, v, zq, a = u[good], v[good], Q[good, 2].astype(np.float32), last["age"][vs[good], us[good]]
+        Q = P @ T[:3, :3].T + T[:3, 3]  # (the 3x3 product stays in NumPy: BLAS rounds differently)
         zbuf = np.full((h, w), np.inf, np.float32)
-        # Several old pixels may land on one new pixel: per new pixel the nearest depth, the
-        # youngest age, any confident support and the fewest still frames (one compiled pass;
-        # the same values as np.minimum.at etc.).
-        src = vs[good] * w + us[good]
+        # Points in front of the camera, projected; several old pixels may land on one new pixel:
+        # per new pixel the nearest depth, the youngest age, any confident support and the fewest
+        # still frames (one compiled pass; the same values as np.minimum.at etc.).
         has_conf = "conf" in last
         none_b, none_u = np.zeros(0, bool), np.zeros(0, np.uint8)
-        _SPLAT(v * w + u, zq, a, last["conf"].ravel() if has_conf else none_b,
-               last["still"].ravel() if has_conf else none_u, src, has_conf,
+        _SPLAT(np.ascontiguousarray(Q), vs * w + us, float(c.fx), float(c.fy), float(c.cx), float(c.cy), w, h,
+               last["age"].ravel(), last["conf"].ravel() if has_conf else none_b,
+               last["still"].ravel() if has_conf else none_u, has_conf,
                zbuf.ravel(), age.ravel(), conf.ravel(), still.ravel(), seed.ravel())
         # Forward splatting leaves holes when the region comes nearer: close them.
         closed = cv2.morphologyEx(seed.view(np.uint8), cv2.MORPH_CLOSE, _disk(1)).astype(bool)
