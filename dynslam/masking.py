@@ -255,8 +255,53 @@ def _view_project(Q, z, z_near, exclude, movers, w, c0, c2, r, thr, valid, maske
     return n_free, n_rv
 
 
-def _view_fit(r, thr, valid, masked):
-    """(compared unmasked pixels, those of them whose depth agrees: |r| < thr / 2)."""
+def _view_fit(rv, n_rv, mad_factor, r, thr, valid, masked):
+    """Kernel of ``Masker._front_residual`` after ``_view_project``: with mad_factor > 0, the
+    threshold raised to at least mad_factor x the robust scale of the sample rv[:n_rv] (1.4826 x
+    its median absolute deviation: ``_median`` twice, the same float32 values, by Hoare's
+    quickselect (FIND, CACM 1961); then the float64 products of the NumPy formula it replaced);
+    then (compared unmasked pixels, those of them whose depth agrees: |r| < thr / 2)."""
+    if mad_factor > 0:
+        a = rv[:n_rv].copy()
+        k = n_rv // 2
+        med = np.float32(0.0)
+        for step in range(2):  # 0: the median of the sample, 1: of its absolute deviations
+            lo, hi = 0, n_rv - 1
+            while lo < hi:  # a[:k] <= a[k] <= a[k + 1:] once done
+                pivot = a[(lo + hi) // 2]
+                i, j = lo, hi
+                while i <= j:
+                    while a[i] < pivot:
+                        i += 1
+                    while a[j] > pivot:
+                        j -= 1
+                    if i <= j:
+                        t = a[i]
+                        a[i] = a[j]
+                        a[j] = t
+                        i += 1
+                        j -= 1
+                if k <= j:
+                    hi = j
+                elif k >= i:
+                    lo = i
+                else:
+                    break
+            m = a[k]
+            if n_rv % 2 == 0:
+                lower = a[0]
+                for i in range(1, k):
+                    if a[i] > lower:
+                        lower = a[i]
+                m = np.float32(np.float32(lower + m) / np.float32(2.0))
+            if step == 0:
+                med = m
+                for i in range(n_rv):
+                    a[i] = abs(np.float32(rv[i] - med))
+        floor = np.float32(mad_factor * (1.4826 * np.float64(m)))
+        for i in range(thr.size):
+            if thr[i] < floor:
+                thr[i] = floor
     n_free = 0
     n_close = 0
     for i in range(r.size):
@@ -495,6 +540,7 @@ class Masker:
         v, u = np.mgrid[0:self._small_shape[0], 0:self._small_shape[1]].astype(np.float32)
         c = self._small_cam
         self._rays_small = np.stack([(u - c.cx) / c.fx, (v - c.cy) / c.fy], axis=-1)
+        self._K_small = c.K
         self._tracks: list[dict] | _LazyTracks = []
         self._dets: dict[int, tuple] = {}
         self._last_index: int | None = None
@@ -687,10 +733,11 @@ class Masker:
         z: source depth, z_near: the destination's ``_near_depth``, both at the motion resolution;
         xyz: the source points (3, h*w) float32 (``_points``) when already computed; movers_src:
         source pixels already known to move (tracks, detections). Returns (residual, threshold,
-        valid, masked, idx): residual = destination depth - the point's depth there (positive = in
-        front), the per-pixel threshold, which pixels could be compared, which of those land on
-        ``exclude_dst`` (the view's own mask), and where they land in the destination image (flat
-        index, 0 where not valid). The robust scale comes from the unmasked comparisons of pixels
+        valid, masked, idx, fit): residual = destination depth - the point's depth there (positive
+        = in front), the per-pixel threshold, which pixels could be compared, which of those land on
+        ``exclude_dst`` (the view's own mask), where they land in the destination image (flat
+        index, 0 where not valid), and (compared unmasked pixels, those of them whose depth agrees:
+        |residual| < threshold / 2). The robust scale comes from the unmasked comparisons of pixels
         not known to move only.
         """
         cfg = self.cfg
@@ -700,7 +747,7 @@ class Masker:
         # Move into the destination camera and project, in one product: K [R | t] applied to the
         # points gives (u Z, v Z, Z) (pinhole, K of this resolution).
         T = np.asarray(T_dst_src, dtype=np.float64)
-        K = self._small_cam.K
+        K = self._K_small
         A = (K @ T[:3, :3]).astype(np.float32)
         b = (K @ T[:3, 3]).astype(np.float32)
         Q = A @ xyz
@@ -720,20 +767,17 @@ class Masker:
             Q, z.ravel(), z_near.ravel(), none if exclude_dst is None else exclude_dst.ravel(),
             none if movers_src is None else movers_src.ravel(), w, np.float32(cfg.motion_depth_threshold),
             np.float32(cfg.motion_depth_quadratic), r, thr, valid, masked, idx, rv)
+        # Residuals must stay large RELATIVE to the frame's: when the first pose estimate is off,
+        # static pixels have large residuals too, and the threshold rises with them (robust
+        # scale: 1.4826 x the median absolute residual, Hampel 1974; from every other row and
+        # column, which is plenty for a median and 4x cheaper). The known movers are left out: a
+        # person covering a fifth of the image, whose residuals are large by nature, raised the
+        # threshold over the rest of him (synth people s4: the person was lost for 8 frames under
+        # a first pose 3 mm / 0.4 deg off). Then the view's fit (one compiled pass, _view_fit).
+        mad = float(cfg.motion_mad_factor) if cfg.motion_mad_factor > 0 and n_free > 100 and n_rv > 25 else 0.0
+        fit = _VIEW_FIT(rv, n_rv, mad, r, thr, valid, masked)
         r, thr, valid, masked = r.reshape(h, w), thr.reshape(h, w), valid.reshape(h, w), masked.reshape(h, w)
-        if cfg.motion_mad_factor > 0 and n_free > 100:
-            # Residuals must stay large RELATIVE to the frame's: when the first pose estimate is
-            # off, static pixels have large residuals too, and the threshold rises with them
-            # (robust scale: 1.4826 x the median absolute residual, Hampel 1974; from every
-            # other row and column, which is plenty for a median and 4x cheaper). The known
-            # movers are left out: a person covering a fifth of the image, whose residuals are
-            # large by nature, raised the threshold over the rest of him (synth people s4: the
-            # person was lost for 8 frames under a first pose 3 mm / 0.4 deg off).
-            rv = rv[:n_rv]
-            if rv.size > 25:
-                scale = 1.4826 * float(_median(np.abs(rv - _median(rv))))
-                np.maximum(thr, np.float32(cfg.motion_mad_factor * scale), out=thr)
-        return r, thr, valid, masked, idx.reshape(h, w)
+        return r, thr, valid, masked, idx.reshape(h, w), fit
 
     def _points(self, z: np.ndarray) -> np.ndarray:
         """The pixels' 3-D points (3, h*w) float32 at the motion resolution (``_rays_small`` * z)."""
@@ -838,14 +882,15 @@ class Masker:
         fit_keyframe = None
         n_cmp = np.zeros((h, w), np.uint8)
         n_still = np.zeros((h, w), np.uint8)
-        view_fit, view_accumulate = _VIEW_FIT, _VIEW_ACCUMULATE
+        view_accumulate = _VIEW_ACCUMULATE
+        known_movers = movers if movers.any() else None
         t_int = np.float32(cfg.motion_intensity_threshold)
         t_static = np.float32(cfg.motion_static_intensity)
         g_flat = g.ravel()
         per_pixel = (flagged.ravel(), agree.ravel(), score.ravel(), n_still.ravel(), n_cmp.ravel())
         for z_v, g_v, mask_v, T_v_cur in views:
-            r, thr, valid, masked, idx = self._front_residual(z, z_v, T_v_cur, mask_v, xyz,
-                                                              movers if movers.any() else None)
+            r, thr, valid, masked, idx, (n_free, n_close) = self._front_residual(z, z_v, T_v_cur, mask_v, xyz,
+                                                                                 known_movers)
             # A view is only as good as its placement. The keyframe comes with the tracker's own
             # estimate; an older view is placed through the world poses, which jump where the
             # estimate of a frame in between was off and later corrected (synth people s1, frame
@@ -853,7 +898,6 @@ class Masker:
             # rays, which the robust scale does not see) and it flags the whole desk. Such a view
             # is left out: its share of depth-agreeing pixels (|r| < thr / 2) is far below the
             # keyframe's.
-            n_free, n_close = view_fit(r.ravel(), thr.ravel(), valid.ravel(), masked.ravel())
             fit = n_close / n_free if n_free else 0.0
             if fit_keyframe is None:
                 fit_keyframe = fit

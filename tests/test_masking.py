@@ -599,6 +599,28 @@ def test_fast_resizes_give_the_same_pixels_as_cv2_resize(data):
     assert np.array_equal(masker._small(frame.depth, nearest=True), cv2.resize(frame.depth, (128, 96), interpolation=cv2.INTER_NEAREST))
 
 
+def test_view_fit_kernel_gives_the_numpy_robust_scale():
+    # The compiled robust-scale floor and fit against the NumPy formula they replaced: the same
+    # float32 thresholds bit for bit (odd and even samples, ties, a constant sample).
+    from dynslam.masking import _VIEW_FIT, _median
+
+    rng = np.random.default_rng(11)
+    for n_rv in (26, 27, 100, 101, 3072, 3073):
+        for kind in ("normal", "ties", "constant"):
+            rv = (rng.normal(0, 0.02, 4000) if kind == "normal" else rng.integers(-3, 4, 4000) * 0.01
+                  if kind == "ties" else np.full(4000, 0.004)).astype(np.float32)
+            r = rng.normal(0, 0.03, 5000).astype(np.float32)
+            thr = rng.uniform(0.005, 0.05, 5000).astype(np.float32)
+            valid, masked = rng.random(5000) < 0.8, rng.random(5000) < 0.1
+            sample = rv[:n_rv]
+            want = np.maximum(thr, np.float32(3.0 * (1.4826 * float(_median(np.abs(sample - _median(sample)))))))
+            got = thr.copy()
+            n_free, n_close = _VIEW_FIT(rv, n_rv, 3.0, r, got, valid, masked)
+            assert np.array_equal(got, want), (n_rv, kind)
+            free = valid & ~masked
+            assert (n_free, n_close) == (int(free.sum()), int((free & (np.abs(r) < 0.5 * want)).sum()))
+
+
 def test_dilate_in_a_window_gives_the_full_dilation():
     import cv2
 
