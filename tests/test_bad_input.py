@@ -780,3 +780,40 @@ def test_config_yaml_with_duplicate_or_dotted_keys(tmp_path, text, expected):
         load_config(str(path))
     assert str(err.value).startswith(f"{path}: ") and expected in str(err.value) and "\n" not in str(err.value)
     assert load_config(None, ["odometry.levels=3"]).odometry.levels == 3  # --set keys stay dotted
+
+
+def test_colour_blank_for_the_whole_sequence_is_an_error(tmp_path):
+    """A black colour stream (good depth) was 'complete' with every frame but the first lost."""
+    import cv2
+
+    folder, _, _ = make_sequence(tmp_path / "seq", n=12, size=(H, W))
+    for i in range(12):
+        cv2.imwrite(str(image_path(folder, "rgb", i)), np.full((H, W, 3), 1 if i % 2 else 0, np.uint8))
+    code, lines, proc = _cli("run", folder, "--out", tmp_path / "run", "--quiet")
+    assert code == 1
+    _one_line_error(lines, proc, image_path(folder, "rgb", 0), "colour image is uniform (every pixel 0..0)",
+                    "expected a picture with texture", "all 9 checked frames are unusable")
+    assert not (tmp_path / "run").exists()
+    cv2.imwrite(str(image_path(folder, "rgb", 11)), np.random.default_rng(1).integers(0, 256, (H, W, 3), np.uint8))
+    check = validate_sequence(str(folder))  # one textured frame: a run can start; blank frames are not 'bad'
+    assert check.ok and check.images_checked == 9
+
+
+def test_run_that_tracks_no_frame_fails(tmp_path):
+    """Depth a run cannot use (here: on 5 % of the pixels, below the 10 % a keyframe needs; e.g. depth
+    in other units than the depth factor) passes validation, but a run that loses every frame
+    must not exit 0."""
+    import cv2
+
+    folder, _, _ = make_sequence(tmp_path / "seq", n=4, size=(H, W))
+    rng = np.random.default_rng(2)
+    for i in range(4):
+        depth = np.zeros((H, W), np.uint16)
+        depth.flat[rng.choice(H * W, H * W // 20, replace=False)] = 5000
+        cv2.imwrite(str(image_path(folder, "depth", i)), depth)
+    code, lines, proc = _cli("run", folder, "--out", tmp_path / "run", "--quiet", "--set", "mapping.enabled=false")
+    assert code == 1
+    _one_line_error(lines, proc, f"{folder}: no frame could be tracked: 4 of 4 frames lost",
+                    "input.min_depth..max_depth", tmp_path / "run" / "frames.csv")
+    statuses = [line.split(",")[3] for line in (tmp_path / "run" / "frames.csv").read_text().splitlines()[1:]]
+    assert statuses == ["lost"] * 4

@@ -241,12 +241,13 @@ def test_validating_damaged_frames_reports_them_or_rejects_a_sequence_without_a_
     (folder / "rgb").mkdir()
     (folder / "depth").mkdir()
     h, w = 6, 8
+    texture = (np.arange(h * w * 3) * 37 % 256).astype(np.uint8).reshape(h, w, 3)  # uniform colour is unusable
     rgb, depth = [], []
     for i, damage in enumerate(damages):
         t = 100.0 + i / 30
         rgb.append((t, f"rgb/{i}.png"))
         depth.append((t, f"depth/{i}.png"))
-        colour = np.full((h, w, 3), 1000, np.uint16) if damage == "colour_16bit" else np.full((h, w, 3), 90, np.uint8)
+        colour = np.full((h, w, 3), 1000, np.uint16) if damage == "colour_16bit" else texture
         if damage != "missing_rgb":
             cv2.imwrite(str(folder / rgb[-1][1]), colour)
         values = {"zero_depth": 0, "saturated_depth": 65535}.get(damage, 5000)

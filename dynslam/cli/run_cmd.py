@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 
@@ -51,7 +52,7 @@ def run(args) -> int:
                            progress=not args.quiet and sys.stderr.isatty())
     if not args.quiet:
         print_summary(args.out, summary)
-    if summary["frames"] and not summary["processed"]:
+    if summary["frames"] and summary["skipped"] == summary["frames"]:
         # Every frame was skipped (bad files; see the warnings in report.md): the run folder holds
         # an empty trajectory, which must not pass for a result.
         from dynslam.errors import InputError
@@ -59,6 +60,18 @@ def run(args) -> int:
         first = next((w for w in summary["warnings"] if w.startswith("skipped frame")), "see report.md")
         raise InputError(args.sequence, f"no frame could be used, all {summary['frames']} were skipped "
                                         f"(first: {first})")
+    tracked = summary["frames"] - summary["skipped"] - summary["lost"]
+    if summary["frames"] > 1 and tracked <= 1:
+        # Tracking lost every frame after the first (depth in the wrong units, a blank colour
+        # stream past the frames validation samples): the trajectory is no result, whatever
+        # run.json says.
+        from dynslam.errors import InputError
+
+        skipped = f", {summary['skipped']} skipped" if summary["skipped"] else ""
+        raise InputError(args.sequence, f"no frame could be tracked: {summary['lost']} of {summary['frames']} "
+                                        f"frames lost{skipped} (expected textured colour and depth within "
+                                        "input.min_depth..max_depth, in units of the depth factor; see "
+                                        f"{os.path.join(args.out, 'frames.csv')})")
     return 0
 
 

@@ -715,7 +715,12 @@ class SequenceCheck:
         return text
 
 
-def _no_usable_frame(first: BadFrameError, count: int, how: str) -> None:
+# Colour images whose pixels differ by at most this many grey levels count as blank (lens covered,
+# colour stream failed): the photometric tracker has nothing to align.
+_UNIFORM_COLOUR = 2
+
+
+def _no_usable_frame(first: InputError, count: int, how: str) -> None:
     """Raise the InputError of a sequence none of whose frames can be used, named by its first bad file."""
     every = "it is the only frame" if count == 1 else f"all {count} {how} frames are unusable"
     raise InputError(first.path, f"{first.reason} ({every}: the sequence has no frame to run on)")
@@ -734,7 +739,9 @@ def validate_sequence(seq: TumSequence | str, check_images: bool | str = "first"
     readings (a run uses input.min_depth/max_depth). Raises InputError for problems of the whole
     sequence: images whose size is not the camera's (every frame would fail), and a sequence
     with no usable frame (every listed file missing, or, when the first frame is bad, every frame
-    of a sample spread over the sequence bad too: a run would skip or lose every frame).
+    of a sample spread over the sequence bad too: a run would skip or lose every frame). A frame
+    of uniform colour (lens covered, colour stream failed) counts as unusable for that rule but is
+    not a bad frame (a run tracks it as lost).
     """
     if check_images not in (False, None, "first", "all"):
         raise ValueError(f"check_images must be False, 'first' or 'all', got {check_images!r}")
@@ -777,10 +784,20 @@ def validate_sequence(seq: TumSequence | str, check_images: bool | str = "first"
                                        f"({seq.intrinsics_source}) is {_shape_text(seq.shape)}: the calibration "
                                        "does not fit this sequence (add a camera.yaml or choose input.camera)")
         usable = 0
+        blank: dict[int, InputError] = {}  # frames of uniform colour: read fine, but nothing to track
+
+        def use(i: int) -> bool:
+            frame = seq.frame(i, depth_range=depth_range)
+            low, high = int(frame.rgb.min()), int(frame.rgb.max())
+            if high - low <= _UNIFORM_COLOUR:
+                blank[i] = InputError(frame.rgb_path, f"colour image is uniform (every pixel {low}..{high}), "
+                                                      "expected a picture with texture to track")
+                return False
+            return True
+
         for i in indices[:1] if check_images == "first" else indices:
             try:
-                seq.frame(i, depth_range=depth_range)
-                usable += 1
+                usable += use(i)
             except BadFrameError as exc:
                 found(exc)
             decoded += 1
@@ -793,13 +810,15 @@ def validate_sequence(seq: TumSequence | str, check_images: bool | str = "first"
             for i in dict.fromkeys(sample):
                 decoded += 1
                 try:
-                    seq.frame(i, depth_range=depth_range)
-                    usable += 1
-                    break
+                    if use(i):
+                        usable += 1
+                        break
                 except BadFrameError as exc:
                     found(exc)
         if indices and not usable:
-            _no_usable_frame(bad[indices[0]], decoded, "checked")
+            # e.g. a covered lens or a colour stream that failed (black for the whole run): every
+            # frame would be tracked as lost and the run would still end 'complete'.
+            _no_usable_frame(bad.get(indices[0]) or blank[indices[0]], decoded, "checked")
 
     # 3. Ground truth parses and overlaps the frames.
     warnings = []
