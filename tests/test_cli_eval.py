@@ -135,7 +135,8 @@ def test_bad_input_is_one_line_and_exit_1(files, rng, tmp_path, capsys):
         # Too small in seconds: no two poses ~1 ms apart, the poses are 1/30 s apart.
         (["eval", "rpe", files["gt"], files["orb"], "--delta", "0.001", "--delta-unit", "seconds"],
          "(use a larger delta: the matched poses are 0.0333 s apart (median))"),
-        (["compare", files["gt"], files["orb"], str(late), "--out", str(tmp_path / "c")], str(late)),
+        # A bad ground truth stops the comparison (bad estimates do not: see the test below).
+        (["compare", str(bad), files["orb"], "--out", str(tmp_path / "c")], f"{bad}:2"),
     ]
     for argv, fragment in cases:
         code, out, err = _run(capsys, *argv)
@@ -230,3 +231,33 @@ def test_console_script_exit_codes(files):
     bad = subprocess.run([sys.executable, "-m", "dynslam", "eval", "ate", files["gt"], "/nonexistent.txt"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 1 and bad.stderr.count("\n") == 1
+
+
+def test_compare_with_bad_estimates_compares_the_others_and_names_each_bad_one(files, tmp_path, capsys):
+    """Comparing five runs, one unreadable and one too short: the good ones are in the table and the
+    plots, each bad one is listed with its reason and is one error line; the exit status is 1."""
+    broken, short = tmp_path / "broken.txt", tmp_path / "short.txt"
+    broken.write_text("1.0 0 0 0 0 0 0 1\n2.0 0 0 nan 0 0 0 1\n")
+    short.write_text("1.0 0 0 0 0 0 0 1\n")
+    out_dir = tmp_path / "cmp"
+    code, out, err = _run(capsys, "compare", files["gt"], files["orb"], str(broken), files["mono"], str(short),
+                          "--out", str(out_dir))
+    assert code == 1
+    lines = err.strip().splitlines()
+    assert lines == [f"dynslam: error: {broken}:2: row has a NaN or infinite value (expected 8 finite numbers)",
+                     f"dynslam: error: {short}: 1 poses, at least 3 are needed to evaluate"], err
+    with open(out_dir / "table.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["name"] for r in rows] == ["orb", "mono", "broken", "short"]
+    assert float(rows[0]["ate_rmse"]) == ate(files["gt"], files["orb"]).rmse and rows[0]["error"] == ""
+    assert rows[2]["ate_rmse"] == "" and rows[2]["file"] == str(broken) and "row has a NaN" in rows[2]["error"]
+    md = (out_dir / "table.md").read_text()
+    assert "| orb |" in md and "| mono |" in md and "Not evaluated (2 of 4 estimates):" in md
+    assert f"- short: {short}: 1 poses" in md and md in out
+    _check_png_has_content(out_dir / "paths.png")
+    # Every estimate bad: nothing to compare, nothing written, one line per estimate.
+    code, out, err = _run(capsys, "compare", files["gt"], str(short), str(broken), "--out", str(tmp_path / "none"))
+    assert code == 1 and not (tmp_path / "none").exists()
+    assert err.strip().splitlines() == [f"dynslam: error: {broken}:2: row has a NaN or infinite value (expected 8 "
+                                        "finite numbers)", f"dynslam: error: {short}: 1 poses, at least 3 are "
+                                        "needed to evaluate"]

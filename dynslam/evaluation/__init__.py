@@ -28,7 +28,8 @@ _LAZY = {
        for name in ("AteResult", "RpeResult", "ErrorStatistics", "alignment", "ate", "rpe", "delta_pairs")},
     **{name: "dynslam.evaluation.plots" for name in ("plot_trajectories", "plot_xyz", "plot_errors")},
     **{name: "dynslam.evaluation.comparison"
-       for name in ("compare", "write_comparison", "format_markdown", "format_csv", "ComparisonRow")},
+       for name in ("compare", "write_comparison", "format_markdown", "format_csv", "ComparisonRow",
+                    "ComparisonFailure")},
 }
 __all__ = sorted(_LAZY)
 

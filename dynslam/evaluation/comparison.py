@@ -13,6 +13,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from dynslam.errors import DynSlamError
 from dynslam.evaluation.metrics import AteResult, RpeResult, as_trajectory, ate, rpe
 from dynslam.evaluation.options import DEFAULT_MAX_DIFF
 from dynslam.io.files import write_text
@@ -59,25 +60,52 @@ def legend_names(labels: Sequence[str]) -> list[str]:
     return out
 
 
+@dataclass(frozen=True)
+class ComparisonFailure:
+    """An estimate that could not be evaluated: its table name, source and the error (names its file)."""
+
+    name: str
+    source: str
+    error: DynSlamError
+
+
 def compare(gt, estimates: Sequence, *, align: str = "se3", max_diff: float = DEFAULT_MAX_DIFF,
             offset: float = 0.0, delta: float = 1, delta_unit: str = "frames",
-            names: Sequence[str] | None = None) -> tuple[Trajectory, list[ComparisonRow]]:
+            names: Sequence[str] | None = None,
+            failures: list | None = None) -> tuple[Trajectory, list[ComparisonRow]]:
     """ATE and RPE of each estimate against ``gt`` (Trajectory objects or TUM file paths).
 
     RPE uses the same alignment as ATE (which only matters for sim3: it rescales the estimate).
-    Returns (ground truth as read, rows in the order given). The first estimate that cannot be
-    evaluated raises (EvaluationError / InputError naming its file).
+    Returns (ground truth as read, rows in the order given). An estimate that cannot be evaluated
+    raises (EvaluationError / InputError naming its file), unless ``failures`` is a list: then it
+    is appended there (ComparisonFailure) and the others are still compared. A bad ground truth
+    always raises.
     """
     gt_traj, gt_label = as_trajectory(gt, "ground truth")
-    loaded = [as_trajectory(e, f"estimate {k + 1}") for k, e in enumerate(estimates)]
+    loaded = []
+    for k, e in enumerate(estimates):
+        try:
+            loaded.append(as_trajectory(e, f"estimate {k + 1}"))
+        except DynSlamError as exc:
+            if failures is None:
+                raise
+            loaded.append((exc, os.fspath(e) if isinstance(e, (str, os.PathLike)) else f"estimate {k + 1}"))
     if names is None:
         names = legend_names([label for _, label in loaded])
     rows = []
     for (traj, label), name in zip(loaded, names):
-        traj = traj.with_name(name)
-        a = ate(gt_traj, traj, align=align, max_diff=max_diff, offset=offset, labels=(gt_label, label))
-        r = rpe(gt_traj, traj, delta=delta, delta_unit=delta_unit, align=align, max_diff=max_diff, offset=offset,
-                labels=(gt_label, label))
+        try:
+            if isinstance(traj, DynSlamError):
+                raise traj
+            traj = traj.with_name(name)
+            a = ate(gt_traj, traj, align=align, max_diff=max_diff, offset=offset, labels=(gt_label, label))
+            r = rpe(gt_traj, traj, delta=delta, delta_unit=delta_unit, align=align, max_diff=max_diff,
+                    offset=offset, labels=(gt_label, label))
+        except DynSlamError as exc:
+            if failures is None:
+                raise
+            failures.append(ComparisonFailure(name, label, exc))
+            continue
         rows.append(ComparisonRow(name, label, a, r))
     return gt_traj, rows
 
@@ -115,8 +143,10 @@ def _settings(rows: Sequence[ComparisonRow], max_diff: float) -> str:
     return f"alignment {a.align}, association max_diff {max_diff:g} s, RPE delta {delta} {unit} (consecutive pairs)"
 
 
-def format_markdown(rows: Sequence[ComparisonRow], gt_name: str = "", max_diff: float = DEFAULT_MAX_DIFF) -> str:
-    """A Markdown table of ATE/RPE per estimate with a line saying the settings."""
+def format_markdown(rows: Sequence[ComparisonRow], gt_name: str = "", max_diff: float = DEFAULT_MAX_DIFF,
+                    failures: Sequence[ComparisonFailure] = ()) -> str:
+    """A Markdown table of ATE/RPE per estimate with a line saying the settings; estimates that
+    could not be evaluated are listed under it with the reason."""
     lines = []
     if gt_name:
         lines.append(f"Ground truth: `{gt_name}`; {_settings(rows, max_diff)}.")
@@ -130,21 +160,29 @@ def format_markdown(rows: Sequence[ComparisonRow], gt_name: str = "", max_diff: 
         lines.append("| " + " | ".join(fmt.format(get(row)) for _, _, get, fmt in columns) + " |")
     lines.append("")
     lines.extend(f"- {row.name}: `{row.source}`" for row in rows)
+    if failures:
+        lines.append("")
+        lines.append(f"Not evaluated ({len(failures)} of {len(rows) + len(failures)} estimates):")
+        lines.extend(f"- {f.name}: {f.error}" for f in failures)
     return "\n".join(lines) + "\n"
 
 
-def format_csv(rows: Sequence[ComparisonRow]) -> str:
-    """CSV with one row per estimate, full precision (repr of the floats)."""
+def format_csv(rows: Sequence[ComparisonRow], failures: Sequence[ComparisonFailure] = ()) -> str:
+    """CSV with one row per estimate, full precision (repr of the floats). Estimates that could not
+    be evaluated get a row with empty numbers and the reason in the last column, ``error``."""
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow([k for k, _, _, _ in _COLUMNS])
+    writer.writerow([k for k, _, _, _ in _COLUMNS] + ["error"])
     for row in rows:
-        writer.writerow([get(row) for _, _, get, _ in _COLUMNS])
+        writer.writerow([get(row) for _, _, get, _ in _COLUMNS] + [""])
+    for f in failures:
+        writer.writerow([f.name] + [""] * (len(_COLUMNS) - 2) + [f.source, str(f.error)])
     return buf.getvalue()
 
 
 def write_comparison(out_dir, gt: Trajectory, rows: Sequence[ComparisonRow], *, max_diff: float = DEFAULT_MAX_DIFF,
-                     gt_name: str = "", plane: str = "xy") -> dict[str, str]:
+                     gt_name: str = "", plane: str = "xy",
+                     failures: Sequence[ComparisonFailure] = ()) -> dict[str, str]:
     """Write table.md, table.csv, paths.png, xyz.png and ate_error.png into ``out_dir``.
 
     Returns {role: path} (roles as in OUTPUT_FILES). The plots draw the aligned estimates.
@@ -153,8 +191,8 @@ def write_comparison(out_dir, gt: Trajectory, rows: Sequence[ComparisonRow], *, 
 
     out_dir = os.fspath(out_dir)
     paths = {role: os.path.join(out_dir, name) for role, name in OUTPUT_FILES.items()}
-    write_text(paths["markdown"], format_markdown(rows, gt_name or gt.name, max_diff))
-    write_text(paths["csv"], format_csv(rows))
+    write_text(paths["markdown"], format_markdown(rows, gt_name or gt.name, max_diff, failures))
+    write_text(paths["csv"], format_csv(rows, failures))
     results = [r.ate for r in rows]
     names = [r.name for r in rows]
     plot_trajectories(gt, results, paths["paths"], names=names, plane=plane)
