@@ -817,3 +817,22 @@ def test_run_that_tracks_no_frame_fails(tmp_path):
                     "input.min_depth..max_depth", tmp_path / "run" / "frames.csv")
     statuses = [line.split(",")[3] for line in (tmp_path / "run" / "frames.csv").read_text().splitlines()[1:]]
     assert statuses == ["lost"] * 4
+
+
+def test_file_name_with_a_space_is_named_as_such(seq_dir):
+    """TUM list columns are separated by spaces: 'rgb/first frame.png' reads as 'rgb/first' (an
+    extra column is ignored, as the TUM tools do), which used to be reported as a missing image."""
+    rgb = read_file_list(str(seq_dir / "rgb.txt"))
+    os.rename(seq_dir / rgb[2][1], seq_dir / "rgb" / "third frame.png")
+    rgb[2] = (rgb[2][0], "rgb/third frame.png")
+    write_file_list(str(seq_dir / "rgb.txt"), rgb, "color images")  # 2 header lines: entry 2 is line 5
+    with pytest.raises(InputError) as err:
+        TumSequence(str(seq_dir))
+    check_message(err.value, seq_dir / "rgb.txt", "file name 'rgb/third frame.png' has a space",
+                  "reads as 'rgb/third'", "rename the file", line=5)
+    (seq_dir / "rgb" / "third frame.png").rename(seq_dir / "rgb" / "third")  # the first word names a file:
+    assert TumSequence(str(seq_dir)).records[2].rgb_file == "rgb/third"  # the extra column is ignored
+    (seq_dir / "associations.txt").write_text("1000.0 rgb/a b.png 1000.004 depth/a.png\n")
+    with pytest.raises(InputError) as err:
+        TumSequence(str(seq_dir))
+    check_message(err.value, seq_dir / "associations.txt", "got 5 columns", "a file name with a space?", line=1)

@@ -167,16 +167,32 @@ def _check_increasing(path: str, times: list[float], numbers: list[int], allow_d
 
 
 def _read_list(path: str) -> tuple[list[tuple[float, str]], list[int]]:
-    entries, numbers = [], []
+    entries, numbers, spaced = [], [], []
     for number, fields in _data_lines(path):
         if len(fields) < 2:
             raise InputError(path, f"expected 'timestamp filename', got {' '.join(fields)[:60]!r}", number)
         entries.append((_parse_time(path, number, fields[0]), fields[1]))
         numbers.append(number)
+        if len(fields) > 2:
+            spaced.append((number, fields[1], " ".join(fields[1:])))
     if not entries:
         raise InputError(path, "no entries (expected lines 'timestamp filename')")
     _check_increasing(path, [t for t, _ in entries], numbers)
+    _check_no_spaced_names(path, spaced)
     return entries, numbers
+
+
+def _check_no_spaced_names(path: str, spaced: list[tuple[int, str, str]]) -> None:
+    """Columns are separated by spaces (the TUM format, read so by the TUM tools and evo), so a file
+    name with a space reads as its first word plus ignored extra columns. Where the whole rest of
+    the line names an existing file and the first word does not, that is what happened: say so
+    instead of reporting the image as missing."""
+    folder = os.path.dirname(path)
+    for number, first, rest in spaced:
+        if os.path.isfile(os.path.join(folder, rest)) and not os.path.exists(os.path.join(folder, first)):
+            raise InputError(path, f"file name {rest!r} has a space, but columns are separated by spaces, so it "
+                                   f"reads as {first!r} (expected 'timestamp filename' with no space in the "
+                                   "name: rename the file and its entry)", number)
 
 
 def read_file_list(path: str) -> list[tuple[float, str]]:
@@ -237,6 +253,13 @@ def _read_associations(path: str) -> tuple[list[tuple[float, str, float, str]], 
         if len(fields) < 4:
             raise InputError(path, f"expected 't_rgb rgb_file t_depth depth_file', got {' '.join(fields)[:60]!r}",
                              number)
+        if len(fields) > 4:
+            try:
+                float(fields[2])
+            except ValueError:
+                raise InputError(path, f"expected 't_rgb rgb_file t_depth depth_file', got {len(fields)} columns "
+                                       f"{' '.join(fields)[:80]!r}: a file name with a space? (columns are "
+                                       "separated by spaces: rename the file)", number) from None
         rows.append((_parse_time(path, number, fields[0]), fields[1], _parse_time(path, number, fields[2]), fields[3]))
         numbers.append(number)
     if not rows:
