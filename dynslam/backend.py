@@ -113,6 +113,7 @@ class PoseGraph:
         self._loop_indices: list[int] = []
         self._active = _ActiveLoops()  # loops in iSAM2 and not removed, as arrays for the outlier check
         self.last_update: dict = {}
+        self._counts = [0, 0]  # variables relinearised / re-eliminated by iSAM2 in this update
 
     @property
     def keyframe_ids(self) -> list[int]:
@@ -293,6 +294,7 @@ class PoseGraph:
 
         if not self._guess:
             return {}
+        self._counts = [0, 0]
         new = list(self._pending)
         loop_set = {n for n in new if self._factors[n]["kind"] == "loop"}
         loops = [n for n in new if n in loop_set]
@@ -353,14 +355,19 @@ class PoseGraph:
         if not fresh:
             self._read_estimate()
         self.last_update = {"new_factors": len(new), "iterations": iterations, "gated_loops": gated,
-                            "removed_loops": removed}
+                            "removed_loops": removed, "relinearized": self._counts[0],
+                            "reeliminated": self._counts[1]}
         return self.estimate()
 
     def _isam_update(self, *args):
-        """iSAM2 update; notes whether it relinearised (then _read_estimate reads every pose)."""
+        """iSAM2 update; notes whether it relinearised (then _read_estimate reads every pose), and
+        counts the variables relinearised and re-eliminated in this update() (last_update)."""
         result = self._isam.update(*args)
-        if result.getVariablesRelinearized() > 0:
+        relinearized = result.getVariablesRelinearized()
+        if relinearized > 0:
             self._relinearized = True
+        self._counts[0] += relinearized
+        self._counts[1] += result.getVariablesReeliminated()
         return result
 
     def _add(self, graph, values, indices: list[int], remove: list[int] | None = None) -> None:

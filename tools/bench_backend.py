@@ -127,11 +127,14 @@ def false_loops(gt: np.ndarray, rng, count: int = 1, min_error: float = 1.0) -> 
     return out
 
 
-def build_graph(cfg, gt: np.ndarray, meas, info, loops=(), update_every: int = 1, times=None, cpu_times=None):
+def build_graph(cfg, gt: np.ndarray, meas, info, loops=(), update_every: int = 1, times=None, cpu_times=None,
+                kinds=None):
     """Feed a simulated run into a PoseGraph keyframe by keyframe, loops as soon as both ends exist.
 
     Returns (graph, final poses (N, 4, 4)). ``times`` / ``cpu_times`` (lists) collect the wall /
-    process CPU seconds of each update (CPU time is less distorted by other processes' load).
+    process CPU seconds of each update (CPU time is less distorted by other processes' load);
+    ``kinds`` (list) gets, per update, (whether a loop with inliers > 0 came in, variables iSAM2
+    relinearised, variables it re-eliminated).
     """
     from dynslam.backend import PoseGraph
 
@@ -145,8 +148,10 @@ def build_graph(cfg, gt: np.ndarray, meas, info, loops=(), update_every: int = 1
     for k in range(1, len(gt)):
         T = T @ meas[k - 1]
         graph.add_keyframe(k, T, prev_id=k - 1, T_prev_cur=meas[k - 1], information=info)
+        looped = False
         for loop in by_j.get(k, []):
             graph.add_loop(loop)
+            looped = looped or loop.inliers > 0
         if k % update_every == 0 or k == len(gt) - 1:
             t0, c0 = time.perf_counter(), time.process_time()
             est = graph.update()
@@ -154,6 +159,8 @@ def build_graph(cfg, gt: np.ndarray, meas, info, loops=(), update_every: int = 1
                 times.append(time.perf_counter() - t0)
             if cpu_times is not None:
                 cpu_times.append(time.process_time() - c0)
+            if kinds is not None:
+                kinds.append((looped, graph.last_update.get("relinearized", 0), graph.last_update.get("reeliminated", 0)))
     est = graph.finish()  # as the pipeline should at the end of a run
     return graph, np.array([est[k] for k in range(len(gt))])
 
@@ -244,25 +251,56 @@ def part_speed(args) -> None:
     print(f"\nBack end at {n} keyframes (3 laps, {len(loops)} loops, + {len(local)} local constraints in the "
           f"second column: {args.local} per keyframe, as keyframes.local_constraints adds them): per-keyframe "
           "update()\n")
+    cfg = BackendConfig(**dict(args.backend_set))
+    # The compiled residual pass is made (or loaded from numba's cache) at its first call: once per
+    # process, not a cost of any update, so a small graph with loops goes first.
+    build_graph(cfg, gt[:60], meas[:59], info, simulate_loops(gt[:60], np.random.default_rng(1), min_gap=20)
+                + simulate_local(gt[:60], np.random.default_rng(1)))
     cols = []
     for extra in ([], local):
         times: list[float] = []
         cpu: list[float] = []
-        graph, _ = build_graph(BackendConfig(), gt, meas, info, loops + extra, times=times, cpu_times=cpu)
-        # Peer: a batch Levenberg-Marquardt solve of the same graph (what re-solving from scratch
-        # per keyframe would cost at the end).
+        kinds: list[tuple] = []
+        graph, final = build_graph(cfg, gt, meas, info, loops + extra, times=times, cpu_times=cpu, kinds=kinds)
+        # Peer: a batch Levenberg-Marquardt solve of the same graph (what re-solving per keyframe
+        # would cost at the end; started from the iSAM2 estimate, it converges to the optimum that
+        # iSAM2's relinearisation threshold approximates).
         t0, c0 = time.perf_counter(), time.process_time()
-        graph.batch_solve()
-        cols.append((times, cpu, (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3))
+        batch = graph.batch_solve()
+        cols.append({"wall": np.array(times), "cpu": np.array(cpu), "kinds": kinds,
+                     "batch_wall": (time.perf_counter() - t0) * 1e3, "batch_cpu": (time.process_time() - c0) * 1e3,
+                     "ate": position_ate(gt, final), "ate_batch": position_ate(gt, np.array([batch[k] for k in range(n)])),
+                     "diff": max(float(np.abs(final[k][:3, 3] - batch[k][:3, 3]).max()) for k in range(n))})
+    if args.backend_set:
+        print("backend config: " + ", ".join(f"{k}={v}" for k, v in args.backend_set) + "\n")
     print("| measure | loops only: wall ms | CPU ms | loops + local constraints: wall ms | CPU ms |")
     print("|---|---|---|---|---|")
     rows = [("mean over all keyframes", lambda a: np.mean(a)), ("mean over the last 100 keyframes", lambda a: np.mean(a[-100:])),
-            ("median", np.median), ("95th percentile", lambda a: np.percentile(a, 95)), ("max", np.max)]
+            ("median", np.median), ("95th percentile", lambda a: np.percentile(a, 95)),
+            ("95th percentile, last 100", lambda a: np.percentile(a[-100:], 95)), ("max", np.max)]
     for name, fn in rows:
-        print(f"| {name} | " + " | ".join(f"{1e3 * fn(np.array(t)):.2f} | {1e3 * fn(np.array(c)):.2f}"
-                                          for t, c, _, _ in cols) + " |")
-    print("| peer: one batch LM solve of the final graph | " + " | ".join(f"{w:.1f} | {c:.1f}" for _, _, w, c in cols)
-          + " |")
+        print(f"| {name} | " + " | ".join(f"{1e3 * fn(c['wall']):.2f} | {1e3 * fn(c['cpu']):.2f}" for c in cols) + " |")
+    print("| peer: one batch LM solve of the final graph | " + " | ".join(
+        f"{c['batch_wall']:.1f} | {c['batch_cpu']:.1f}" for c in cols) + " |")
+    print("| ATE (m) of iSAM2 after finish() / of the batch solve; largest position difference | " + " | ".join(
+        f"{c['ate']:.5f} / {c['ate_batch']:.5f} | {1e3 * c['diff']:.3f} mm" for c in cols) + " |")
+    print("\n| kind of update: count (in the last 100), mean CPU ms (last 100), variables iSAM2 re-eliminated /"
+          " relinearised per update | loops only | loops + local constraints |")
+    print("|---|---|---|")
+    # What the updates are: those with a loop re-eliminate the path to the loop's older end;
+    # every relinearize_skip-th relinearises what moved beyond relinearize_threshold.
+    for label, pick in (("updates with a loop", lambda lp, rl: lp), ("updates without a loop, not relinearising",
+                         lambda lp, rl: not lp and rl == 0), ("updates that relinearise", lambda lp, rl: rl > 0)):
+        cells = []
+        for c in cols:
+            sel = np.array([pick(lp, rl) for lp, rl, _ in c["kinds"]])
+            last = sel[-100:]
+            re = np.array([r for _, _, r in c["kinds"]])
+            rl = np.array([r for _, r, _ in c["kinds"]])
+            cells.append(f"{sel.sum()} ({last.sum()}), {1e3 * c['cpu'][sel].mean():.2f} "
+                         f"({1e3 * c['cpu'][-100:][last].mean() if last.any() else float('nan'):.2f}), "
+                         f"{re[sel].mean():.0f} / {rl[sel].mean():.0f}")
+        print(f"| {label} | " + " | ".join(cells) + " |")
 
     poses, feats = synthetic_place_features(n, rng)
     cam = CameraIntrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
@@ -600,6 +638,19 @@ def part_run(args) -> None:
     print(f"\nload average at end {os.getloadavg()[0]:.1f}")
 
 
+def _backend_key(text: str) -> tuple:
+    """'key=value' for --backend-set, the value typed as the BackendConfig default is."""
+    from dynslam.config import BackendConfig
+
+    key, sep, value = text.partition("=")
+    default = getattr(BackendConfig(), key, None) if sep else None
+    if default is None:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE with a BackendConfig key, got {text!r}")
+    if isinstance(default, bool):
+        return key, value.lower() in ("1", "true", "yes")
+    return key, type(default)(value)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--part", choices=("all", "graph", "speed", "synth", "run"), default="all")
@@ -608,6 +659,8 @@ def main(argv=None) -> int:
     parser.add_argument("--false-loops", type=int, default=3, help="false loops injected per run")
     parser.add_argument("--keyframes", type=int, default=1000, help="keyframes of the speed part")
     parser.add_argument("--local", type=int, default=3, help="speed part: local constraints per keyframe")
+    parser.add_argument("--backend-set", action="append", default=[], metavar="KEY=VALUE", type=_backend_key,
+                        help="speed part: a BackendConfig value (e.g. relinearize_skip=100)")
     parser.add_argument("--sequences", nargs="*", default=[], help="synth room folders for --part synth / run")
     parser.add_argument("--work", default=None, help="run part: folder for the run folders (default: a temp folder)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
