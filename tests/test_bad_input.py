@@ -836,3 +836,14 @@ def test_file_name_with_a_space_is_named_as_such(seq_dir):
     with pytest.raises(InputError) as err:
         TumSequence(str(seq_dir))
     check_message(err.value, seq_dir / "associations.txt", "got 5 columns", "a file name with a space?", line=1)
+
+
+def test_synth_room_threads_must_be_positive_and_no_progress_bar_off_a_terminal(tmp_path):
+    for threads in (0, -3):
+        code, lines, proc = _cli("synth", "room", tmp_path / "r", "--frames", 2, "--scale", 0.1, "--threads", threads)
+        assert code == 1
+        _one_line_error(lines, proc, f"synth room: threads must be a whole number of at least 1, got {threads}")
+        assert not (tmp_path / "r").exists()
+    code, lines, proc = _cli("synth", "room", tmp_path / "r", "--frames", 2, "--scale", 0.1)
+    assert code == 0 and proc.stderr == ""  # stderr is a pipe here: no progress bar redraws in it
+    assert proc.stdout.strip() == f"wrote 2 frames to {tmp_path / 'r'}"

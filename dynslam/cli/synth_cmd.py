@@ -4,8 +4,13 @@ from __future__ import annotations
 
 
 def _progress(desc: str):
+    """A progress bar on a terminal; nothing when stderr is not one (a log file got every redraw)."""
+    import sys
+
     from tqdm import tqdm
 
+    if not sys.stderr.isatty():
+        return None
     bar = {"bar": None}
 
     def update(done: int, total: int) -> None:

@@ -548,6 +548,8 @@ def generate_room(out_dir, frames: int = 300, loop: bool = False, movers: int = 
     """
     if scale <= 0 or scale > 4:
         raise DynSlamError(f"synth room: scale must be in (0, 4], got {scale}")
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise DynSlamError(f"synth room: threads must be a whole number of at least 1, got {threads!r}")
     cam = DEFAULT_INTRINSICS if scale == 1.0 else DEFAULT_INTRINSICS.scaled(scale)
     scene = make_room_scene(frames, loop, movers, seed, texture, fps, cam)
     sensor = sensor or SensorModel()
