@@ -847,3 +847,13 @@ def test_synth_room_threads_must_be_positive_and_no_progress_bar_off_a_terminal(
     code, lines, proc = _cli("synth", "room", tmp_path / "r", "--frames", 2, "--scale", 0.1)
     assert code == 0 and proc.stderr == ""  # stderr is a pipe here: no progress bar redraws in it
     assert proc.stdout.strip() == f"wrote 2 frames to {tmp_path / 'r'}"
+
+
+def test_groundtruth_in_nanoseconds_is_named_in_the_warning(seq_dir):
+    stamps = [t for t, _ in read_file_list(str(seq_dir / "rgb.txt"))]
+    (seq_dir / "groundtruth.txt").write_text("".join(f"{round(t * 1e9)} 0 0 0 0 0 0 1\n" for t in stamps))
+    check = validate_sequence(str(seq_dir))
+    assert check.warnings == (f"{seq_dir / 'groundtruth.txt'}: no frame lies within the ground truth "
+                              f"({round(stamps[0] * 1e9):.6f}..{round(stamps[-1] * 1e9):.6f}, gaps <= 0.1 s); "
+                              "groundtruth.txt's timestamps look like nanoseconds (expected seconds: divide them "
+                              "by 1e9)",)

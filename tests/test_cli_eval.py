@@ -261,3 +261,21 @@ def test_compare_with_bad_estimates_compares_the_others_and_names_each_bad_one(f
     assert err.strip().splitlines() == [f"dynslam: error: {broken}:2: row has a NaN or infinite value (expected 8 "
                                         "finite numbers)", f"dynslam: error: {short}: 1 poses, at least 3 are "
                                         "needed to evaluate"]
+
+
+@pytest.mark.parametrize("factor, unit", [(1e9, "nanoseconds"), (1e6, "microseconds"), (1e3, "milliseconds")])
+def test_no_matching_timestamps_names_a_trajectory_in_other_time_units(files, tmp_path, capsys, factor, unit):
+    from dynslam.io.tum import read_trajectory
+
+    traj = read_trajectory(files["orb"])
+    ns = tmp_path / "ns.txt"
+    write_trajectory(str(ns), Trajectory(np.round(traj.timestamps * factor), traj.poses, "ns"))
+    for argv in ([files["gt"], str(ns)], [str(ns), files["gt"]]):
+        code, out, err = _run(capsys, "eval", "ate", *argv)
+        assert code == 1 and err.count("\n") == 1
+        assert err.rstrip().endswith(f"; {ns}'s timestamps look like {unit} (expected seconds: divide them by "
+                                     f"1e{int(np.log10(factor))})"), err
+    late = tmp_path / "late.txt"  # merely another time: no hint
+    write_trajectory(str(late), Trajectory(traj.timestamps + 5000.0, traj.poses, "late"))
+    code, out, err = _run(capsys, "eval", "ate", files["gt"], str(late))
+    assert code == 1 and "look like" not in err and err.rstrip().endswith("(offset 0.0 s)")

@@ -100,10 +100,27 @@ def associate_trajectories(gt: Trajectory, est: Trajectory, max_diff: float = DE
     else:
         i_est, i_gt = matching_time_indices(est.timestamps, gt.timestamps, max_diff, -offset)
     if i_gt.size == 0:
+        hint = time_unit_hint(gt.timestamps, est.timestamps + offset, gt_label, est_label) if len(gt) and len(est) else ""
         raise EvaluationError(
             f"no matching timestamps between {gt_label} ({_span(gt)}) and {est_label} ({_span(est)}) "
-            f"within max_diff {max_diff} s (offset {offset} s)")
+            f"within max_diff {max_diff} s (offset {offset} s){hint}")
     return Association(i_gt, i_est, gt.subset(i_gt), est.subset(i_est))
+
+
+_TIME_UNITS = ((1e9, "nanoseconds", "1e9"), (1e6, "microseconds", "1e6"), (1e3, "milliseconds", "1e3"))
+
+
+def time_unit_hint(stamps_a, stamps_b, label_a: str, label_b: str) -> str:
+    """'; LABEL's timestamps look like nanoseconds (...)' when one side's timestamps, read as ns, us
+    or ms, would span the same time as the other's (e.g. ROS stamps in ns); else ''."""
+    a = (float(np.min(stamps_a)), float(np.max(stamps_a)))
+    b = (float(np.min(stamps_b)), float(np.max(stamps_b)))
+    for factor, unit, text in _TIME_UNITS:
+        for (big, label), small in ((((b, label_b)), a), ((a, label_a), b)):
+            lo, hi = big[0] / factor, big[1] / factor
+            if max(lo, small[0]) <= min(hi, small[1]) + 1.0:
+                return f"; {label}'s timestamps look like {unit} (expected seconds: divide them by {text})"
+    return ""
 
 
 def _label(traj: Trajectory, fallback: str) -> str:

@@ -855,8 +855,11 @@ def validate_sequence(seq: TumSequence | str, check_images: bool | str = "first"
         _, valid = seq.groundtruth_at(max_gap=max_gap)
         coverage = float(np.mean(valid)) if len(valid) else 0.0
         if coverage == 0.0:
+            from dynslam.evaluation.association import time_unit_hint
+
+            hint = time_unit_hint(seq.timestamps, gt.timestamps, "rgb.txt", "groundtruth.txt") if len(seq) else ""
             warnings.append(f"{os.path.join(seq.folder, 'groundtruth.txt')}: no frame lies within the ground truth "
-                            f"({gt.timestamps[0]:.6f}..{gt.timestamps[-1]:.6f}, gaps <= {max_gap} s)")
+                            f"({gt.timestamps[0]:.6f}..{gt.timestamps[-1]:.6f}, gaps <= {max_gap} s){hint}")
         elif coverage < 1.0:
             warnings.append(f"{os.path.join(seq.folder, 'groundtruth.txt')}: {np.sum(~valid)} of {len(valid)} "
                             "frames have no ground-truth pose")
