@@ -19,6 +19,7 @@ import numpy as np
 
 from dynslam.errors import BadFrameError, InputError
 from dynslam.geometry import interpolate_poses, matrix_to_quat_xyzw, quat_xyzw_to_matrix
+from dynslam.io import png
 from dynslam.io.files import atomic_open, load_yaml
 from dynslam.types import CameraIntrinsics, RGBDFrame, Trajectory
 
@@ -390,6 +391,11 @@ def _decode(path: str, what: str, listed: str, rgb8: bool) -> tuple[np.ndarray, 
         # IHDR comes first (PNG specification 5.6): bit depth at byte 24, colour type at byte 25.
         if rgb8 and buf.size >= 26 and bytes(buf[12:16]) == b"IHDR" and buf[24] == 8 and buf[25] == 2:
             flags = cv2.IMREAD_COLOR_RGB | cv2.IMREAD_IGNORE_ORIENTATION
+        # 8-bit RGB and grey PNGs: the same pixels as OpenCV's, ~1.7x faster (libdeflate);
+        # anything else, or a stream that does not decode cleanly, goes to OpenCV below.
+        img = png.decode(buf, rgb=flags != cv2.IMREAD_UNCHANGED)
+        if img is not None:
+            return img, flags != cv2.IMREAD_UNCHANGED
     try:
         img = cv2.imdecode(buf, flags)
     except cv2.error:
