@@ -1022,6 +1022,16 @@ class Pipeline:
             return None
         self.ate_result = a  # the report plots it
         metrics = {"ate": a.to_dict(), "rpe": r.to_dict(), "align": "se3", "rpe_delta": "1 frame"}
+        # Depth in other units than the depth factor (millimetres read at TUM's 5000) scales the
+        # whole run and looks like any other run: the ground truth's scale tells. Good runs are
+        # within 0.6-1.03 (0.70 on fr1_rpy, where rotation dominates; 1.00 on the synth rooms).
+        scale = ate(gt, traj, align="sim3").scale
+        if a.pairs >= 20 and not 1 / 3 < scale < 3:
+            self.warnings.append(f"the trajectory is {1 / scale:.3g} times the size of the ground truth (Sim(3) "
+                                 f"scale {scale:.3g}): is the depth in units of the depth factor "
+                                 f"{self.cam.depth_factor:g} (millimetres need input.depth_factor=1000), and the "
+                                 "ground truth in metres?")
+            log.warning(self.warnings[-1])
         if self._smoothed is not None:  # ate/rpe above are of the smoothed trajectory.txt
             raw = self.raw_trajectory()
             result = self._smoothed[1]

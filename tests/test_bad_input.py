@@ -857,3 +857,27 @@ def test_groundtruth_in_nanoseconds_is_named_in_the_warning(seq_dir):
                               f"({round(stamps[0] * 1e9):.6f}..{round(stamps[-1] * 1e9):.6f}, gaps <= 0.1 s); "
                               "groundtruth.txt's timestamps look like nanoseconds (expected seconds: divide them "
                               "by 1e9)",)
+
+
+def test_trajectory_of_another_size_than_the_ground_truth_is_named(tiny_room, tmp_path):
+    """Depth in other units than the depth factor (millimetres read at TUM's 5000: a 640x480 room run
+    so came out 9.3x too large, ATE 1.0 m, exit 0, no word) or ground truth in other units: the
+    Sim(3) scale against the ground truth tells (good runs: 0.60-1.03). Here: ground truth in 0.2 m."""
+    import json
+    import shutil
+
+    from dynslam.cli import main
+
+    seq = tmp_path / "room"
+    shutil.copytree(tiny_room, seq)
+    rows = [line.split() for line in open(seq / "groundtruth.txt") if not line.startswith("#")]
+    (seq / "groundtruth.txt").write_text("".join(
+        f"{r[0]} {' '.join(repr(5 * float(v)) for v in r[1:4])} {' '.join(r[4:])}\n" for r in rows))
+    out = tmp_path / "run"
+    assert main(["run", str(seq), "--out", str(out), *RUN_FAST]) == 0
+    warnings = json.load(open(out / "run.json"))["summary"]["warnings"]
+    found = [w for w in warnings if "times the size of the ground truth" in w]
+    assert found and found[0].startswith("the trajectory is 0.199 times the size of the ground truth (Sim(3) scale "
+                                         "5.03)"), warnings
+    assert "depth factor 5000 (millimetres need input.depth_factor=1000), and the ground truth in metres?" in found[0]
+    assert found[0] in (out / "report.md").read_text()
