@@ -103,6 +103,11 @@ class MaskingConfig:
                                             "region (the desk or monitor a detected person touches at the same "
                                             "depth); 0 = off, the default: 0.5 measured +0.4-7.3 points precision "
                                             "but -0.2-2.1 recall (BENCHMARKS.md)", min=0.0)
+    motion_semantic_still: float = _f(0.0, "semantic-mask pixels whose depth agrees with every earlier view that saw "
+                                           "them (two or more, masked places included) seed no moving region unless "
+                                           "their colour is at least this many times as likely under the movers' "
+                                           "colours as under the static scene's (the desk a detected person leans "
+                                           "over, synth people s1/s8; 0 = off, the default for now)", min=0.0)
     motion_min_area: float = _f(0.0005, "moving regions smaller than this fraction of the image are noise",
                                 min=0.0, max=1.0)
     motion_history: list[int] = _f([5, 15, 40], "besides the keyframe, the motion check compares against the frames "

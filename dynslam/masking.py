@@ -96,6 +96,7 @@ from dynslam.types import CameraIntrinsics, Detection, RGBDFrame
 MODES = ("none", "semantic", "motion", "semantic+motion")
 _RELEASE_SHARE = 0.9  # share of a region's pixels that must agree with every view for it to be released
 _POSES_KEPT = 1000  # camera poses remembered (to place the keyframe in the motion check)
+_STILL_VIEWS = 2  # earlier views a semantic-seed pixel must agree with to be left out (motion_semantic_still)
 _PENDING = 255  # age of a moving region not yet confirmed (seen once, supported by nothing else);
 # 254, 253, ...: the same, carried that many frames without new evidence (motion_pending_frames)
 
@@ -956,6 +957,13 @@ class Masker:
         # first frame, agrees with its own masked self in every view, as a person standing still
         # does; the detector's confidence tells the two apart.
         still = (n_cmp > 0) & (n_still == n_cmp)
+        if cfg.motion_semantic_still > 0 and known_small is not None:
+            # The desk a detected person leans over lies in the box's depth segment on every frame,
+            # so no view ever verifies it static; but it agrees in depth with every earlier view
+            # (two or more), as no moving part does. Such pixels seed nothing unless coloured like
+            # the movers (a person standing still keeps his seed); a region may still grow over
+            # them from a moving seed.
+            sem_seed &= ~((n_cmp >= _STILL_VIEWS) & (n_still == n_cmp) & (colour < cfg.motion_semantic_still))
         conf = track_conf
         if known_small is not None:
             conf = conf | (known_small & self._confident(self._dets.get(int(cur_frame.index), ())))
