@@ -1095,8 +1095,11 @@ class Pipeline:
                                 "checkpoint: start it again with --overwrite)")
         try:
             state = self._checkpoints.read()
+        except InputError:
+            raise  # names the damaged file (blobs.bin)
         except Exception as exc:
-            raise InputError(path, f"unreadable checkpoint ({exc.__class__.__name__})") from None
+            raise InputError(path, f"unreadable checkpoint ({exc.__class__.__name__}; expected one written by "
+                                   "dynslam run: start again with --overwrite)") from None
         if state.get("version") != CHECKPOINT_VERSION:
             raise InputError(path, f"checkpoint version {state.get('version')} (expected {CHECKPOINT_VERSION})")
         if state["config"] != dump_config(self.cfg) and self._reuse_auto:

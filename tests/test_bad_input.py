@@ -881,3 +881,24 @@ def test_trajectory_of_another_size_than_the_ground_truth_is_named(tiny_room, tm
                                          "5.03)"), warnings
     assert "depth factor 5000 (millimetres need input.depth_factor=1000), and the ground truth in metres?" in found[0]
     assert found[0] in (out / "report.md").read_text()
+
+
+@pytest.mark.parametrize("damage, expected", [
+    ("truncated", "blobs.bin: is 70000 bytes long, but state.pkl refers to bytes up to 100000 (the file was "
+                  "truncated: the checkpoint is damaged)"),
+    ("missing", "blobs.bin: missing, but state.pkl refers to it (the checkpoint is incomplete)"),
+])
+def test_damaged_checkpoint_blobs_name_blobs_bin(tmp_path, damage, expected):
+    from dynslam.io.checkpoint import CheckpointStore
+
+    store = CheckpointStore(str(tmp_path / "checkpoint"))
+    store.write({"image": bytes(60000), "other": b"\x01" * 40000})
+    path = tmp_path / "checkpoint" / "blobs.bin"
+    assert path.stat().st_size == 100000
+    if damage == "truncated":
+        path.write_bytes(path.read_bytes()[:70000])
+    else:
+        path.unlink()
+    with pytest.raises(InputError) as err:
+        CheckpointStore(str(tmp_path / "checkpoint")).read()
+    assert str(err.value) == f"{tmp_path / 'checkpoint'}/{expected}"

@@ -115,13 +115,19 @@ class CheckpointStore:
                 unpickler = pickle.Unpickler(fh)
 
                 def persistent_load(pid):
-                    if not (isinstance(pid, tuple) and len(pid) == 3 and pid[0] == _TAG) or blobs is None:
-                        raise pickle.UnpicklingError(f"unknown reference {pid!r} (or {BLOBS_NAME} missing)")
+                    if not (isinstance(pid, tuple) and len(pid) == 3 and pid[0] == _TAG):
+                        raise pickle.UnpicklingError(f"unknown reference {pid!r}")
+                    if blobs is None:
+                        raise InputError(self.blobs_path, f"missing, but {STATE_NAME} refers to it (the checkpoint "
+                                                          "is incomplete)")
                     _, offset, length = pid
                     blobs.seek(offset)
                     data = blobs.read(length)
                     if len(data) != length:
-                        raise pickle.UnpicklingError(f"{BLOBS_NAME} ends before byte {offset + length}")
+                        size = os.fstat(blobs.fileno()).st_size
+                        raise InputError(self.blobs_path, f"is {size} bytes long, but {STATE_NAME} refers to bytes "
+                                                          f"up to {offset + length} (the file was truncated: the "
+                                                          "checkpoint is damaged)")
                     seen[id(data)] = (data, offset, length)
                     # After resume, these may be spilled again (SpillStore) and come back as
                     # SpilledBytes with this digest: they are then referenced, not appended.
