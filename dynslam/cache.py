@@ -61,8 +61,14 @@ class SpilledBytes:
 
 
 def blob_digest(data: bytes) -> bytes:
-    """16-byte BLAKE2b digest: the identity of a blob across spill files and checkpoints."""
-    return hashlib.blake2b(data, digest_size=16).digest()
+    """16 bytes of the blob's SHA-256: its identity across spill files and checkpoints.
+
+    Computed on the tracking thread for every keyframe the tracker's store spills (~2 MB of raw
+    images each): SHA-256 runs on the CPU's SHA extensions where it has them, 1.4 ms per 2 MB
+    here against BLAKE2b's 2.7 ms. Digests are never stored (a checkpoint's are recomputed
+    from its blobs when it is read), so older checkpoints resume as before.
+    """
+    return hashlib.sha256(data).digest()[:16]
 
 
 def as_bytes(part) -> bytes | None:
