@@ -637,13 +637,12 @@ def test_dilate_in_a_window_gives_the_full_dilation():
             assert np.array_equal(_dilate(m, radius), full.astype(bool))
 
 
-def test_semantic_seed_leaves_out_static_coloured_pixels(box_texture):
-    # A detection's depth segment that spilled onto a static desk at the person's depth (the desk
-    # is masked on every frame, so no earlier view ever verifies it static): the desk's colour is
-    # the static scene's, so it seeds no moving region; the (reddish) box stays whole.
+def _desk_spill_frames(box_texture, speed):
+    """The box scene with a static grey desk at the box's depth, and a semantic mask = the box plus
+    the desk around it (a detection's depth segment spilled onto it)."""
     frames = []
     for t in range(16):
-        frame, box, T, cam = render_box_scene(t, box_texture)
+        frame, box, T, cam = render_box_scene(t, box_texture, speed=speed)
         v, u = np.mgrid[0:cam.height, 0:cam.width].astype(np.float64)
         X, Y = T[0, 3] + 1.2 * (u - cam.cx) / cam.fx, 1.2 * (v - cam.cy) / cam.fy
         desk = (Y >= 0.4) & (Y < 0.6) & (X >= -1.0) & (X < 1.0) & ~box  # static, at the box's depth
@@ -655,6 +654,32 @@ def test_semantic_seed_leaves_out_static_coloured_pixels(box_texture):
         spill[:, :max(xs.min() - 20, 0)] = False
         spill[:, xs.max() + 20:] = False
         frames.append((frame, box, T, cam, box | spill))
+    return frames
+
+
+def test_semantic_seed_leaves_out_still_pixels(box_texture):
+    # The desk spill agrees in depth with every earlier view (it is static) and is coloured like
+    # the room: it seeds nothing; the moving box stays whole, and so does a box standing still
+    # (it agrees with every view too, but is coloured like the movers).
+    for speed in (0.02, 0.0):  # measured precision 0.850 -> 0.964 moving, 0.778 -> 0.965 standing; recall 1.0
+        frames = _desk_spill_frames(box_texture, speed)
+        results = {}
+        for still in (0.0, 1.0):
+            cfg = DynSlamConfig()
+            cfg.masking.mode = "motion"
+            cfg.masking.motion_semantic_still = still
+            out = run_masker(Masker(cfg, frames[0][3]), [f[:4] for f in frames], semantic=lambda i, f: frames[i][4])
+            results[still] = np.mean([recall_precision(out[i], frames[i][1]) for i in range(8, 16)], axis=0)
+        (r0, p0), (r1, p1) = results[0.0], results[1.0]
+        assert p1 > 0.95 and p1 - p0 > 0.1, (speed, p0, p1)
+        assert r1 > 0.95 and r1 > r0 - 0.02, (speed, r0, r1)
+
+
+def test_semantic_seed_leaves_out_static_coloured_pixels(box_texture):
+    # A detection's depth segment that spilled onto a static desk at the person's depth (the desk
+    # is masked on every frame, so no earlier view ever verifies it static): the desk's colour is
+    # the static scene's, so it seeds no moving region; the (reddish) box stays whole.
+    frames = _desk_spill_frames(box_texture, 0.02)
     results = {}
     for gate in (0.0, 0.5):
         cfg = DynSlamConfig()
