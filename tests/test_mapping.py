@@ -383,3 +383,28 @@ def test_keyframe_without_any_depth_is_stored_not_fused():
     blank = RGBDFrame(0, 0.0, np.zeros((60, 80, 3), np.uint8), np.zeros((60, 80), np.float32))
     smap.add_keyframe(Keyframe(0, 0, 0.0, blank, np.eye(4), None))
     assert smap.stats()["points"] == 0 and smap.stats()["keyframes"] == 1
+
+
+def test_stored_depth_reads_back_whichever_compressor_wrote_it(rng, monkeypatch):
+    """Keyframe depth is kept as a zlib stream, by libdeflate when installed: either writer's
+    stream reads back exactly with either reader (checkpoints written without it resume)."""
+    import zlib
+
+    from dynslam import mapping
+
+    depth = rng.integers(0, 60000, (48, 64), dtype=np.uint16)
+    depth[:, :20] = 0  # runs of no reading, as in real frames
+    raw = depth.tobytes()
+    fast = mapping._zlib_compress(raw)
+    assert type(fast) is bytes  # the checkpoint writer stores bytes blobs once (not bytearray)
+    monkeypatch.setattr(mapping, "_deflate", None)
+    slow = mapping._zlib_compress(raw)
+    assert slow == zlib.compress(raw, 1)
+    for stream in (fast, slow):
+        assert zlib.decompress(stream) == raw
+        assert bytes(mapping._zlib_decompress(stream, len(raw))) == raw
+    monkeypatch.undo()
+    for stream in (fast, slow):
+        assert bytes(mapping._zlib_decompress(stream, len(raw))) == raw
+    with pytest.raises(mapping.MappingError, match="expected"):
+        mapping._zlib_decompress(slow, len(raw) + 2)
