@@ -902,3 +902,30 @@ def test_damaged_checkpoint_blobs_name_blobs_bin(tmp_path, damage, expected):
     with pytest.raises(InputError) as err:
         CheckpointStore(str(tmp_path / "checkpoint")).read()
     assert str(err.value) == f"{tmp_path / 'checkpoint'}/{expected}"
+
+
+@pytest.mark.parametrize("factor, unit", [(1e9, "nanoseconds"), (1e6, "microseconds"), (1e3, "milliseconds")])
+@pytest.mark.parametrize("name", ["rgb.txt", "depth.txt", "associations.txt"])
+def test_list_timestamps_in_another_unit_than_seconds(tmp_path, factor, unit, name):
+    EPOCH = 1.3e9 - 1000  # make_sequence starts at 1000 s
+    """A synth room with every stamp in ns paired frame to frame and ran to exit 0 with ATE 0.60 m
+    (0.0054 in seconds): the tracker's motion prior took each frame interval as 3.3e7 s."""
+    from dynslam.io.tum import read_associations, write_associations
+
+    folder, _, _ = make_sequence(tmp_path / "seq", n=4, size=(H, W), associations=name == "associations.txt")
+    path = folder / name
+    if name == "associations.txt":
+        rows = read_associations(str(path))
+        # seconds since 1970 (as TUM's and ROS's) in the finer unit
+        write_associations(str(path), [(round((a + EPOCH) * factor), r, round((b + EPOCH) * factor), d)
+                                       for a, r, b, d in rows])
+        line = 1
+    else:
+        write_file_list(str(path), [(round((t + EPOCH) * factor), f) for t, f in read_file_list(str(path))], "x")
+        line = 3
+    with pytest.raises(InputError) as err:
+        TumSequence(str(folder))
+    first = f"{float(path.read_text().splitlines()[line - 1].split()[0]):.0f}"
+    check_message(err.value, path, f"timestamp {first} is not in seconds: its frames are ",
+                  f" apart, so it looks like {unit} (expected seconds: divide the timestamps by "
+                  f"1e{int(np.log10(factor))})", line=line)

@@ -178,9 +178,35 @@ def _read_list(path: str) -> tuple[list[tuple[float, str]], list[int]]:
             spaced.append((number, fields[1], " ".join(fields[1:])))
     if not entries:
         raise InputError(path, "no entries (expected lines 'timestamp filename')")
+    _check_seconds(path, [t for t, _ in entries], numbers[0])
     _check_increasing(path, [t for t, _ in entries], numbers)
     _check_no_spaced_names(path, spaced)
     return entries, numbers
+
+
+# Frame timestamps are seconds (since 1970 for TUM and Bonn, or since the recording's start). Above
+# 1e11 s (the year 5138) they are another unit, e.g. ROS nanoseconds: a run would take every frame
+# interval as 10^3-10^9 s (the tracker's motion prior is per second) and track badly, exit 0.
+_SECONDS_LIMIT = 1e11
+_FINER_UNITS = ((1e9, "nanoseconds", "1e9"), (1e6, "microseconds", "1e6"), (1e3, "milliseconds", "1e3"))
+
+
+def _check_seconds(path: str, times: list[float], number: int) -> None:
+    """Raise if the list's timestamps are not seconds; the unit is named from the frame interval
+    (the one that makes it nearest 1/30 s), else from the size of the first timestamp."""
+    t = times[0]
+    if abs(t) < _SECONDS_LIMIT:
+        return
+    steps = np.diff(np.asarray(times[:1000], dtype=np.float64))
+    step = float(np.median(steps)) if steps.size else 0.0
+    if step > 0:
+        factor, unit, text = min(_FINER_UNITS, key=lambda u: abs(math.log10(step / u[0] * 30)))
+        why = f"its frames are {step:.3g} apart, so it looks like {unit}"
+    else:
+        factor, unit, text = next((u for u in _FINER_UNITS[::-1] if abs(t) / u[0] < _SECONDS_LIMIT), _FINER_UNITS[0])
+        why = f"it looks like {unit}"
+    raise InputError(path, f"timestamp {t:.0f} is not in seconds: {why} (expected seconds: divide the timestamps "
+                           f"by {text})", number)
 
 
 def _check_no_spaced_names(path: str, spaced: list[tuple[int, str, str]]) -> None:
@@ -265,6 +291,8 @@ def _read_associations(path: str) -> tuple[list[tuple[float, str, float, str]], 
         numbers.append(number)
     if not rows:
         raise InputError(path, "no entries (expected lines 't_rgb rgb_file t_depth depth_file')")
+    _check_seconds(path, [r[0] for r in rows], numbers[0])
+    _check_seconds(path, [r[2] for r in rows], numbers[0])
     _check_increasing(path, [r[0] for r in rows], numbers, what="rgb timestamp")
     # A depth image may serve two colour images in associations made by other tools, but
     # depth time running backwards means the file is scrambled.
