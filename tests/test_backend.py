@@ -325,7 +325,7 @@ def test_incremental_read_out_equals_the_full_estimate(scene, rng):
     graph.add_keyframe(0, gt[0])
     T = gt[0].copy()
     kept = {}
-    partial = 0
+    partial = relinearized = 0
     for k in range(1, len(gt)):
         T = T @ meas[k - 1]
         graph.add_keyframe(k, T, prev_id=k - 1, T_prev_cur=meas[k - 1], information=info)
@@ -341,11 +341,15 @@ def test_incremental_read_out_equals_the_full_estimate(scene, rng):
         assert np.array_equal(graph._estimate_array, full)
         assert not est[k].flags.writeable
         partial += not graph.last_read["full"]
+        # Every update adds a keyframe, so iSAM2 re-eliminates at least it; the counts are this update's.
+        assert graph.last_update["reeliminated"] >= 1
+        relinearized += graph.last_update["relinearized"] > 0
         if k % 40 == 0:
             kept[k] = {i: (T_, T_.copy()) for i, T_ in est.items()}
     for snapshot in kept.values():
         assert all(np.array_equal(a, b) for a, b in snapshot.values())
     assert partial > 0.6 * len(gt), partial  # the rest: loops, relinearisation (every relinearize_skip)
+    assert 1 <= relinearized < 0.4 * len(gt), relinearized
     final = graph.finish()
     assert _max_diff(final, graph.batch_solve()) < 3 * graph.cfg.relinearize_threshold
 
