@@ -59,6 +59,12 @@ class SpilledBytes:
     def __reduce__(self):
         return (bytes, (self.read(),))
 
+    def __copy__(self):  # immutable: a copy of a state (the pipeline's checkpoint) keeps the reference
+        return self
+
+    def __deepcopy__(self, memo):
+        return self
+
 
 def blob_digest(data: bytes) -> bytes:
     """16 bytes of the blob's SHA-256: its identity across spill files and checkpoints.

@@ -13,6 +13,7 @@ interrupted run to the same result. All files are written atomically.
 
 from __future__ import annotations
 
+import copy
 import gc
 import logging
 import os
@@ -277,6 +278,28 @@ class _PrepareAhead:
         self.target.adopt_frame_part(frame, parts)
 
 
+class _CheckpointWriter(threading.Thread):
+    """Writes one checkpoint state (a private copy) with a CheckpointStore, beside the run."""
+
+    def __init__(self, store: CheckpointStore, state: dict, timer: StageTimer):
+        super().__init__(name="dynslam-checkpoint")
+        self.store, self.state, self.timer = store, state, timer
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            with _Clock(self.timer, "checkpoint_write"):
+                self.store.write(self.state)
+        except BaseException as exc:  # handed to the thread that waits for it
+            self.error = exc
+        finally:
+            self.state = None
+
+    def result(self) -> None:
+        if self.error is not None:
+            raise self.error
+
+
 class Pipeline:
     """Runs dynslam on one sequence into one run folder."""
 
@@ -304,6 +327,7 @@ class Pipeline:
         self._kf_executor = None
         self._job_failed = False
         self._checkpoints = CheckpointStore(os.path.join(self.out, "checkpoint"))
+        self._checkpoint_writer: _CheckpointWriter | None = None  # the checkpoint being written, if any
         self._refine_cache = BoundedCache(6)  # keyframe id -> prepared images, for loop refinement
         self._handed, self._handed_rows = np.zeros((0, 4, 4)), {}  # poses last handed on (_changed_poses)
         self._gt = None
@@ -486,7 +510,10 @@ class Pipeline:
         except BaseException:
             # Ctrl-C or an error in the end-of-run work: the checkpoint is only removed when the
             # finish is done, so the run resumes from it; say so instead of leaving "running".
-            write_marker(self.out, "interrupted")
+            try:
+                self._await_checkpoint()
+            finally:
+                write_marker(self.out, "interrupted")
             raise
         write_marker(self.out, "complete", next_frame=self.next_index, summary=summary)
         return summary
@@ -511,14 +538,17 @@ class Pipeline:
                 self._kf_jobs.clear()
             self._shutdown_keyframe_thread()
             if self.next_index > 0 and clean and not self._job_failed and deferred is not None:
-                self._write_checkpoint(deferred=deferred)
+                self._write_checkpoint(deferred=deferred, wait=True)
         except KeyboardInterrupt:
             log.warning("interrupted again while saving: the last checkpoint written is kept")
             for job in self._kf_jobs:
                 job.cancel()
             self._kf_jobs.clear()
         finally:
-            write_marker(self.out, "interrupted", next_frame=self.next_index)
+            try:
+                self._await_checkpoint()  # a scheduled one still being written: the run resumes from it
+            finally:
+                write_marker(self.out, "interrupted", next_frame=self.next_index)
 
     def _shutdown_keyframe_thread(self) -> None:
         if self._kf_executor is not None:
@@ -1070,21 +1100,45 @@ class Pipeline:
         return {"tracker": self.tracker, "masker": self.masker, "graph": self.graph, "loops": self.loops,
                 "map": self.map}
 
-    def _write_checkpoint(self, deferred: list | None = None) -> None:
+    def _write_checkpoint(self, deferred: list | None = None, wait: bool = False) -> None:
         """Checkpoint after the keyframe jobs: at the scheduled points their poses are applied
         first (uninterrupted and resumed runs both do that there); after an interruption between
-        them, ``deferred`` are the finished jobs' poses not yet applied, kept for the resumed run."""
+        them, ``deferred`` are the finished jobs' poses not yet applied, kept for the resumed run.
+
+        The state is copied here, and written (pickled, the new blobs appended, fsync'ed, renamed
+        into place) by a thread of its own while the run goes on, unless ``wait``: the fsync
+        alone took ~0.3 s of a 0.77 s checkpoint in which both cores idled (people s1, frame
+        200). Every later checkpoint, the finish and an interruption wait for it first
+        (_await_checkpoint), so the checkpoint on disk is always a complete, consistent one.
+        """
         if deferred is None:
             self._sync_keyframe_work()
         with _Clock(self.timer, "checkpoint"):
+            self._await_checkpoint()
             # Keyframe images already in an earlier checkpoint are not written again (see
-            # dynslam.io.checkpoint), so the cost stays flat over a long run.
+            # dynslam.io.checkpoint), so the cost stays flat over a long run. The copy shares
+            # those (bytes are immutable, and so are the stores' SpilledBytes references).
             state = self._state()
             state["deferred_poses"] = list(deferred or [])
-            self._checkpoints.write(state)
+            state = copy.deepcopy(state)
             self._write_trajectory_files()
+        writer = _CheckpointWriter(self._checkpoints, state, self.timer)
+        if wait:
+            writer.run()
+            writer.result()
+        else:
+            writer.start()
+            self._checkpoint_writer = writer
+
+    def _await_checkpoint(self) -> None:
+        """Wait for the checkpoint being written in the background, if any (its error, if it failed)."""
+        writer, self._checkpoint_writer = self._checkpoint_writer, None
+        if writer is not None:
+            writer.join()
+            writer.result()
 
     def _remove_checkpoint(self) -> None:
+        self._await_checkpoint()
         self._checkpoints.remove()
 
     def resume(self) -> None:

@@ -107,3 +107,47 @@ def test_missing_blob_file_is_an_error_and_remove_cleans_up(tmp_path, rng):
         CheckpointStore(store.folder).read()
     store.remove()
     assert not os.path.exists(store.folder)
+
+
+def test_background_checkpoint_writer_copies_shares_blobs_and_reports_errors(tmp_path, rng):
+    """The pipeline writes scheduled checkpoints from a copy of its state in a thread of its own
+    (pipeline._CheckpointWriter): the copy shares the blobs (bytes, SpilledBytes), so they are
+    still written once, and a failed write surfaces in the thread that waits for it."""
+    import copy
+
+    from dynslam.cache import SpilledBytes
+    from dynslam.pipeline import StageTimer, _CheckpointWriter
+
+    spilled_file = tmp_path / "spill.bin"
+    spilled_file.write_bytes(bytes(range(256)) * 200)
+    spilled = SpilledBytes(str(spilled_file), 0, 51_200, b"d" * 16)
+    state = _state(rng)
+    state["spilled"] = spilled
+    state_copy = copy.deepcopy(state)
+    assert state_copy["spilled"] is spilled  # a reference, not read back
+    assert all(state_copy["keyframes"][k] is state["keyframes"][k] for k in state["keyframes"])
+    store = CheckpointStore(str(tmp_path / "ck"))
+    timer = StageTimer()
+    writer = _CheckpointWriter(store, state_copy, timer)
+    writer.start()
+    state["poses"][:] = 0  # the run goes on changing its own state meanwhile
+    writer.join()
+    writer.result()
+    loaded = CheckpointStore(store.folder).read()
+    assert loaded["spilled"] == spilled.read() and loaded["poses"].any()
+    assert timer.summary()["checkpoint_write"]["count"] == 1
+    # The same blobs in the next checkpoint's copy: nothing appended again.
+    writer = _CheckpointWriter(store, copy.deepcopy(state), timer)
+    writer.run()
+    writer.result()
+    assert store.last_new_bytes == 0
+
+    class Full(CheckpointStore):
+        def write(self, state):
+            raise OSError(28, "No space left on device")
+
+    writer = _CheckpointWriter(Full(str(tmp_path / "ck2")), {"n": 1}, timer)
+    writer.start()
+    writer.join()
+    with pytest.raises(OSError, match="No space"):
+        writer.result()

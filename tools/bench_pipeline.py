@@ -123,9 +123,12 @@ def thread_table(stages: dict, threads: dict, frames: int, process_cpu_ms: float
             row["loop_glue"] = measured - ft - parts.get("read_wait", 0.0) - parts.get("checkpoint", 0.0)
         rows.append(row)
     if process_cpu_ms is not None:
+        # The checkpoint writer thread (pipeline._CheckpointWriter) is one of the "other" threads.
         known = sum(r["cpu"] for r in rows if np.isfinite(r["cpu"]))
-        rows.append({"thread": "other", "cpu": process_cpu_ms - known, "stages": 0.0, "rest": process_cpu_ms - known,
-                     "parts": {}, "runqueue": float("nan"), "blocked": float("nan"), "wall": float("nan")})
+        parts = cpu(("checkpoint_write",))
+        rows.append({"thread": "other", "cpu": process_cpu_ms - known, "stages": sum(parts.values()),
+                     "rest": process_cpu_ms - known - sum(parts.values()), "parts": parts,
+                     "runqueue": float("nan"), "blocked": float("nan"), "wall": float("nan")})
     return rows
 
 
