@@ -219,6 +219,13 @@ class KeyframeConfig:
     local_min_entropy_ratio: float = _f(0.9, "... and when the entropy of its estimate, relative to that of the new "
                                              "keyframe's own edge (log-determinant ratio of the informations), is at "
                                              "least this (IROS 2013 Sec. IV-B)", min=0.0)
+    poor_fit_frames: int = _f(2, "an ok estimate that fits poorly (residual above max_residual) and corrects the "
+                                 "constant-velocity prediction by more than poor_fit_max_correction(_deg) was pulled "
+                                 "off (a mover not yet masked): the frame keeps the prediction, unmeasured (flagged "
+                                 "lost), instead of starting a keyframe with that estimate as its edge, for up to "
+                                 "this many frames in a row (then the keyframe counts as stale; 0 = off)", min=0)
+    poor_fit_max_correction: float = _f(0.075, "... (m)", min=0.0)
+    poor_fit_max_correction_deg: float = _f(3.0, "... (deg)", min=0.0)
     first_mask_frames: int = _f(60, "the first keyframe (no earlier view for the motion check) takes the dynamic "
                                     "masks of up to this many frames tracked against it, warped into it; 0 = off",
                                 min=0)

@@ -155,6 +155,7 @@ class Tracker:
         self._velocity = np.eye(4)                      # T_{last-1}_{last}: motion of one frame
         self._T_world_last = self._T_world_first.copy()
         self._lost_count = 0
+        self._poor_count = 0                            # poor-fit frames in a row held at the prediction
         self._frames_since_kf = 0
         self._next_id = 0
         self._last_timestamp = float("nan")             # colour timestamp of the last committed frame
@@ -340,6 +341,10 @@ class Tracker:
             self._frames_since_kf += 1
             return TrackStep(frame.index, frame.timestamp, self._T_world_last.copy(), self._T_kf_last.copy(),
                              self._current.id, None, None, True, estimate)
+        prediction = self._T_kf_last @ self._velocity
+        if self._poor_fit(estimate, prediction):
+            return self._hold_prediction(frame, estimate, prediction)
+        self._poor_count = 0
         T_kf_cur = _rigid(estimate.T_ref_cur)
         # After lost frames the step since the last pose spans several frames: no velocity.
         self._velocity = _rigid(inverse(self._T_kf_last) @ T_kf_cur) if self._lost_count == 0 else np.eye(4)
@@ -373,6 +378,51 @@ class Tracker:
         self._frames_since_kf += 1
         return TrackStep(frame.index, frame.timestamp, T_world_cur.copy(), T_kf_cur.copy(), self._current.id,
                          None, None, False, estimate)
+
+    def _poor_fit(self, estimate: OdometryEstimate, prediction: np.ndarray) -> bool:
+        """An ok estimate that fits poorly (residual above keyframes.max_residual) and moved the
+        constant-velocity ``prediction`` (T_kf_cur) by more than keyframes.poor_fit_max_correction
+        (m) or poor_fit_max_correction_deg, while fewer than keyframes.poor_fit_frames frames in a
+        row were held at the prediction for it.
+
+        Such an estimate was pulled off by something the mask does not hold yet (a mover), though
+        it passes the odometry's health checks (their plausibility bound is 0.5 m / 30 deg): the
+        keyframe policy would start a keyframe on it (the residual rule) with the estimate as its
+        edge. On synth room two-lap seed 8, frame 1180 (a mover on 16-28 % of the image) came out
+        13 cm from the prediction of a 1.4 cm/frame motion at residual 0.091, and became keyframe
+        115 with a 142 mm edge (BENCHMARKS.md issue 6). A poor fit that corrects the prediction
+        by little is blur or a stale keyframe, what the residual rule is for (on TUM fr1_rpy the
+        poor fits move it by <= 28 mm / 1 deg and are closer to the truth than the prediction), and
+        one that lasts means the keyframe is stale: those are taken as before. The default bound
+        (7.5 cm / 3 deg) lies between the largest correction of a poor fit on the fr1_rpy-based
+        sequences (49 mm / 1.8 deg on people s1-s9, some closer to the truth than the prediction)
+        and the smallest pulled-off one seen on the two-lap rooms (111 mm, 110-160 mm wrong).
+        """
+        cfg = self.cfg.keyframes
+        if not (cfg.poor_fit_frames > 0 and cfg.max_residual > 0 and self._poor_count < cfg.poor_fit_frames
+                and estimate.ok and estimate.residual > cfg.max_residual):
+            return False
+        moved = inverse(prediction) @ _rigid(estimate.T_ref_cur)
+        return bool(np.linalg.norm(moved[:3, 3]) > cfg.poor_fit_max_correction
+                    or np.degrees(rotation_angle(moved[:3, :3])) > cfg.poor_fit_max_correction_deg)
+
+    def _hold_prediction(self, frame: RGBDFrame, estimate: OdometryEstimate, prediction: np.ndarray) -> TrackStep:
+        """Give a poor-fit frame (``_poor_fit``) the constant-velocity prediction, unmeasured.
+
+        It is flagged lost (no measurement row, no keyframe; the pipeline interpolates its pose
+        between its measured neighbours), but the motion model goes on: the next frame is predicted
+        from this prediction with the same velocity and tracked against the same keyframe.
+        """
+        self._poor_count += 1
+        T_kf_cur = _rigid(prediction)
+        self._T_kf_last = T_kf_cur.copy()
+        self._T_world_last = self._kf_poses[self._current.id] @ T_kf_cur
+        self._frames_since_kf += 1
+        held = replace(estimate, ok=False,
+                       reason=f"poor fit (residual {estimate.residual:.3f} > keyframes.max_residual "
+                              f"{self.cfg.keyframes.max_residual}) far from the prediction: held at the prediction")
+        return TrackStep(frame.index, frame.timestamp, self._T_world_last.copy(), T_kf_cur.copy(), self._current.id,
+                         None, None, True, held)
 
     def set_keyframe_poses(self, poses: dict[int, np.ndarray]) -> None:
         """Replace keyframe poses (T_world_kf) after the back end corrected them."""
@@ -777,6 +827,7 @@ class Tracker:
             "T_prev_cur_kf": (self._T_prev_cur_kf.copy() if self._T_prev_cur_kf is not None
                               else np.zeros((0, 4, 4))),
             "lost_count": int(self._lost_count),
+            "poor_count": int(self._poor_count),
             "frames_since_kf": int(self._frames_since_kf),
             "next_id": int(self._next_id),
             "last_timestamp": float(self._last_timestamp),
@@ -840,6 +891,7 @@ class Tracker:
             prev_edge = np.asarray(state["T_prev_cur_kf"], dtype=np.float64)
             self._T_prev_cur_kf = prev_edge.reshape(4, 4).copy() if prev_edge.size == 16 else None
             self._lost_count = int(state["lost_count"])
+            self._poor_count = int(state.get("poor_count", 0))
             self._frames_since_kf = int(state["frames_since_kf"])
             self._next_id = int(state["next_id"])
             self._last_timestamp = float(state["last_timestamp"])

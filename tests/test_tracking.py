@@ -547,3 +547,64 @@ def test_blind_first_frames_get_no_pose_and_the_first_frame_with_depth_becomes_k
         assert not s.lost
         dt, dr = _err(s.T_world_cam, inverse(poses[2]) @ T)  # the first keyframe is the world origin
         assert dt < 3e-3 and dr < 1.5e-3, (s.frame_index, dt, dr)
+
+
+def _off_estimate(est, shift_m: float, residual: float):
+    """``est`` moved by ``shift_m`` along the camera's x axis and with a poor fit's residual."""
+    from dataclasses import replace
+
+    T = est.T_ref_cur.copy()
+    T[:3, 3] += T[:3, :3] @ np.array([shift_m, 0.0, 0.0])
+    return replace(est, T_ref_cur=T, residual=residual)
+
+
+@pytest.mark.parametrize("poor_fit_frames", [0, 2])
+def test_a_poor_fit_far_from_the_prediction_is_held_not_made_a_keyframe_edge(sequence, poor_fit_frames):
+    """An ok estimate at residual 0.09 (> keyframes.max_residual) that moved the prediction by 13 cm,
+    as a mover pulled frame 1180 of synth room two-lap seed 8: without the rule it becomes a
+    keyframe whose edge is 13 cm off and every later frame inherits it; with it the frame keeps the
+    constant-velocity prediction (flagged lost, no measurement) and the next frames are tracked
+    against the same keyframe, to the true poses."""
+    frames, poses = sequence
+    tracker = Tracker(_cfg(poor_fit_frames=poor_fit_frames), CAM)
+    steps = _track(tracker, frames[:6])
+    kf_before = tracker.keyframe_id
+    bad = _off_estimate(tracker.estimate(frames[6], None), 0.13, 0.09)
+    assert bad.ok
+    step = tracker.commit(frames[6], None, bad)
+    later = _track(tracker, frames[7:10])
+    if poor_fit_frames:
+        assert step.lost and step.new_keyframe is None and step.keyframe_id == kf_before
+        assert "poor fit" in step.estimate.reason and not step.estimate.ok
+        assert 6 not in tracker.measurements().frame_index  # no measurement of the frame
+        dt, dr = _err(step.T_world_cam, poses[6])  # the prediction
+        assert dt < 3e-3 and dr < 1.5e-3, (dt, dr)
+        for s, T in zip(later, poses[7:10]):
+            assert not s.lost
+            dt, dr = _err(s.T_world_cam, T)
+            assert dt < 3e-3 and dr < 1.5e-3, (s.frame_index, dt, dr)
+    else:  # the poor fit is a keyframe with a 13 cm edge, and the later frames follow it
+        assert step.new_keyframe is not None and not step.lost
+        assert _err(step.edge.T_prev_new, inverse(steps[-1].T_world_cam) @ poses[6])[0] > 0.1
+        assert all(_err(s.T_world_cam, T)[0] > 0.1 for s, T in zip(later, poses[7:10]))
+
+
+def test_a_poor_fit_near_the_prediction_or_a_lasting_one_still_starts_a_keyframe(sequence):
+    """A poor fit that corrects the prediction by little (blur, a stale keyframe: what the residual
+    rule is for) starts a keyframe as before; so does a far one after keyframes.poor_fit_frames
+    frames in a row were held (the keyframe is then stale)."""
+    frames, poses = sequence
+    tracker = Tracker(_cfg(poor_fit_frames=2), CAM)
+    _track(tracker, frames[:6])
+    near = _off_estimate(tracker.estimate(frames[6], None), 0.01, 0.09)
+    step = tracker.commit(frames[6], None, near)
+    assert step.new_keyframe is not None and not step.lost
+    kinds = []
+    for f in frames[7:10]:
+        s = tracker.commit(f, None, _off_estimate(tracker.estimate(f, None), 0.13, 0.09))
+        kinds.append("held" if s.lost else ("keyframe" if s.new_keyframe is not None else "ok"))
+    assert kinds == ["held", "held", "keyframe"]
+    # a checkpoint keeps the count of held frames
+    t2 = Tracker(_cfg(poor_fit_frames=2), CAM)
+    t2.load_state_dict(tracker.state_dict())
+    assert t2._poor_count == tracker._poor_count == 0
