@@ -399,6 +399,9 @@ def test_validate_sequence_shared_sequence(shared):
     ("fx: 500\nfy: 500\ncx: 5000\ncy: 240\nwidth: 640\nheight: 480\n",
      "cx is 5000.0, expected a pixel position inside the image (0..640, as width is 640)"),
     ("fx: 500\nfy: 500\ncx: 320\ncy: -2\nwidth: 640\nheight: 480\n", "cy is -2.0, expected a pixel position inside"),
+    ("fx: 0.81\nfy: 1.08\ncx: 320\ncy: 240\nwidth: 640\nheight: 480\n",
+     "fx is 0.81, expected a focal length in pixels (at least 32 for width 640; normalised intrinsics must be "
+     "multiplied by the image size)"),
 ])
 def test_bad_camera_yaml(seq_dir, text, expected):
     path = seq_dir / "camera.yaml"

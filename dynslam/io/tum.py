@@ -105,7 +105,14 @@ def read_camera_yaml(path: str) -> CameraIntrinsics:
         if not 0 <= value <= size:
             raise InputError(path, f"{key} is {value!r}, expected a pixel position inside the image "
                                    f"(0..{size}, as {'width' if key == 'cx' else 'height'} is {size})")
-    return CameraIntrinsics(number("fx"), number("fy"), cx, cy, width, height, number("depth_factor", 5000.0))
+    fx, fy = number("fx"), number("fy")
+    # A focal length below 1/20 of the image size is a field of view over 169 degrees: normalised
+    # intrinsics (fx ~ 0.8, some datasets give them so) or a typo, never an RGB-D camera.
+    for key, value, size, side in (("fx", fx, width, "width"), ("fy", fy, height, "height")):
+        if value < size / 20:
+            raise InputError(path, f"{key} is {value!r}, expected a focal length in pixels (at least {size / 20:g} "
+                                   f"for {side} {size}; normalised intrinsics must be multiplied by the image size)")
+    return CameraIntrinsics(fx, fy, cx, cy, width, height, number("depth_factor", 5000.0))
 
 
 def write_camera_yaml(path: str, cam: CameraIntrinsics) -> None:
