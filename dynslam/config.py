@@ -107,7 +107,8 @@ class MaskingConfig:
                                            "them (two or more, masked places included) seed no moving region unless "
                                            "their colour is at least this many times as likely under the movers' "
                                            "colours as under the static scene's (the desk a detected person leans "
-                                           "over, synth people s1/s8; 0 = off, the default for now)", min=0.0)
+                                           "over, synth people s1/s8; 0 = off, the default: 1.0 lifted s8 0.755 -> 0.809 but cost "
+                                           "precision on 5 of 9 seeds and ATE on 7 in the pipeline, BENCHMARKS.md)", min=0.0)
     motion_min_area: float = _f(0.0005, "moving regions smaller than this fraction of the image are noise",
                                 min=0.0, max=1.0)
     motion_history: list[int] = _f([5, 15, 40], "besides the keyframe, the motion check compares against the frames "
