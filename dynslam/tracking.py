@@ -402,6 +402,8 @@ class Tracker:
         if not (cfg.poor_fit_frames > 0 and cfg.max_residual > 0 and self._poor_count < cfg.poor_fit_frames
                 and estimate.ok and estimate.residual > cfg.max_residual):
             return False
+        if self._lost_count > 0:  # after lost frames there is no velocity: the "prediction" is the last pose
+            return False
         moved = inverse(prediction) @ _rigid(estimate.T_ref_cur)
         return bool(np.linalg.norm(moved[:3, 3]) > cfg.poor_fit_max_correction
                     or np.degrees(rotation_angle(moved[:3, :3])) > cfg.poor_fit_max_correction_deg)

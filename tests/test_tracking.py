@@ -604,6 +604,11 @@ def test_a_poor_fit_near_the_prediction_or_a_lasting_one_still_starts_a_keyframe
         s = tracker.commit(f, None, _off_estimate(tracker.estimate(f, None), 0.13, 0.09))
         kinds.append("held" if s.lost else ("keyframe" if s.new_keyframe is not None else "ok"))
     assert kinds == ["held", "held", "keyframe"]
+    # after lost frames the last pose is no prediction: a far poor fit there is taken
+    blind = RGBDFrame(10, 10 / 30, frames[10].rgb, np.zeros_like(frames[10].depth))
+    assert tracker.commit(blind, None, tracker.estimate(blind, None)).lost
+    s = tracker.commit(frames[11], None, _off_estimate(tracker.estimate(frames[11], None), 0.13, 0.09))
+    assert not s.lost
     # a checkpoint keeps the count of held frames
     t2 = Tracker(_cfg(poor_fit_frames=2), CAM)
     t2.load_state_dict(tracker.state_dict())
