@@ -284,6 +284,7 @@ class _CheckpointWriter(threading.Thread):
     def __init__(self, store: CheckpointStore, state: dict, timer: StageTimer):
         super().__init__(name="dynslam-checkpoint")
         self.store, self.state, self.timer = store, state, timer
+        self.frame = int(state.get("next_index", 0))  # the frame a resume from this checkpoint starts at
         self.error: BaseException | None = None
 
     def run(self) -> None:
@@ -328,6 +329,7 @@ class Pipeline:
         self._job_failed = False
         self._checkpoints = CheckpointStore(os.path.join(self.out, "checkpoint"))
         self._checkpoint_writer: _CheckpointWriter | None = None  # the checkpoint being written, if any
+        self._checkpointed = 0  # next_index of the last checkpoint on disk (where a resume starts)
         self._refine_cache = BoundedCache(6)  # keyframe id -> prepared images, for loop refinement
         self._handed, self._handed_rows = np.zeros((0, 4, 4)), {}  # poses last handed on (_changed_poses)
         self._gt = None
@@ -548,7 +550,10 @@ class Pipeline:
             try:
                 self._await_checkpoint()  # a scheduled one still being written: the run resumes from it
             finally:
-                write_marker(self.out, "interrupted", next_frame=self.next_index)
+                # next_frame = where a resume starts: the last checkpoint written, which is the frame
+                # in progress after a clean stop, an earlier one when the stop's own checkpoint was
+                # not written (a failed keyframe job, a second Ctrl-C, a full disk).
+                write_marker(self.out, "interrupted", next_frame=self._checkpointed)
 
     def _shutdown_keyframe_thread(self) -> None:
         if self._kf_executor is not None:
@@ -1126,6 +1131,7 @@ class Pipeline:
         if wait:
             writer.run()
             writer.result()
+            self._checkpointed = writer.frame
         else:
             writer.start()
             self._checkpoint_writer = writer
@@ -1136,6 +1142,7 @@ class Pipeline:
         if writer is not None:
             writer.join()
             writer.result()
+            self._checkpointed = writer.frame
 
     def _remove_checkpoint(self) -> None:
         self._await_checkpoint()
@@ -1169,7 +1176,7 @@ class Pipeline:
         if state["sequence"] != os.path.abspath(self.seq.folder):
             raise InputError(path, f"the checkpoint belongs to sequence {state['sequence']}")
         self._check_same_frames(state["records"], state["next_index"])
-        self.next_index = state["next_index"]
+        self.next_index = self._checkpointed = state["next_index"]
         self.reuse_count = state.get("reuse_count", 0)
         self.elapsed_s = state["elapsed_s"]
         self.records = unpack_records(state["records"])

@@ -661,6 +661,43 @@ def test_sigterm_stops_a_run_like_ctrl_c_and_it_resumes_to_the_same_trajectory(t
     np.testing.assert_allclose(b.poses, a.poses, atol=1e-9, rtol=0)
 
 
+
+def test_a_stop_whose_checkpoint_fails_names_the_last_checkpoint_written(tiny_room, tmp_path, monkeypatch):
+    """A full disk at the stop's own checkpoint: run.json's next_frame is where a resume starts (the
+    scheduled checkpoint of frame 10), not the frame in progress (13), so --resume --max-frames 11 is
+    not refused, and the resume reaches the uninterrupted result."""
+    import json
+    import signal
+
+    from conftest import signal_at_frame
+    from dynslam.cli import main
+    from dynslam.cli.run_cmd import _check_resume_frames
+    from dynslam.errors import ConfigError, OutputError
+    from dynslam.io.checkpoint import CheckpointStore
+
+    full, part = tmp_path / "full", tmp_path / "part"
+    assert main(["run", str(tiny_room), "--out", str(full), *RUN_FAST]) == 0
+    write = CheckpointStore.write
+
+    def full_disk_after_10(self, state):
+        if state["next_index"] > 10:
+            raise OutputError(f"{self.folder}: no space left on device")
+        return write(self, state)
+
+    monkeypatch.setattr(CheckpointStore, "write", full_disk_after_10)
+    with signal_at_frame(monkeypatch, 12, signal.SIGTERM):
+        assert main(["run", str(tiny_room), "--out", str(part), *RUN_FAST]) != 0
+    marker = json.load(open(part / "run.json"))
+    assert marker["status"] == "interrupted" and marker["next_frame"] == 10
+    monkeypatch.setattr(CheckpointStore, "write", write)
+    _check_resume_frames(str(part), 11)  # not refused: the resume starts at 10
+    with pytest.raises(ConfigError):
+        _check_resume_frames(str(part), 9)
+    assert main(["run", str(tiny_room), "--out", str(part), "--resume", *RUN_FAST]) == 0
+    a, b = read_trajectory(str(full / "trajectory.txt")), read_trajectory(str(part / "trajectory.txt"))
+    assert len(a) == len(b) == 24 and np.array_equal(a.timestamps, b.timestamps)
+    np.testing.assert_allclose(b.poses, a.poses, atol=1e-9, rtol=0)
+
 def test_report_says_why_there_is_no_ate(tiny_room, tmp_path):
     import json
     import shutil
