@@ -107,7 +107,9 @@ def associate_trajectories(gt: Trajectory, est: Trajectory, max_diff: float = DE
     return Association(i_gt, i_est, gt.subset(i_gt), est.subset(i_est))
 
 
-_TIME_UNITS = ((1e9, "nanoseconds", "1e9"), (1e6, "microseconds", "1e6"), (1e3, "milliseconds", "1e3"))
+# Finer units than seconds that timestamps come in (factor, name, the divisor as the user writes it);
+# dynslam.io.tum names them for list files too.
+TIME_UNITS = ((1e9, "nanoseconds", "1e9"), (1e6, "microseconds", "1e6"), (1e3, "milliseconds", "1e3"))
 
 
 def time_unit_hint(stamps_a, stamps_b, label_a: str, label_b: str) -> str:
@@ -115,7 +117,7 @@ def time_unit_hint(stamps_a, stamps_b, label_a: str, label_b: str) -> str:
     or ms, would span the same time as the other's (e.g. ROS stamps in ns); else ''."""
     a = (float(np.min(stamps_a)), float(np.max(stamps_a)))
     b = (float(np.min(stamps_b)), float(np.max(stamps_b)))
-    for factor, unit, text in _TIME_UNITS:
+    for factor, unit, text in TIME_UNITS:
         for (big, label), small in ((((b, label_b)), a), ((a, label_a), b)):
             lo, hi = big[0] / factor, big[1] / factor
             if max(lo, small[0]) <= min(hi, small[1]) + 1.0:

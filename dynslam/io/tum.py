@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dynslam.errors import BadFrameError, InputError
+from dynslam.evaluation.association import TIME_UNITS, time_unit_hint
 from dynslam.geometry import interpolate_poses, matrix_to_quat_xyzw, quat_xyzw_to_matrix
 from dynslam.io import png
 from dynslam.io.files import atomic_open, load_yaml
@@ -195,7 +196,6 @@ def _read_list(path: str) -> tuple[list[tuple[float, str]], list[int]]:
 # 1e11 s (the year 5138) they are another unit, e.g. ROS nanoseconds: a run would take every frame
 # interval as 10^3-10^9 s (the tracker's motion prior is per second) and track badly, exit 0.
 _SECONDS_LIMIT = 1e11
-_FINER_UNITS = ((1e9, "nanoseconds", "1e9"), (1e6, "microseconds", "1e6"), (1e3, "milliseconds", "1e3"))
 
 
 def _check_seconds(path: str, times: list[float], number: int) -> None:
@@ -207,10 +207,10 @@ def _check_seconds(path: str, times: list[float], number: int) -> None:
     steps = np.diff(np.asarray(times[:1000], dtype=np.float64))
     step = float(np.median(steps)) if steps.size else 0.0
     if step > 0:
-        factor, unit, text = min(_FINER_UNITS, key=lambda u: abs(math.log10(step / u[0] * 30)))
+        factor, unit, text = min(TIME_UNITS, key=lambda u: abs(math.log10(step / u[0] * 30)))
         why = f"its frames are {step:.3g} apart, so it looks like {unit}"
     else:
-        factor, unit, text = next((u for u in _FINER_UNITS[::-1] if abs(t) / u[0] < _SECONDS_LIMIT), _FINER_UNITS[0])
+        factor, unit, text = next((u for u in TIME_UNITS[::-1] if abs(t) / u[0] < _SECONDS_LIMIT), TIME_UNITS[0])
         why = f"it looks like {unit}"
     raise InputError(path, f"timestamp {t:.0f} is not in seconds: {why} (expected seconds: divide the timestamps "
                            f"by {text})", number)
@@ -896,8 +896,6 @@ def validate_sequence(seq: TumSequence | str, check_images: bool | str = "first"
         _, valid = seq.groundtruth_at(max_gap=max_gap)
         coverage = float(np.mean(valid)) if len(valid) else 0.0
         if coverage == 0.0:
-            from dynslam.evaluation.association import time_unit_hint
-
             hint = time_unit_hint(seq.timestamps, gt.timestamps, "rgb.txt", "groundtruth.txt") if len(seq) else ""
             warnings.append(f"{os.path.join(seq.folder, 'groundtruth.txt')}: no frame lies within the ground truth "
                             f"({gt.timestamps[0]:.6f}..{gt.timestamps[-1]:.6f}, gaps <= {max_gap} s){hint}")
