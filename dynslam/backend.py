@@ -985,16 +985,6 @@ def _loop_chi2_kernel(Minv, info, ri, rj, poses, todo, out):
 _LOOP_CHI2 = LazyKernel(_loop_chi2_kernel)
 
 
-def _inverse_batch(T: np.ndarray) -> np.ndarray:
-    """Inverses of (N, 4, 4) rigid transforms."""
-    out = np.zeros_like(T)
-    Rt = np.swapaxes(T[:, :3, :3], 1, 2)
-    out[:, :3, :3] = Rt
-    out[:, :3, 3] = -np.einsum("nij,nj->ni", Rt, T[:, :3, 3])
-    out[:, 3, 3] = 1.0
-    return out
-
-
 def _se3_log_batch(T: np.ndarray) -> np.ndarray:
     """(N, 6) twists (w, v) of (N, 4, 4) transforms: dynslam.geometry.se3_log for many at once.
 
