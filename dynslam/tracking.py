@@ -55,6 +55,11 @@ STATE_VERSION = 2  # 2: the keyframe images kept for reuse (keyframes.reuse)
 _MIN_DEPTH_SHARE = 0.1
 
 
+def _depth_share(frame: RGBDFrame) -> float:
+    """The share of the frame's pixels with a depth reading."""
+    return np.count_nonzero(frame.depth) / frame.depth.size
+
+
 @dataclass(frozen=True)
 class TrackStep:
     """What tracking one frame produced.
@@ -217,7 +222,7 @@ class Tracker:
         if self._current is None:
             # Keyframe 0 only on a frame that can be tracked against (as for a restart after
             # loss): a blind or depth-less first frame would make every later frame fail.
-            share = np.count_nonzero(frame.depth) / frame.depth.size
+            share = _depth_share(frame)
             if share < _MIN_DEPTH_SHARE:
                 return OdometryEstimate(np.eye(4), np.zeros((6, 6)), ok=False, converged=False,
                                         residual=float("inf"), valid_fraction=float(share),
@@ -331,7 +336,7 @@ class Tracker:
             limit = self.cfg.keyframes.reset_after_lost
             # Never restart on a frame that cannot be tracked against (blank or depth-less, as
             # when the sensor is covered): a keyframe there would make every later frame fail.
-            if limit and self._lost_count >= limit and np.count_nonzero(frame.depth) >= _MIN_DEPTH_SHARE * frame.depth.size:
+            if limit and self._lost_count >= limit and _depth_share(frame) >= _MIN_DEPTH_SHARE:
                 # Start over at the last known pose; the edge says only "somewhere near".
                 edge_T = self._T_kf_last.copy()
                 step = self._start_keyframe(
