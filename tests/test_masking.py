@@ -657,20 +657,23 @@ def _desk_spill_frames(box_texture, speed):
     return frames
 
 
+def _desk_spill_scores(frames, option: str, value: float) -> np.ndarray:
+    """Mean (recall, precision) over frames 8-15 of the motion masker with masking.<option> =
+    value, the spilled box masks given as the semantic masks."""
+    cfg = DynSlamConfig()
+    cfg.masking.mode = "motion"
+    setattr(cfg.masking, option, value)
+    out = run_masker(Masker(cfg, frames[0][3]), [f[:4] for f in frames], semantic=lambda i, f: frames[i][4])
+    return np.mean([recall_precision(out[i], frames[i][1]) for i in range(8, 16)], axis=0)
+
+
 def test_semantic_seed_leaves_out_still_pixels(box_texture):
     # The desk spill agrees in depth with every earlier view (it is static) and is coloured like
     # the room: it seeds nothing; the moving box stays whole, and so does a box standing still
     # (it agrees with every view too, but is coloured like the movers).
     for speed in (0.02, 0.0):  # measured precision 0.850 -> 0.964 moving, 0.778 -> 0.965 standing; recall 1.0
         frames = _desk_spill_frames(box_texture, speed)
-        results = {}
-        for still in (0.0, 1.0):
-            cfg = DynSlamConfig()
-            cfg.masking.mode = "motion"
-            cfg.masking.motion_semantic_still = still
-            out = run_masker(Masker(cfg, frames[0][3]), [f[:4] for f in frames], semantic=lambda i, f: frames[i][4])
-            results[still] = np.mean([recall_precision(out[i], frames[i][1]) for i in range(8, 16)], axis=0)
-        (r0, p0), (r1, p1) = results[0.0], results[1.0]
+        (r0, p0), (r1, p1) = (_desk_spill_scores(frames, "motion_semantic_still", still) for still in (0.0, 1.0))
         assert p1 > 0.95 and p1 - p0 > 0.1, (speed, p0, p1)
         assert r1 > 0.95 and r1 > r0 - 0.02, (speed, r0, r1)
 
@@ -680,14 +683,6 @@ def test_semantic_seed_leaves_out_static_coloured_pixels(box_texture):
     # is masked on every frame, so no earlier view ever verifies it static): the desk's colour is
     # the static scene's, so it seeds no moving region; the (reddish) box stays whole.
     frames = _desk_spill_frames(box_texture, 0.02)
-    results = {}
-    for gate in (0.0, 0.5):
-        cfg = DynSlamConfig()
-        cfg.masking.mode = "motion"
-        cfg.masking.motion_semantic_colour = gate
-        out = run_masker(Masker(cfg, frames[0][3]), [f[:4] for f in frames], semantic=lambda i, f: frames[i][4])
-        results[gate] = [recall_precision(out[i], frames[i][1]) for i in range(8, 16)]
-    r0, p0 = np.mean(results[0.0], axis=0)
-    r1, p1 = np.mean(results[0.5], axis=0)
+    (r0, p0), (r1, p1) = (_desk_spill_scores(frames, "motion_semantic_colour", gate) for gate in (0.0, 0.5))
     assert p0 < 0.87 and p1 > 0.95 and p1 - p0 > 0.1, (p0, p1)  # measured 0.850 -> 0.967
     assert r1 > 0.95 and r1 > r0 - 0.02, (r0, r1)
