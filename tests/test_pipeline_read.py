@@ -17,7 +17,18 @@ import pytest
 from dynslam.io import png
 from dynslam.io.tum import read_depth, read_rgb
 
-needs_deflate = pytest.mark.skipif(not png.available(), reason="the deflate package is not installed")
+
+@pytest.fixture
+def deflate_installed():
+    """The fast path needs the deflate package, a dependency of dynslam: without it these tests
+    skip with the reason, and fail under CI (where it must have been installed)."""
+    from conftest import fail_or_skip
+
+    if not png.available():
+        fail_or_skip("the deflate package is not installed (a dependency of dynslam: pip install -e .)")
+
+
+needs_deflate = pytest.mark.usefixtures("deflate_installed")
 
 RGB = cv2.IMREAD_COLOR_RGB | cv2.IMREAD_IGNORE_ORIENTATION
 
