@@ -169,6 +169,40 @@ def _return_free_memory() -> None:
         pass
 
 
+def process_clock() -> dict:
+    """The process so far, in seconds: its age (wall time since it started: the interpreter, the
+    imports, the command line; Linux /proc, else nan) and its CPU time (all threads), with the
+    perf_counter reading they belong to. ``process_phases`` turns a few of these into the
+    start-up / loop / finish split that timings.json reports."""
+    now, cpu = time.perf_counter(), time.process_time()
+    age = float("nan")
+    try:
+        with open("/proc/self/stat", encoding="ascii") as fh:
+            start_ticks = int(fh.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/uptime", encoding="ascii") as fh:
+            age = float(fh.read().split()[0]) - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        pass
+    return {"wall": now, "cpu": cpu, "age": age}
+
+
+def process_phases(marks: dict) -> dict:
+    """Seconds (wall, and CPU of the whole process) of each phase between consecutive ``marks``
+    (name -> process_clock(), in the order they were taken; the first one's age is the phase
+    before it: interpreter, imports and command line, to 10 ms)."""
+    names = list(marks)
+    out = {}
+    if names:
+        first = marks[names[0]]
+        out["before_" + names[0]] = {"wall_s": first["age"], "cpu_s": first["cpu"]}
+    for a, b in zip(names, names[1:]):
+        out[b] = {"wall_s": marks[b]["wall"] - marks[a]["wall"], "cpu_s": marks[b]["cpu"] - marks[a]["cpu"]}
+    if len(names) > 1:
+        out["total"] = {"wall_s": marks[names[-1]]["wall"] - first["wall"] + (first["age"] if np.isfinite(first["age"]) else 0.0),
+                        "cpu_s": marks[names[-1]]["cpu"]}
+    return out
+
+
 def thread_usage() -> dict:
     """Clocks of the calling thread, in seconds: wall (perf_counter), CPU (thread_time) and, on Linux,
     the time it was runnable but waited for a core (run queue, /proc/self/task/TID/schedstat).
@@ -337,6 +371,9 @@ class Pipeline:
         self.store_stats: dict = {}  # keyframe image stores at the end: name -> (memory, disk bytes, entries)
         self._smoothed = None  # (Trajectory, SmoothResult) once smoothing ran at the end (smoothing.enabled)
         self.thread_times: dict = {}  # thread -> usage_between over the loop (wall, cpu, runqueue, blocked s)
+        # process_clock() readings of this process's phases, in order (run_sequence adds the
+        # start-up's); timings.json "process" holds the split (process_phases).
+        self.process_marks: dict = {}
         configure_threads(cfg.run.threads)
         self._build_stages()
         self._ahead = _PrepareAhead(self.tracker, cfg, self.cam)
@@ -432,6 +469,7 @@ class Pipeline:
         write_text(os.path.join(self.out, "config.yaml"), dump_config(self.cfg))
         write_marker(self.out, "running", sequence=os.path.abspath(self.seq.folder), frames=n)
         bar = self._progress_bar(n)
+        self.process_marks["run"] = process_clock()
         start = time.perf_counter() - self.elapsed_s
         nice = self.cfg.run.worker_nice
         started = {"main": thread_usage()}  # each thread's clocks when it starts (see thread_usage)
@@ -480,6 +518,8 @@ class Pipeline:
                         self.records[-1].ms = frame_ms
                     self.next_index = index + 1
                     self.elapsed_s = time.perf_counter() - start
+                    if "first_frame" not in self.process_marks:
+                        self.process_marks["first_frame"] = process_clock()
                     if bar is not None:
                         bar.update(1)
                         bar.set_postfix_str(self._status_text(), refresh=False)
@@ -507,6 +547,7 @@ class Pipeline:
         self.thread_times["process"] = {"wall_s": time.perf_counter() - started["main"]["wall"],
                                         "cpu_s": time.process_time() - process_start}
         self.elapsed_s = time.perf_counter() - start
+        self.process_marks["loop"] = process_clock()
         try:
             summary = self._finish(n)
         except BaseException:
@@ -732,8 +773,11 @@ class Pipeline:
         kf = step.new_keyframe
         poses = {kf.id: kf.T_world_cam}
         if self.graph is not None:
+            edge = step.edge
+            if step.edge_ref is not None:  # keyframes.symmetric_edges: the edge aligned both ways
+                with _Clock(self.timer, "local_constraints"):
+                    edge = self.tracker.symmetric_edge(step)
             with _Clock(self.timer, "backend"):
-                edge = step.edge
                 if edge is None:
                     self.graph.add_keyframe(kf.id, kf.T_world_cam)
                 else:
@@ -999,10 +1043,9 @@ class Pipeline:
         self._write_trajectory_files()
         write_json(os.path.join(self.out, "loops.json"), self.loop_log)
         processed = sum(1 for r in self.records if r.keyframe_id >= 0)
-        timings = {"stages": self.timer.summary(), "frames": len(self.records), "processed_frames": processed,
+        timings = {"stages": None, "frames": len(self.records), "processed_frames": processed,
                    "wall_s": self.elapsed_s, "fps": len(self.records) / max(self.elapsed_s, 1e-9),
                    "threads": self.thread_times}
-        write_json(os.path.join(self.out, "timings.json"), timings)
         summary = {
             "frames": len(self.records), "processed": processed,
             "skipped": sum(1 for r in self.records if r.status == "skipped"),
@@ -1021,7 +1064,14 @@ class Pipeline:
             summary["map"] = self.map.stats()
         from dynslam.report import write_report
 
-        write_report(self, summary, metrics)
+        with _Clock(self.timer, "report"):
+            write_report(self, summary, metrics)
+        # Last, so that it holds the whole finish: the stages, and the process's phases (start-up,
+        # first frame, loop, finish; "before_run_sequence" = interpreter, imports, command line).
+        self.process_marks["finish"] = process_clock()
+        timings["stages"] = self.timer.summary()
+        timings["process"] = process_phases(self.process_marks)
+        write_json(os.path.join(self.out, "timings.json"), timings)
         self._remove_checkpoint()
         return summary
 
@@ -1229,13 +1279,17 @@ def run_sequence(sequence_path: str, out_dir: str, cfg: DynSlamConfig, max_frame
     from dynslam.io.run_folder import prepare_run_folder, release_run_folder
     from dynslam.io.tum import validate_sequence
 
+    marks = {"run_sequence": process_clock()}
     seq = open_sequence(sequence_path, cfg)
     # Fail in a second, not after an hour: list files, files present, first frame's sizes, ground truth.
     check = validate_sequence(seq, check_images="first", on_bad_frame=cfg.input.on_bad_frame,
                               depth_range=(cfg.input.min_depth, cfg.input.max_depth))
     # The stages are built (detector model, ground truth they need) before the folder is touched,
     # so that --overwrite never deletes an earlier run for a run that cannot start.
+    marks["validate"] = process_clock()
     pipeline = Pipeline(cfg, seq, out_dir, save_masks=save_masks, progress=progress)
+    marks["build_stages"] = process_clock()
+    pipeline.process_marks = marks
     prepare_run_folder(out_dir, overwrite=overwrite, resume=resume, input_folder=seq.folder)  # locks it
     try:
         return _run_prepared(pipeline, check, resume, max_frames)

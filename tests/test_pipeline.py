@@ -67,6 +67,15 @@ def test_groundtruth_poses_give_zero_ate_and_valid_outputs(room, tmp_path):
         assert in_stages <= t["cpu_s"] + 1e-3 and t["cpu_s"] <= t["wall_s"] + 1e-3
         assert t["blocked_s"] >= -1e-3 and (np.isnan(t["runqueue_s"]) or t["runqueue_s"] >= 0.0)
     assert threads["process"]["cpu_s"] >= sum(threads[n]["cpu_s"] for n in ("main", "reader", "keyframes")) - 1e-3
+    # The process's phases, in order; the loop's equals the run's own loop clock; the total is
+    # the phases' sum plus what came before run_sequence (this test process's age: not checked).
+    phases = timings["process"]
+    names = ["before_run_sequence", "validate", "build_stages", "run", "first_frame", "loop", "finish", "total"]
+    assert list(phases) == names
+    assert all(phases[n]["wall_s"] >= 0.0 and phases[n]["cpu_s"] >= 0.0 for n in names[1:-1])
+    assert phases["first_frame"]["wall_s"] + phases["loop"]["wall_s"] == pytest.approx(timings["wall_s"], abs=0.05)
+    assert phases["total"]["wall_s"] == pytest.approx(sum(phases[n]["wall_s"] for n in names[:-1]), rel=1e-6)
+    assert "report" in st and st["report"]["count"] == 1
     assert len(os.listdir(os.path.join(out, "masks"))) == 48
     import open3d as o3d
 

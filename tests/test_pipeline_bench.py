@@ -70,3 +70,26 @@ def test_steady_fps_leaves_out_the_first_frames_and_the_finish():
     frame_ms[30:] = 50.0  # 10 frames at 40 ms, 71 at 50 ms after the skip
     assert bp.steady_fps({"frame_ms": frame_ms}, skip=20) == pytest.approx(1000.0 * 80 / (9 * 40 + 71 * 50))
     assert np.isnan(bp.steady_fps({"frame_ms": np.full(10, 40.0)}, skip=20))
+
+
+def test_process_phases_and_their_table():
+    """timings.json "process": each phase is the difference of consecutive process clocks; the
+    first one's age is the phase before it; the benchmark's table adds the exit (wall - phases)."""
+    from dynslam.pipeline import process_phases
+
+    clock = lambda wall, cpu, age=float("nan"): {"wall": wall, "cpu": cpu, "age": age}  # noqa: E731
+    marks = {"run_sequence": clock(100.0, 0.4, age=0.5), "validate": clock(100.3, 0.6), "build_stages": clock(101.0, 1.2),
+             "run": clock(101.1, 1.25), "first_frame": clock(101.3, 1.4), "loop": clock(108.3, 13.4),
+             "finish": clock(109.3, 14.4)}
+    ph = process_phases(marks)
+    assert ph["before_run_sequence"] == {"wall_s": 0.5, "cpu_s": 0.4}
+    assert ph["validate"]["wall_s"] == pytest.approx(0.3) and ph["build_stages"]["cpu_s"] == pytest.approx(0.6)
+    assert ph["loop"]["wall_s"] == pytest.approx(7.0) and ph["finish"]["cpu_s"] == pytest.approx(1.0)
+    assert ph["total"]["wall_s"] == pytest.approx(9.8) and ph["total"]["cpu_s"] == pytest.approx(14.4)
+    bp = _bench_pipeline()
+    run = {"frames": 240, "wall_s": 10.3, "cpu_s": 14.9, "max_rss_bytes": 9e8, "process": ph, "load": (1.0, 1.2),
+           "stages": {"mapping_finalize": {"mean_ms": 900.0, "count": 1}, "report": {"mean_ms": 300.0, "count": 1}}}
+    text = "\n".join(bp.process_markdown(1, run, steady=33.0))
+    assert "**end to end 23.30 frames/s**" in text and "| loop | the other frames | 7.000 | 12.000 |" in text
+    assert "| exit |" in text and "| 0.500 | 0.500 |" in text  # 10.3 - 9.8 s wall, 14.9 - 14.4 s CPU
+    assert "mapping_finalize 0.900, report 0.300" in text

@@ -8,6 +8,10 @@ For each seed: `synth people` (2 walking people) into a copy of freiburg1_rpy (g
   2. the peer: Open3D's tensor RGB-D odometry + VoxelBlockGrid TSDF fusion of every frame
      (tools/baseline_open3d.py, frame to frame, point-to-plane, unmasked; and with the true masks as
      a reference).
+  3. (unless --no-process) `python -m dynslam run` on the same frames in a process of its own, as a
+     user runs it: the whole process's wall time (interpreter, imports, models, the frames, the
+     finish, the exit) gives the process-level "end to end" frames/s, split into its phases by the
+     run's timings.json "process" (dynslam.pipeline.process_phases) and the process's CPU (rusage).
 It prints markdown tables: frames/s (wall), CPU ms per frame (the whole process, and dynslam's main
 thread vs its reader/detector thread), ATE, the ratios to Open3D, the load average during each
 run (the machine is shared: wall-clock figures are pessimistic), and dynslam's per-stage
@@ -52,7 +56,15 @@ KEYFRAME_STAGES = ("backend", "loops", "mapping", "relocalise", "local_constrain
 # Main thread: inside frame_total, then the loop's own steps outside it.
 MAIN_FRAME_STAGES = ("odometry", "motion_check", "odometry_refine", "mask_combine", "commit", "keyframe_wait")
 MAIN_LOOP_STAGES = ("frame_total", "read_wait", "checkpoint")
-FINISH_STAGES = ("backend_finish", "mapping_finalize", "smoothing")
+FINISH_STAGES = ("loops_finish", "backend_finish", "mapping_finalize", "smoothing", "report")
+# The phases of a `dynslam run` process (timings.json "process", in order), and what each holds.
+PROCESS_PHASES = (("before_run_sequence", "interpreter, imports, command line, config"),
+                  ("validate", "sequence opened and checked (first frame decoded)"),
+                  ("build_stages", "stages built: models, Open3D, gtsam"),
+                  ("run", "run folder prepared"),
+                  ("first_frame", "threads started, first frame read, detected, tracked"),
+                  ("loop", "the other frames"),
+                  ("finish", "loops, back end, map, smoother, outputs, report"))
 
 
 def stage_shares(stages: dict, frames: int) -> list[tuple[str, float, float, int, float, float]]:
@@ -155,6 +167,58 @@ def run_dynslam(seq: str, out_dir: str, cfg, max_frames: int | None) -> dict:
     return run_measured(seq, out_dir, cfg, max_frames=max_frames, sample_s=0.5)
 
 
+def run_process(seq: str, out_dir: str, config: str | None, overrides: list[str], max_frames: int | None) -> dict:
+    """`python -m dynslam run SEQ --out OUT ...` in a process of its own, as a user runs it: wall time
+    from the start to the exit, the process's CPU (user + system, all threads), its peak RSS, and
+    the run's timings.json (its "process" phases and stages)."""
+    import json
+    import subprocess
+
+    cmd = [sys.executable, "-m", "dynslam", "run", seq, "--out", out_dir, "--overwrite", "--quiet"]
+    if config:
+        cmd += ["--config", config]
+    for o in overrides:
+        cmd += ["--set", o]
+    if max_frames is not None:
+        cmd += ["--max-frames", str(max_frames)]
+    load0 = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    err = proc.stderr.read().decode(errors="replace")
+    proc.stderr.close()
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: {err.strip()[-500:]}")
+    with open(os.path.join(out_dir, "timings.json"), encoding="utf-8") as fh:
+        timings = json.load(fh)
+    return {"wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime, "max_rss_bytes": usage.ru_maxrss * 1024,
+            "frames": timings["frames"], "process": timings.get("process", {}), "stages": timings["stages"],
+            "load": (load0, os.getloadavg()[0]), "command": cmd}
+
+
+def process_markdown(seed: int, r: dict, steady: float) -> list[str]:
+    """The process run of one seed: end-to-end frames/s and where its wall time went."""
+    n, ph = r["frames"], r["process"]
+    total = ph.get("total", {}).get("wall_s", float("nan"))
+    out = ["", f"dynslam as a process, seed {seed} (`python -m dynslam run`, {n} frames, load {r['load'][0]:.1f}-"
+               f"{r['load'][1]:.1f}): **end to end {n / r['wall_s']:.2f} frames/s** ({r['wall_s']:.2f} s wall, "
+               f"{r['cpu_s']:.2f} s CPU, peak RSS {r['max_rss_bytes'] / 1e9:.2f} GB); the in-process run's steady "
+               f"state {steady:.2f} frames/s:", "",
+           "| phase | what | wall s | CPU s (process) |", "|---|---|---:|---:|"]
+    for name, what in PROCESS_PHASES:
+        p = ph.get(name)
+        if p is not None:
+            out.append(f"| {name} | {what} | {p['wall_s']:.3f} | {p['cpu_s']:.3f} |")
+    out.append(f"| exit | after the run: summary, interpreter shutdown (wall - phases) | {r['wall_s'] - total:.3f} | "
+               f"{r['cpu_s'] - ph.get('total', {}).get('cpu_s', float('nan')):.3f} |")
+    st = r["stages"]
+    parts = ", ".join(f"{k} {st[k]['mean_ms'] * st[k]['count'] / 1000.0:.3f}" for k in FINISH_STAGES if k in st)
+    out += ["", f"Finish stages (wall s): {parts}."]
+    return out
+
+
 def run_peer(seq: str, max_frames: int | None, masks: str, method: str = "point2plane") -> dict:
     from baseline_open3d import run_open3d_baseline
 
@@ -192,6 +256,8 @@ def _parse(argv):
                    help="dynslam config (default configs/semantic.yaml; its model path is made absolute)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra config override")
     p.add_argument("--no-peer", action="store_true", help="skip the Open3D runs")
+    p.add_argument("--no-process", action="store_true",
+                   help="skip the `python -m dynslam run` process run (the process-level end-to-end figure)")
     p.add_argument("--peer-method", choices=("point2plane", "hybrid", "intensity"), default="point2plane",
                    help="Open3D odometry method of the peer (default point2plane, its best on fr1_rpy)")
     return p.parse_args(argv)
@@ -216,6 +282,10 @@ def main(argv=None) -> int:
             seq = make_people(src, os.path.join(args.work, f"people{args.people}_s{seed}"), seed, args.people,
                               cutouts)
             d = run_dynslam(seq, os.path.join(args.work, f"run_s{seed}"), cfg, args.max_frames)
+            if not args.no_process:
+                d["process_run"] = run_process(seq, os.path.join(args.work, f"process_s{seed}"),
+                                               args.config if os.path.isfile(args.config) else None, overrides,
+                                               args.max_frames)
             peers = {} if args.no_peer else {m: run_peer(seq, args.max_frames, m, args.peer_method)
                                              for m in ("none", "truth")}
             rows.append((seed, d, peers))
@@ -240,7 +310,7 @@ def steady_fps(d: dict, skip: int = 20) -> float:
 
 
 def markdown_tables(rows, stage_tables, peer_method: str = "point2plane") -> str:
-    out = ["| seed | system | frames | frames/s (wall) | steady / end-to-end frames/s | CPU ms/frame | "
+    out = ["| seed | system | frames | frames/s (wall) | steady / end-to-end frames/s (in process; as a process) | CPU ms/frame | "
            "main / other threads CPU ms | CPU-bound frames/s (est.) | ATE rmse (m) | load avg (1 min) |",
            "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     ratios = []
@@ -252,8 +322,10 @@ def markdown_tables(rows, stage_tables, peer_method: str = "point2plane") -> str
         fps = n / d["wall_s"]
         load = d["samples"][:, 3]
         steady, e2e = steady_fps(d), n / (d["wall_s"] + d.get("startup_s", 0.0))
+        pr = d.get("process_run")
+        e2e_process = f"; **{pr['frames'] / pr['wall_s']:.2f}**" if pr else ""
         out.append(f"| {seed} | dynslam (semantic+motion, detector every frame) | {n} | {fps:.2f} | "
-                   f"{steady:.2f} / {e2e:.2f} | {d['cpu_ms_per_frame']:.0f} | {main_cpu:.0f} / {other:.0f} | {1000.0 / max(main_cpu, other):.1f} | "
+                   f"{steady:.2f} / {e2e:.2f}{e2e_process} | {d['cpu_ms_per_frame']:.0f} | {main_cpu:.0f} / {other:.0f} | {1000.0 / max(main_cpu, other):.1f} | "
                    f"{s.get('ate_rmse', float('nan')):.4f} | {load.mean():.1f} |")
         for masks, p in peers.items():
             pf = p["frames"] / p["wall_s"]
@@ -270,6 +342,8 @@ def markdown_tables(rows, stage_tables, peer_method: str = "point2plane") -> str
         out += [f"| {a} | {b:.2f} | {c:.2f} | {e:.2f} |" for a, b, c, e in ratios]
     for seed, d in stage_tables:
         n = d["summary"]["frames"]
+        if "process_run" in d:
+            out += process_markdown(seed, d["process_run"], steady_fps(d))
         out += ["", f"dynslam stages, seed {seed} ({n} frames, {d['summary']['keyframes']} keyframes, "
                     f"{d['summary']['loops']} loops; read, detect+semantic_mask and prepare_ahead run in the reader "
                     "thread, and "
