@@ -542,3 +542,24 @@ def test_revisits_reuse_keyframes_and_resume_exactly(pingpong_room, tmp_path, mo
     np.testing.assert_array_equal(b.poses, a.poses)
     assert open(os.path.join(full, "keyframes.txt")).read() == open(os.path.join(part, "keyframes.txt")).read()
     assert json.load(open(os.path.join(part, "loops.json")))["reuse"] == reuse
+
+
+def test_cli_ends_at_once_with_its_output_flushed(capsys):
+    """The `dynslam` process ends without the interpreter's teardown (dynslam.cli._exit_at_once):
+    piped stdout is flushed first, so it is the same as the in-process command's, with its exit
+    status; an atexit handler still runs."""
+    from dynslam.cli import main
+
+    assert main(["config"]) == 0
+    expected = capsys.readouterr().out
+    code = ("import atexit, sys\n"
+            "atexit.register(lambda: sys.stderr.write('atexit ran\\n'))\n"
+            "from dynslam.cli import main\n"
+            "sys.argv = ['dynslam', 'config']\n"
+            "sys.exit(main())\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and p.stdout == expected and len(expected) > 1000
+    assert p.stderr == "atexit ran\n"
+    p = subprocess.run([sys.executable, "-m", "dynslam", "eval", "ate", "/nonexistent/gt.txt", "/nonexistent/est.txt"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1 and p.stderr.startswith("dynslam: error:")

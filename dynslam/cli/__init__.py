@@ -95,7 +95,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     with _Terminate() as terminate:
         try:
-            return int(args.func(args) or 0)
+            code = int(args.func(args) or 0)
+            if argv is None:  # the process's own command line (the `dynslam` script, python -m dynslam)
+                _exit_at_once(code)
+            return code
         except DynSlamError as exc:
             print(f"dynslam: error: {exc}", file=sys.stderr)
             return 1
@@ -112,6 +115,29 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"dynslam: error: cannot write the output ({exc.strerror})", file=sys.stderr)
                 return 1
             raise
+
+
+def _exit_at_once(code: int) -> None:
+    """End the process now that the command is done, without the interpreter's teardown.
+
+    Tearing down the modules a run imported (Open3D, numba, gtsam, onnxruntime, matplotlib) took
+    0.3-0.8 s of CPU after every `dynslam run`, for nothing: the outputs are written and closed
+    (atomically renamed) by then. stdout and stderr are flushed and the atexit handlers run
+    (logging, the spill stores' temporary folders), as at a normal exit. Only when the command
+    left no other thread running (a normal exit would wait for it); otherwise, or when
+    flushing fails, the usual exit follows."""
+    import atexit
+    import threading
+
+    if threading.active_count() > 1:
+        return
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (OSError, ValueError):
+        return  # let the usual exit report or ignore it as it does
+    atexit._run_exitfuncs()
+    os._exit(code)
 
 
 # Errors of print() itself (stdout on a full disk, a vanished terminal), as opposed to a file's.
