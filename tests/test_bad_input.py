@@ -969,3 +969,84 @@ def test_list_timestamps_in_another_unit_than_seconds(tmp_path, factor, unit, na
     check_message(err.value, path, f"timestamp {first} is not in seconds: its frames are ",
                   f" apart, so it looks like {unit} (expected seconds: divide the timestamps by "
                   f"1e{int(np.log10(factor))})", line=line)
+
+
+# ---- audit 9: associations.txt against its lists, the camera guessed, broken links, eval coverage ---------
+
+def test_associations_that_give_a_frame_another_timestamp_than_rgb_txt_are_refused(tmp_path):
+    from dynslam.io.tum import write_associations
+
+    folder, rgb, depth = make_sequence(tmp_path / "seq", n=4, size=(H, W), with_files=False)
+    # A stale associations.txt (made for other lists): the same files, stamps 100 s later. Used as it
+    # was, every frame and the trajectory carried its times, no frame matched the ground truth, exit 0.
+    write_associations(str(folder / "associations.txt"),
+                       [(a[0] + 100, a[1], b[0] + 100, b[1]) for a, b in zip(rgb, depth)])
+    with pytest.raises(InputError) as err:
+        TumSequence(str(folder))
+    check_message(err.value, folder / "associations.txt", f"gives {rgb[0][1]} the timestamp 1100.000000",
+                  "rgb.txt line 3 gives it 1000.000000", "expected the same timestamps", "delete it", line=1)
+
+
+def test_associations_that_leave_out_frames_or_pair_far_apart_are_warned_about(tmp_path):
+    from dynslam.io.tum import write_associations
+
+    folder, rgb, depth = make_sequence(tmp_path / "seq", n=6, size=(H, W))
+    # Colour k with depth k+1 (33 ms later: another tolerance, or shifted by a line), for 3 of 6 frames.
+    write_associations(str(folder / "associations.txt"), [(rgb[k][0], rgb[k][1], depth[k + 1][0], depth[k + 1][1])
+                                                          for k in range(3)])
+    seq = TumSequence(str(folder))
+    assert len(seq) == 3
+    check = validate_sequence(seq, check_images=False)
+    path = folder / "associations.txt"
+    assert check.warnings[0] == (f"{path}: pairs 3 of the 6 colour images of rgb.txt (3 not used: associations.txt "
+                                 "is used as it is)")
+    assert check.warnings[1].startswith(f"{path}: 3 of 3 rows pair colour and depth more than input.max_difference "
+                                        "(0.02 s) apart (largest 0.037 s, line ")
+    assert check.warnings[1].endswith("; expected pairs as TUM's associate.py makes them)") and len(check.warnings) == 2
+    # The lists' own association (and a matching associations.txt) says nothing.
+    write_associations(str(path), [(a[0], a[1], b[0], b[1]) for a, b in zip(rgb, depth)])
+    assert validate_sequence(str(folder), check_images=False).warnings == ()
+
+
+def test_a_folder_name_without_a_camera_is_warned_about_and_a_link_uses_its_targets_name(tmp_path):
+    from dynslam.io.tum import INTRINSICS_PRESETS
+
+    folder, _, _ = make_sequence(tmp_path / "rgbd_dataset_freiburg2_xyz", n=2, size=(480, 640))
+    os.unlink(folder / "camera.yaml")
+    link = tmp_path / "mydata"
+    os.symlink(folder, link)
+    seq = TumSequence(str(link))  # was the ROS default: the link's name names no camera
+    assert seq.intrinsics == INTRINSICS_PRESETS["freiburg2"]
+    assert seq.intrinsics_source == ("preset freiburg2 (from the folder name 'rgbd_dataset_freiburg2_xyz', the "
+                                     "target of the link 'mydata')")
+    assert validate_sequence(seq, check_images=False).warnings == ()
+    plain = tmp_path / "recording_7"
+    os.rename(folder, plain)
+    seq = TumSequence(str(plain))
+    assert seq.intrinsics == INTRINSICS_PRESETS["ros_default"]
+    (warning,) = validate_sequence(seq, check_images=False).warnings
+    assert warning.startswith(f"{plain}: no camera.yaml and the folder name names no camera")
+    assert "using the ROS default intrinsics" in warning and "--set input.camera=PRESET" in warning
+    # Chosen on purpose: no warning.
+    assert validate_sequence(TumSequence(str(plain), intrinsics="ros_default"), check_images=False).warnings == ()
+
+
+@pytest.mark.parametrize("kind", ["dangling", "loop"])
+def test_an_output_path_that_is_a_broken_link_is_named_as_such(tmp_path, kind):
+    from dynslam.errors import OutputError
+    from dynslam.evaluation.comparison import write_comparison
+    from dynslam.io.run_folder import prepare_run_folder
+    from dynslam.synth.writer import prepare_output
+
+    out = tmp_path / "out"
+    if kind == "dangling":
+        os.symlink(tmp_path / "gone" / "x", out)  # was: 'output folder is not writable (File exists)'
+        words = ("is a symbolic link to", "which does not exist", "create the link's target first")
+    else:
+        os.symlink(out, out)
+        words = ("is a symbolic link that loops",)
+    for make in (prepare_run_folder, prepare_output, lambda p: write_comparison(p, None, [])):
+        with pytest.raises(OutputError) as err:
+            make(str(out))
+        check_message(err.value, out, *words)
+    assert os.path.islink(out) and not os.path.exists(tmp_path / "gone")

@@ -190,6 +190,9 @@ def write_comparison(out_dir, gt: Trajectory, rows: Sequence[ComparisonRow], *, 
     from dynslam.evaluation.plots import plot_errors, plot_trajectories, plot_xyz
 
     out_dir = os.fspath(out_dir)
+    from dynslam.io.files import check_not_broken_link
+
+    check_not_broken_link(out_dir)
     paths = {role: os.path.join(out_dir, name) for role, name in OUTPUT_FILES.items()}
     write_text(paths["markdown"], format_markdown(rows, gt_name or gt.name, max_diff, failures))
     write_text(paths["csv"], format_csv(rows, failures))

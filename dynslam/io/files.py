@@ -70,6 +70,23 @@ def atomic_open(path, mode: str = "w", encoding: str | None = "utf-8"):
         raise
 
 
+def check_not_broken_link(path, what: str = "an output folder") -> None:
+    """Raise OutputError naming ``path`` when it is a symbolic link that leads nowhere (its target
+    is missing, or links loop): creating it would fail with a misleading 'File exists'."""
+    path = os.fspath(path)
+    if not os.path.islink(path):
+        return
+    try:
+        os.stat(path)
+    except FileNotFoundError:
+        raise OutputError(f"{path}: is a symbolic link to {os.readlink(path)!r}, which does not exist (expected "
+                          f"{what}: create the link's target first, or choose another path)") from None
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise OutputError(f"{path}: is a symbolic link that loops (expected {what})") from None
+        raise OutputError(f"{path}: cannot be reached ({exc.strerror}; expected {what})") from None
+
+
 def write_text(path, text: str) -> None:
     with atomic_open(path, "w") as fh:
         fh.write(text)

@@ -15,7 +15,7 @@ import time
 
 from dynslam import __version__
 from dynslam.errors import OutputError
-from dynslam.io.files import write_json
+from dynslam.io.files import check_not_broken_link, write_json
 
 MARKER = "run.json"
 
@@ -54,6 +54,7 @@ def prepare_run_folder(path: str, overwrite: bool = False, resume: bool = False,
       releases the lock with release_run_folder when its run ends.
     """
     path = os.path.abspath(path)
+    check_not_broken_link(path)
     if os.path.exists(path) and not os.path.isdir(path):
         raise OutputError(f"{path}: exists and is not a folder (expected an output folder)")
     if input_folder is not None and os.path.isdir(path) and os.path.samefile(path, input_folder):

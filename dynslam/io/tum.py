@@ -46,14 +46,30 @@ def intrinsics_for_sequence(folder: str) -> tuple[CameraIntrinsics, str]:
     cam_yaml = os.path.join(folder, "camera.yaml")
     if os.path.isfile(cam_yaml):
         return read_camera_yaml(cam_yaml), cam_yaml
-    name = os.path.basename(os.path.abspath(folder)).lower()
+    given = os.path.basename(os.path.abspath(folder))
+    # A symbolic link ('data/seq' -> '.../rgbd_dataset_freiburg1_rpy') keeps the camera's name in
+    # its target: try that when the name given names no camera.
+    real = os.path.basename(os.path.realpath(folder))
+    for name in dict.fromkeys((given, real)):
+        key = _preset_from_name(name.lower())
+        if key is not None:
+            via = f" {name!r}, the target of the link {given!r}" if name != given else ""
+            return INTRINSICS_PRESETS[key], f"preset {key} (from the folder name{via})"
+    return INTRINSICS_PRESETS["ros_default"], ROS_DEFAULT_GUESS
+
+
+# The source text of a calibration guessed for want of anything better (validate_sequence warns).
+ROS_DEFAULT_GUESS = "preset ros_default (folder name names no camera)"
+
+
+def _preset_from_name(name: str) -> str | None:
     for key in ("freiburg1", "freiburg2", "freiburg3"):
         short = "fr" + key[-1]
         if key in name or f"{short}_" in name or name.startswith(short):
-            return INTRINSICS_PRESETS[key], f"preset {key} (from the folder name)"
+            return key
     if "bonn" in name or name.startswith("rgbd_bonn"):
-        return INTRINSICS_PRESETS["bonn"], "preset bonn (from the folder name)"
-    return INTRINSICS_PRESETS["ros_default"], "preset ros_default (folder name names no camera)"
+        return "bonn"
+    return None
 
 
 def read_camera_yaml(path: str) -> CameraIntrinsics:
@@ -623,6 +639,7 @@ class TumSequence:
         self.intrinsics: CameraIntrinsics = cam
         self.max_difference = max_difference
         self.unpaired_rgb = 0  # colour images of rgb.txt that no depth image pairs with (set by _associate)
+        self.association_notes: list[str] = []  # associations.txt against rgb.txt / depth.txt (warnings)
         self.records: list[FrameRecord] = self._associate(max_difference, offset, use_associations)
         self._groundtruth: Trajectory | None | bool = False  # False = not read yet
 
@@ -630,6 +647,7 @@ class TumSequence:
         assoc_path = os.path.join(self.folder, "associations.txt")
         if use_associations and os.path.isfile(assoc_path):
             rows, numbers = _read_associations(assoc_path)
+            self._check_associations(assoc_path, rows, numbers, max_difference)
             return [FrameRecord(i, r[0], r[1], r[2], r[3], f"associations.txt line {n}", f"associations.txt line {n}")
                     for i, (r, n) in enumerate(zip(rows, numbers))]
         rgb_path, depth_path = os.path.join(self.folder, "rgb.txt"), os.path.join(self.folder, "depth.txt")
@@ -649,6 +667,47 @@ class TumSequence:
         return [FrameRecord(k, rgb[i][0], rgb[i][1], depth[j][0], depth[j][1],
                             f"rgb.txt line {rgb_lines[i]}", f"depth.txt line {depth_lines[j]}")
                 for k, (i, j) in enumerate(pairs)]
+
+    def _check_associations(self, path: str, rows, numbers, max_difference: float) -> None:
+        """associations.txt against the rgb.txt / depth.txt beside it, when they are there.
+
+        A file given another timestamp than its list gives it is an error: the frames' times (the
+        trajectory's, matched against the ground truth) would silently be those of other lists (a
+        stale file made before the lists were edited, or for another recording). Colour images
+        that no row uses, and rows whose colour and depth are further apart than
+        input.max_difference, are warnings (association_notes).
+        """
+        for column, list_name in ((0, "rgb.txt"), (2, "depth.txt")):
+            list_path = os.path.join(self.folder, list_name)
+            if not os.path.isfile(list_path):
+                continue
+            try:
+                entries, list_numbers = _read_list(list_path)
+            except InputError:
+                continue  # the run uses associations.txt; a broken list beside it is not read
+            listed = {name: (t, n) for (t, name), n in zip(entries, list_numbers)}
+            for row, number in zip(rows, numbers):
+                t, name = row[column], row[column + 1]
+                if name in listed and abs(listed[name][0] - t) > 1e-5:
+                    t_list, n_list = listed[name]
+                    raise InputError(path, f"gives {name} the timestamp {t:.6f}, but {list_name} line {n_list} "
+                                           f"gives it {t_list:.6f} (expected the same timestamps: associations.txt "
+                                           "was made for other lists; make it again from rgb.txt and depth.txt, "
+                                           "e.g. with TUM's associate.py, or delete it)", number)
+            if column == 0:
+                used = {row[1] for row in rows}
+                unused = sum(1 for _, name in entries if name not in used)
+                if unused:
+                    self.association_notes.append(
+                        f"{path}: pairs {len(entries) - unused} of the {len(entries)} colour images of rgb.txt "
+                        f"({unused} not used: associations.txt is used as it is)")
+        gaps = [(abs(r[2] - r[0]), n) for r, n in zip(rows, numbers) if abs(r[2] - r[0]) > max_difference]
+        if gaps:
+            worst, line = max(gaps)
+            self.association_notes.append(
+                f"{path}: {len(gaps)} of {len(rows)} rows pair colour and depth more than input.max_difference "
+                f"({max_difference} s) apart (largest {worst:.3f} s, line {line}; expected pairs as TUM's "
+                "associate.py makes them)")
 
     def __len__(self) -> int:
         return len(self.records)
@@ -886,6 +945,12 @@ def validate_sequence(seq: TumSequence | str, check_images: bool | str = "first"
 
     # 3. Ground truth parses and overlaps the frames.
     warnings = []
+    if seq.intrinsics_source == ROS_DEFAULT_GUESS:
+        # A renamed TUM folder would run on the wrong calibration, and nothing else would say so.
+        warnings.append(f"{seq.folder}: no camera.yaml and the folder name names no camera (TUM freiburg1/2/3, "
+                        "Bonn): using the ROS default intrinsics 525/525/319.5/239.5 (expected a camera.yaml "
+                        "or --set input.camera=PRESET when that is not the camera)")
+    warnings.extend(seq.association_notes)
     if seq.unpaired_rgb:
         n_rgb = len(seq) + seq.unpaired_rgb
         warnings.append(f"{os.path.join(seq.folder, 'rgb.txt')}: {seq.unpaired_rgb} of {n_rgb} colour images have "

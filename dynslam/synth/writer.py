@@ -12,7 +12,7 @@ import os
 import numpy as np
 
 from dynslam.errors import OutputError
-from dynslam.io.files import write_png
+from dynslam.io.files import check_not_broken_link, write_png
 from dynslam.io.tum import write_associations, write_camera_yaml, write_file_list, write_trajectory
 from dynslam.types import CameraIntrinsics, Trajectory
 
@@ -23,6 +23,7 @@ def prepare_output(out_dir, overwrite: bool = False, source: str | None = None) 
     ``source``: the folder the sequence is made from, which is never the output (overwrite
     would replace its frames with the edited ones)."""
     out_dir = os.fspath(out_dir)
+    check_not_broken_link(out_dir, "a new output folder")
     if os.path.exists(out_dir):
         if not os.path.isdir(out_dir):
             raise OutputError(f"{out_dir}: exists and is not a folder (expected a new output folder)")
