@@ -279,3 +279,27 @@ def test_no_matching_timestamps_names_a_trajectory_in_other_time_units(files, tm
     write_trajectory(str(late), Trajectory(traj.timestamps + 5000.0, traj.poses, "late"))
     code, out, err = _run(capsys, "eval", "ate", files["gt"], str(late))
     assert code == 1 and "look like" not in err and err.rstrip().endswith("(offset 0.0 s)")
+
+
+def test_ground_truth_that_covers_part_of_the_estimate_is_said(rng, tmp_path, capsys):
+    """Ground truth over the first half only: the numbers are evo's (the matched half, aligned on
+    itself), and the table says how many of the estimate's poses that is (the pair count alone did
+    not say that half of the run was not evaluated). --json keeps its fixed keys."""
+    gt = _trajectory(rng, n=120)
+    half = Trajectory(gt.timestamps[:60], gt.poses[:60], "half")
+    est = gt.transformed(make_transform(so3_exp([0.1, 0.2, -0.3]), [0.5, 0.0, 1.0]))
+    est.poses[:, :3, 3] += rng.normal(0, 0.01, (len(gt), 3))
+    paths = {name: str(tmp_path / f"{name}.txt") for name in ("half", "est", "gt")}
+    for name, traj in (("half", half), ("est", est), ("gt", gt)):
+        write_trajectory(paths[name], traj)
+    first = Trajectory(est.timestamps[:60], est.poses[:60], "first")
+    code, out, _ = _run(capsys, "eval", "ate", paths["half"], paths["est"])
+    assert code == 0 and f"{ate(half, first).rmse:.6f} m" in out
+    assert ("60  (60 of the estimate's 120 poses have a ground-truth pose within 0.02 s; the other 60 are not "
+            "evaluated)") in out
+    code, out, _ = _run(capsys, "eval", "rpe", paths["half"], paths["est"])
+    assert code == 0 and "59  (60 of the estimate's 120 poses have a ground-truth pose" in out
+    code, out, _ = _run(capsys, "eval", "ate", paths["half"], paths["est"], "--json")
+    assert set(json.loads(out)) == {"rmse", "mean", "median", "std", "min", "max", "pairs"}
+    code, out, _ = _run(capsys, "eval", "ate", paths["gt"], paths["est"])  # full cover: no note
+    assert code == 0 and "not evaluated" not in out

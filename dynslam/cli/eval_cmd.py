@@ -122,10 +122,23 @@ def run_ate(args) -> int:
     print(f"against {args.gt}")
     scale = f", scale {res.scale:.6f}" if args.align == "sim3" else ""
     print(f"(align {args.align}{scale}, max_diff {args.max_diff:g} s, offset {args.offset:g} s)")
-    print(f"  {'pairs':<8}{res.pairs:>12d}")
+    print(f"  {'pairs':<8}{res.pairs:>12d}{_unmatched_note(args, res.pairs)}")
     for key in ("rmse", "mean", "median", "std", "min", "max"):
         print(f"  {key:<8}{getattr(res, key):>12.6f} m")
     return 0
+
+
+def _unmatched_note(args, matched: int) -> str:
+    """' (M of the estimate's N poses ...)' when some of the estimate's poses have no ground-truth pose
+    within --max-diff (ground truth covering only part of the run): the numbers describe the
+    matched part only, which the pair count alone does not say."""
+    from dynslam.io.tum import read_trajectory
+
+    total = len(read_trajectory(args.est, "estimate"))
+    if matched >= total:
+        return ""
+    return (f"  ({matched} of the estimate's {total} poses have a ground-truth pose within {args.max_diff:g} s; "
+            f"the other {total - matched} are not evaluated)")
 
 
 def run_rpe(args) -> int:
@@ -142,7 +155,7 @@ def run_rpe(args) -> int:
     print(f"against {args.gt}")
     print(f"(delta {delta}, consecutive pairs, align {args.align}, max_diff {args.max_diff:g} s, "
           f"offset {args.offset:g} s)")
-    print(f"  {'pairs':<8}{res.pairs:>12d}")
+    print(f"  {'pairs':<8}{res.pairs:>12d}{_unmatched_note(args, res.matched)}")
     print(f"  {'':<8}{'trans (m)':>12}{'rot (deg)':>12}")
     for key in ("rmse", "mean", "median", "std", "min", "max"):
         print(f"  {key:<8}{getattr(res, 'trans_' + key):>12.6f}{getattr(res, f'rot_{key}_deg'):>12.6f}")
