@@ -12,12 +12,14 @@ def register(sub) -> None:
         "run", help="track, close loops and map one RGB-D sequence",
         description="Run dynslam on a TUM-layout RGB-D sequence (TUM, Bonn RGB-D Dynamic, or one made by "
                     "'dynslam synth'). Writes into DIR: trajectory.txt (TUM format, T_world_cam per frame; evo "
-                    "reads it), keyframes.txt, frames.csv, config.yaml (the resolved config), timings.json, "
-                    "loops.json, map_mesh.ply, map_points.ply, map.png, report.md, and metrics.json (ATE/RPE) "
-                    "when the sequence has ground truth.",
+                    "reads it), trajectory_raw.txt (before the end-of-run smoothing), keyframes.txt (TUM "
+                    "format), frames.csv, config.yaml (the resolved config), timings.json, run.json (the run's "
+                    "status), loops.json, pose_graph.g2o, map_mesh.ply, map_points.ply, map.png, report.md with "
+                    "trajectory.png and errors.png, and metrics.json (ATE/RPE) when the sequence has ground "
+                    "truth.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="examples:\n"
-               "  dynslam run data/rgbd_dataset_freiburg1_rpy --out runs/rpy\n"
+               "  dynslam run rgbd_dataset_freiburg1_rpy --out runs/rpy\n"
                "  dynslam run SEQ --out runs/x --set masking.mode=none --set loops.enabled=false\n"
                "  dynslam run SEQ --out runs/x --config configs/semantic.yaml --save-masks\n"
                "  dynslam run SEQ --out runs/x --resume      # continue an interrupted run\n"
