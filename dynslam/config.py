@@ -220,6 +220,12 @@ class KeyframeConfig:
     local_min_entropy_ratio: float = _f(0.9, "... and when the entropy of its estimate, relative to that of the new "
                                              "keyframe's own edge (log-determinant ratio of the informations), is at "
                                              "least this (IROS 2013 Sec. IV-B)", min=0.0)
+    symmetric_edges: bool = _f(False, "each keyframe edge and local constraint is also aligned the other way (the "
+                                      "older keyframe against the newer) and the back end gets the midpoint of the "
+                                      "two directions (their errors partly cancel: loops-on ATE 0.68-0.99x on the "
+                                      "one-lap rooms, but the loops-off runs gain as much; BENCHMARKS.md issue 6)")
+    symmetric_max_m: float = _f(0.1, "... unless the two directions disagree by more than this (m)", min=0.0)
+    symmetric_max_deg: float = _f(5.0, "... or by more than this (deg)", min=0.0)
     poor_fit_frames: int = _f(2, "an ok estimate that fits poorly (residual above max_residual) and corrects the "
                                  "constant-velocity prediction by more than poor_fit_max_correction(_deg) was pulled "
                                  "off (a mover not yet masked): the frame keeps the prediction, unmeasured (flagged "

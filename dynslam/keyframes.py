@@ -7,7 +7,9 @@ fit is poor (odometry residual above keyframes.max_residual), or when keyframes.
 were tracked against it. Each new keyframe comes with a
 KeyframeEdge to the previous one: the odometry constraint of the back end's pose graph.
 ``reject_local`` decides which dense alignments of a new keyframe to earlier keyframes become
-extra (local) constraints (Kerl et al., IROS 2013; the Tracker runs them).
+extra (local) constraints (Kerl et al., IROS 2013; the Tracker runs them). ``symmetric`` turns a
+keyframe-to-keyframe alignment and the reverse one (the older keyframe aligned against the newer)
+into the constraint the back end gets: their midpoint (keyframes.symmetric_edges).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dynslam.config import KeyframeConfig
-from dynslam.geometry import rotation_angle
+from dynslam.geometry import inverse, rotation_angle, se3_exp, se3_log
 from dynslam.types import OdometryEstimate
 
 __all__ = ["KeyframeEdge", "KeyframePolicy"]
@@ -100,6 +102,38 @@ class KeyframePolicy:
             if ratio < cfg.local_min_entropy_ratio:
                 return f"entropy ratio {ratio:.3f} < keyframes.local_min_entropy_ratio {cfg.local_min_entropy_ratio}"
         return ""
+
+    def symmetric(self, T_i_j: np.ndarray, reverse: OdometryEstimate) -> tuple[np.ndarray, str]:
+        """The constraint between two keyframes from both directions of their dense alignment:
+        ``T_i_j`` (keyframe j aligned against i) and ``reverse`` (i aligned against j, so its
+        T_ref_cur is T_j_i). Returns (pose, '') with the SE(3) midpoint T_i_j exp(e / 2),
+        e = log(T_i_j^-1 T_j_i^-1), or (T_i_j, why) when the reverse alignment cannot be used.
+
+        A dense alignment is not symmetric: it warps the reference's selected pixels, with the
+        reference's depth, into the other image, so the reference's depth noise and the pixels
+        only one side sees (occlusions, the edges of a mask) pull it one way, and the reverse
+        alignment the other. On synth room one-lap seeds 1-3 the two directions' errors against
+        the truth partly cancel: the midpoint's translation error is 0.66-0.80x the forward
+        one's on average (odometry edges and local constraints; BENCHMARKS.md issue 6). The
+        information stays the forward estimate's: both see the same pixels, so averaging them
+        does not make the constraint much more certain. A reverse alignment that failed its
+        health checks, did not converge, or disagrees by more than keyframes.symmetric_max_m /
+        symmetric_max_deg (one of the two is broken, and half of it would stay) is not used.
+        """
+        cfg = self.cfg
+        T_i_j = np.asarray(T_i_j, dtype=np.float64)
+        if not reverse.ok:
+            return T_i_j, reverse.reason or "reverse alignment not ok"
+        if not reverse.converged:
+            return T_i_j, "reverse alignment did not converge"
+        e = se3_log(inverse(T_i_j) @ inverse(np.asarray(reverse.T_ref_cur, dtype=np.float64)))
+        dist, angle = float(np.linalg.norm(e[3:])), math.degrees(float(np.linalg.norm(e[:3])))
+        if dist > cfg.symmetric_max_m or angle > cfg.symmetric_max_deg:
+            return T_i_j, (f"directions disagree by {dist:.3f} m / {angle:.2f} deg > keyframes.symmetric_max_m "
+                           f"{cfg.symmetric_max_m} / symmetric_max_deg {cfg.symmetric_max_deg}")
+        M = T_i_j @ se3_exp(0.5 * e)
+        M[3] = (0.0, 0.0, 0.0, 1.0)
+        return M, ""
 
     def reset_information(self) -> np.ndarray:
         """The weak information of an edge created after tracking was lost."""

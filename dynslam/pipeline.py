@@ -773,8 +773,11 @@ class Pipeline:
         kf = step.new_keyframe
         poses = {kf.id: kf.T_world_cam}
         if self.graph is not None:
+            edge = step.edge
+            if step.edge_ref is not None:  # keyframes.symmetric_edges: the edge aligned both ways
+                with _Clock(self.timer, "local_constraints"):
+                    edge = self.tracker.symmetric_edge(step)
             with _Clock(self.timer, "backend"):
-                edge = step.edge
                 if edge is None:
                     self.graph.add_keyframe(kf.id, kf.T_world_cam)
                 else:

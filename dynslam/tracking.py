@@ -96,6 +96,7 @@ class TrackStep:
     reused: Keyframe | None = None
     reuse_edge: LoopConstraint | None = None
     reuse_log: tuple = ()
+    edge_ref: Prepared | None = None  # the edge's previous keyframe's preparation (keyframes.symmetric_edges)
 
 
 @dataclass(frozen=True)
@@ -570,8 +571,10 @@ class Tracker:
         self._frames_since_kf = 0
         self._lost_count = 0
         keyframe = Keyframe(new_id, frame.index, frame.timestamp, frame, self._kf_poses[new_id].copy(), kf_mask)
+        edge_ref = self._previous.prepared if (kf_edge is not None and kf_edge.reliable
+                                               and self.cfg.keyframes.symmetric_edges) else None
         return TrackStep(frame.index, frame.timestamp, self._kf_poses[new_id].copy(), np.eye(4), new_id,
-                         keyframe, kf_edge, False, estimate, local_refs, prepared)
+                         keyframe, kf_edge, False, estimate, local_refs, prepared, edge_ref=edge_ref)
 
     # ---- keyframe reuse (keyframes.reuse) -----------------------------------------------------
 
@@ -780,6 +783,23 @@ class Tracker:
         return TrackStep(frame.index, frame.timestamp, T_world_cur.copy(), T_c_cur.copy(), slot.id, None, None,
                          False, est, reused=keyframe, reuse_edge=edge)
 
+    def symmetric_edge(self, step: TrackStep) -> KeyframeEdge | None:
+        """``step.edge`` with its pose replaced by the midpoint of both directions of the alignment
+        (keyframes.symmetric_edges, ``KeyframePolicy.symmetric``): the previous keyframe is also
+        aligned against the new one. Reads only what the step holds (keyframe thread)."""
+        edge = step.edge
+        if edge is None or step.edge_ref is None or step.prepared is None:
+            return edge
+        T, _ = self._symmetric(step, edge.prev_id, step.edge_ref, edge.T_prev_new)
+        return replace(edge, T_prev_new=T)
+
+    def _symmetric(self, step: TrackStep, ref_id: int, ref_prepared: Prepared, T_ref_new: np.ndarray) -> tuple:
+        """(midpoint pose, '' or why the reverse alignment was not used) for T_ref_new."""
+        motion = self._motion(step.new_keyframe.id, None, step.new_keyframe.frame,
+                              self._kf_velocity.get(int(ref_id), np.zeros(6)))
+        rev = self.odometry.track(step.prepared, ref_prepared, inverse(T_ref_new), motion=motion)
+        return self.policy.symmetric(T_ref_new, rev)
+
     def local_constraints(self, step: TrackStep) -> LocalConstraints:
         """Dense alignments of a new keyframe to the earlier keyframes in ``step.local_refs``.
 
@@ -806,9 +826,12 @@ class Tracker:
                      "residual": float(est.residual), "valid_fraction": float(est.valid_fraction),
                      "correction_m": float(np.linalg.norm(moved[:3, 3])),
                      "correction_deg": float(np.degrees(rotation_angle(moved[:3, :3])))}
+            T = _rigid(est.T_ref_cur)
+            if not why and self.cfg.keyframes.symmetric_edges:
+                T, entry["reverse"] = self._symmetric(step, ref_id, ref_prepared, T)
             log.append(entry)
             if not why:
-                accepted.append(LoopConstraint(int(ref_id), int(new_id), _rigid(est.T_ref_cur),
+                accepted.append(LoopConstraint(int(ref_id), int(new_id), T,
                                                est.information.copy(), 0, float(ref_ts),
                                                float(step.new_keyframe.timestamp)))
         return LocalConstraints(accepted, log)
