@@ -1050,3 +1050,17 @@ def test_an_output_path_that_is_a_broken_link_is_named_as_such(tmp_path, kind):
             make(str(out))
         check_message(err.value, out, *words)
     assert os.path.islink(out) and not os.path.exists(tmp_path / "gone")
+
+
+@pytest.mark.parametrize("kind", ["folder", "dangling link"])
+def test_a_camera_yaml_that_is_not_a_file_is_an_error_not_ignored(seq_dir, kind):
+    path = seq_dir / "camera.yaml"
+    os.unlink(path)
+    if kind == "folder":
+        os.mkdir(path)  # was ignored: the preset from the folder name ran instead, exit 0
+    else:
+        os.symlink(seq_dir / "gone.yaml", path)
+    with pytest.raises(InputError) as err:
+        TumSequence(str(seq_dir))
+    check_message(err.value, path, "is a folder" if kind == "folder" else "cannot read (No such file",
+                  "expected a mapping with fx, fy, cx, cy, width, height")

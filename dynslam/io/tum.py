@@ -44,7 +44,7 @@ def intrinsics_for_sequence(folder: str) -> tuple[CameraIntrinsics, str]:
     Returns (intrinsics, source) where source names where they came from.
     """
     cam_yaml = os.path.join(folder, "camera.yaml")
-    if os.path.isfile(cam_yaml):
+    if os.path.lexists(cam_yaml):  # a folder or a broken link of that name is an error, not ignored
         return read_camera_yaml(cam_yaml), cam_yaml
     given = os.path.basename(os.path.abspath(folder))
     # A symbolic link ('data/seq' -> '.../rgbd_dataset_freiburg1_rpy') keeps the camera's name in
@@ -81,8 +81,10 @@ def read_camera_yaml(path: str) -> CameraIntrinsics:
     try:
         with open(path, encoding="utf-8-sig") as fh:
             data = load_yaml(fh)
+    except IsADirectoryError:
+        raise InputError(path, f"is a folder ({expected})") from None
     except OSError as exc:
-        raise InputError(path, f"cannot read ({exc.strerror})") from None
+        raise InputError(path, f"cannot read ({exc.strerror}; {expected})") from None
     except UnicodeDecodeError:
         raise InputError(path, f"not a text file ({expected})") from None
     except yaml.YAMLError as exc:
