@@ -162,8 +162,11 @@ class OdometryConfig:
                                          "at the precision of their wider pixels; ~23 % fewer iterations, "
                                          "BENCHMARKS.md)", min=1.0)
     use_depth: bool = _f(True, "dvo: add the depth residual to the photometric one (IROS 2013)")
-    depth_noise: str = _f("constant", "dvo: depth residual noise model: constant, or growing with depth^2 "
-                                      "(structured-light sensors)", choices=("constant", "quadratic"))
+    depth_noise: str = _f("constant", "dvo: depth residual noise model: constant, growing with depth^2 "
+                                      "(structured-light sensors), or quadratic-far: growing with depth^2 beyond "
+                                      "the median depth of the reference pixels, constant nearer (movers not yet "
+                                      "masked are often the nearest surfaces; BENCHMARKS.md issue 4)",
+                          choices=("constant", "quadratic", "quadratic-far"))
     sync_depth: bool = _f(False, "dvo: compensate the capture-time offset between depth and colour images "
                                  "(frame.depth_timestamp) with the tracker's constant-velocity motion (exact on "
                                  "synthetic frames; did not help on TUM fr1_rpy)")

@@ -31,7 +31,8 @@ and each level's iterations in a compiled loop around it (``_dvo_level``), so no
 between iterations.
 
 Options beyond the papers (off by default, see OdometryConfig): an affine brightness model
-(``odometry.brightness``), depth noise growing with Z^2 (``odometry.depth_noise``), and a depth
+(``odometry.brightness``), depth noise growing with Z^2 (``odometry.depth_noise``: ``quadratic``, or
+``quadratic-far``, Z^2 only beyond the median depth of the level's reference pixels), and a depth
 camera captured at another instant than the colour one (``prepare(..., T_color_depth)``, set by
 the Tracker when ``odometry.sync_depth``), and a rolling shutter (``odometry.rolling_shutter_ms``:
 each image row is warped from its own pose, interpolated with the cameras' velocities that
@@ -525,7 +526,7 @@ class DvoOdometry(Odometry):
                 float(cfg.epsilon) * cfg.epsilon_level_scale ** lvl, pts, intens, cam.fx, cam.fy, cam.cx, cam.cy, w, h, clevel.stack,
                 clevel.blocked, float(cfg.dof),
                 int(cfg.scale_iterations), bool(cfg.use_depth), cfg.brightness == "affine", moved,
-                T_dc[:3, :3].copy(), T_dc[:3, 3].copy(), cfg.depth_noise == "quadratic", rs, rs_own, T_ref_prev, inv_dt)
+                T_dc[:3, :3].copy(), T_dc[:3, 3].copy(), _depth_floor(cfg.depth_noise, pts), rs, rs_own, T_ref_prev, inv_dt)
             total_iters += int(iters)
             if got:
                 H, n_valid, Sigma = H_l, int(n_l), S_l
@@ -564,6 +565,28 @@ class DvoOdometry(Odometry):
             T_ref_cur = np.asarray(T_init, dtype=np.float64).copy()
         return OdometryEstimate(T_ref_cur=T_ref_cur, information=info, ok=ok, converged=bool(converged),
                                 residual=residual, valid_fraction=float(frac), iterations=int(iters), reason=reason)
+
+
+def _depth_floor(depth_noise: str, pts: np.ndarray) -> float:
+    """The kernel's z_floor for odometry.depth_noise: 0 (constant noise: no whitening), a floor
+    below every valid depth (``quadratic``: 1/Z^2 everywhere), or the median depth of the level's
+    reference points (``quadratic-far``).
+
+    Why the floor: with 1/Z^2 whitening a point at 0.85 m carries (2.24 / 0.85)^4 ~ 48x the depth
+    information of a wall point at 2.24 m, and the nearest surfaces in a frame are where movers
+    are that the mask has not caught yet (a person entering, a box passing the camera). On the
+    coarse levels, where the depth term holds most of the information, such a mover's 11 % of the
+    points still held 36 % of the translation information at the true pose after the t-weights
+    cut them to 0.1 (synth room loop_s6, frames 750-762, level 2), and the tracker followed it
+    (BENCHMARKS.md issue 4, 2026-12-18).
+    With the true masks the same frames track as well as with constant noise: the model is not
+    wrong for static points, it only hands a mover more leverage. Beyond the median depth the
+    far, noisier readings are still down-weighted as the sensor model says."""
+    if depth_noise == "quadratic":
+        return 1e-6  # the kernel drops points with Z <= 1e-6, so max(Z, 1e-6) = Z
+    if depth_noise == "quadratic-far" and pts.shape[0]:
+        return float(np.median(pts[:, 2]))
+    return 0.0
 
 
 # ---- Open3D baselines --------------------------------------------------------------------------
@@ -683,7 +706,7 @@ _LOG_FOLD = 1e100
 
 
 def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, blocked, Sigma_prev, have_prev, nu, scale_iters,
-                   use_depth, affine, depth_moved, R_dc, t_dc, depth_noise, rs):
+                   use_depth, affine, depth_moved, R_dc, t_dc, z_floor, rs):
     """One IRLS step of the dvo cost (see the module docstring), in three passes.
 
     1. warp each reference point (pts (N, 3) float64, ref camera) by (R, t) = T_cur_ref, sample
@@ -700,6 +723,9 @@ def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, blocked, Sigm
     q = exp(-tau xi) m ~ m - tau (w x m + v), with tau from where q projects (two fixed-point
     steps). The Jacobian is that of m (the left perturbation) with the row a of q mapped back by
     dq/dm = I - tau [w]x, i.e. a_m = a - tau (a x w); tau and xi are held fixed in it.
+
+    z_floor > 0: the depth residual and its Jacobian row are divided by max(Z, z_floor)^2
+    (depth noise growing with Z^2 beyond z_floor, the same nearer; see _depth_floor); 0: not.
 
     With ``affine`` the photometric residual is r_I = I2(x') - (a I1(x) + b), with gain a and
     bias b fitted to the warped samples by robust (t-weighted) least squares: auto-exposure
@@ -789,10 +815,12 @@ def _dvo_linearize(pts, intens, R, t, fx, fy, cx, cy, w, h, stack, blocked, Sigm
                 b0 = d0
                 b1 = d1
                 b2 = d2
-            if depth_noise:
+            if z_floor > 0.0:
                 # Kinect-type depth noise grows with Z^2 (Khoshelham & Elberink, Sensors 2012):
-                # whiten the residual by it (relative to 1 m) before the common t-scale.
-                sc = 1.0 / (Zd * Zd)
+                # whiten the residual by it (relative to 1 m) before the common t-scale; no
+                # closer than z_floor (odometry.depth_noise, _depth_floor).
+                zz = max(Zd, z_floor)
+                sc = 1.0 / (zz * zz)
                 r[n, 1] *= sc
                 b0 *= sc
                 b1 *= sc
@@ -1036,7 +1064,7 @@ def _nb_se3_log(T):
 
 
 def _dvo_level(T, T_prior_inv, prior_info, use_prior, iterations, eps, pts, intens, fx, fy, cx, cy, w, h, stack,
-               blocked, nu, scale_iters, use_depth, affine, depth_moved, R_dc, t_dc, depth_noise, rs, rs_own, T_ref_prev,
+               blocked, nu, scale_iters, use_depth, affine, depth_moved, R_dc, t_dc, z_floor, rs, rs_own, T_ref_prev,
                inv_dt):
     """Gauss-Newton / IRLS iterations on one pyramid level, as DvoOdometry.track describes them.
 
@@ -1069,7 +1097,7 @@ def _dvo_level(T, T_prior_inv, prior_info, use_prior, iterations, eps, pts, inte
                 rs[1 + i] = -xi[i] * inv_dt
         H, g, cost_before, cost, n, Sigma_new = _dvo_linearize_nb(
             pts, intens, T[:3, :3].copy(), T[:3, 3].copy(), fx, fy, cx, cy, w, h, stack, blocked, Sigma, have, nu,
-            scale_iters, use_depth, affine, depth_moved, R_dc, t_dc, depth_noise, rs)
+            scale_iters, use_depth, affine, depth_moved, R_dc, t_dc, z_floor, rs)
         iters += 1
         if n < 6:
             break

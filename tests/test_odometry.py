@@ -97,6 +97,30 @@ def test_recovers_known_motion_exactly():
     assert dt < 5e-4 and dr < 2e-4, (dt, dr)
 
 
+@pytest.mark.parametrize("depth_noise", ["quadratic", "quadratic-far"])
+def test_depth_noise_models_recover_known_motion_exactly(depth_noise):
+    # a view into a corner of the room: depths 1.5-3.0 m, so the whitening differs per point
+    T0 = se3_exp(np.array([0.1, 0.6, 0.0, 0.3, 0.2, 0.5]))
+    ref, _ = render_room(T0)
+    cur, _ = render_room(T0 @ se3_exp(XI))
+    odo = make_odometry(_cfg(depth_noise=depth_noise), CAM)
+    pref = odo.prepare(ref)
+    est = odo.track(pref, odo.prepare(cur))
+    dt, dr = _errors(est.T_ref_cur, se3_exp(XI))
+    assert est.ok and est.converged, est.reason
+    assert dt < 1e-4 and dr < 2e-5, (dt, dr)
+    # the kernel's floor: 1/Z^2 everywhere, or only beyond the median depth of the level's points
+    z = odo._selection(pref.levels[0])[0][:, 2]
+    from dynslam import odometry as O
+
+    floor = O._depth_floor(depth_noise, odo._selection(pref.levels[0])[0])
+    if depth_noise == "quadratic":
+        assert 0.0 < floor < z.min()
+    else:
+        assert floor == np.median(z) and 2.2 < floor < 2.6
+    assert O._depth_floor("constant", z[:, None].repeat(3, 1)) == 0.0
+
+
 def test_initial_guess_and_prior_do_not_bias_a_well_constrained_estimate():
     odo = make_odometry(_cfg(), CAM)
     T_true = se3_exp(XI)
@@ -306,7 +330,7 @@ def test_compiled_kernel_matches_python():
     args = (pts, intens, T[:3, :3].copy(), T[:3, 3].copy(), level.cam.fx, level.cam.fy, level.cam.cx,
             level.cam.cy, level.gray.shape[1], level.gray.shape[0], level.stack, level.blocked, np.eye(2) * 0.01,
             True, 5.0, 3, True, True, True, se3_exp(np.array([0.0, 0.01, 0.0, 0.01, 0.0, 0.0]))[:3, :3], np.array([0.01, 0, 0.0]),
-            True)
+            1.0)
     # without and with the rolling-shutter row (30 ms readout, 1 rad/s and 0.2 m/s)
     for rs in (np.zeros(7), np.array([0.03 / level.gray.shape[0], 0.5, -0.8, 0.3, 0.2, 0.05, -0.1])):
         fast = _kernels()(*args, rs)
@@ -453,7 +477,7 @@ def test_blocked_map_equals_nan_in_the_masked_depth():
         T = inverse(se3_exp(XI * 0.9))
         args = (pts, intens, T[:3, :3].copy(), T[:3, 3].copy(), lvl.cam.fx, lvl.cam.fy, lvl.cam.cx, lvl.cam.cy,
                 lvl.gray.shape[1], lvl.gray.shape[0])
-        rest = (np.eye(2) * 0.01, True, 5.0, 3, True, False, False, np.eye(3), np.zeros(3), False, np.zeros(7))
+        rest = (np.eye(2) * 0.01, True, 5.0, 3, True, False, False, np.eye(3), np.zeros(3), 0.0, np.zeros(7))
         new = _kernels()(*args, lvl.stack, lvl.blocked, *rest)
         before = _kernels()(*args, _old_masked_stack(lvl), O._NO_BLOCK, *rest)
         slow = _dvo_linearize(*args, lvl.stack, lvl.blocked, *rest)
