@@ -84,13 +84,16 @@ def make_pingpong_sequence(src: str, dst: str, frames: int) -> str:
     # Rounded as the list files print them, so every frame finds its ground-truth row exactly.
     new_ts = np.round(ts[0] + dt * np.arange(frames), 6)
     recs = seq.records
-    with atomic_open(os.path.join(dst, "associations.txt")) as fa, \
-            atomic_open(os.path.join(dst, "rgb.txt")) as fr, atomic_open(os.path.join(dst, "depth.txt")) as fd:
+    # No associations.txt: colour and depth share each frame's timestamp, so they pair exactly by
+    # time, and one file under several timestamps is what an associations.txt check takes for a
+    # stale file (dynslam.io.tum, 3389109).
+    if os.path.isfile(os.path.join(dst, "associations.txt")):
+        os.remove(os.path.join(dst, "associations.txt"))
+    with atomic_open(os.path.join(dst, "rgb.txt")) as fr, atomic_open(os.path.join(dst, "depth.txt")) as fd:
         fr.write(f"# color images: {src} played forward and backward, {frames} frames\n")
         fd.write(f"# depth images: {src} played forward and backward, {frames} frames\n")
         for t, j in zip(new_ts, idx):
             rgb, depth = _relative(recs[j].rgb_file, seq.folder), _relative(recs[j].depth_file, seq.folder)
-            fa.write(f"{t:.6f} {rgb} {t:.6f} {depth}\n")
             fr.write(f"{t:.6f} {rgb}\n")
             fd.write(f"{t:.6f} {depth}\n")
     write_trajectory(os.path.join(dst, "groundtruth.txt"), Trajectory(new_ts, at[0][idx], "groundtruth"),
