@@ -1030,13 +1030,6 @@ class Pipeline:
             # Its own stage: it runs once, on the main thread (the "backend" stage is the keyframe thread's).
             with _Clock(self.timer, "backend_finish"):
                 self._apply_poses(self.graph.finish())
-        if self.map is not None:
-            with _Clock(self.timer, "mapping_finalize"):
-                self.map.update_poses(self.keyframe_poses)
-                self.map.finalize()
-                self.map.save(self.out)
-        if self.graph is not None and hasattr(self.graph, "save_g2o"):
-            self.graph.save_g2o(os.path.join(self.out, "pose_graph.g2o"))
         if self.cfg.smoothing.enabled and self.cfg.odometry.method != "groundtruth":
             with _Clock(self.timer, "smoothing"):
                 self._smoothed = self._smooth()
@@ -1060,12 +1053,28 @@ class Pipeline:
             write_json(os.path.join(self.out, "metrics.json"), metrics)
             summary["ate_rmse"] = metrics["ate"]["rmse"]
             summary["rpe_trans_rmse"] = metrics["rpe"]["trans_rmse"]
-        if self.map is not None:
-            summary["map"] = self.map.stats()
-        from dynslam.report import write_report
+        from dynslam.report import start_plots, write_report
 
-        with _Clock(self.timer, "report"):
-            write_report(self, summary, metrics)
+        # The report's plots (matplotlib, ~0.9 s of CPU) are drawn by a child process on the
+        # other core while this one extracts and writes the map (Open3D, ~1.1 s); both hold
+        # the GIL, so threads would not overlap. Inline where a child cannot be forked.
+        self._await_checkpoint()  # no other thread of ours left running when it forks
+        plots = start_plots(self)
+        try:
+            if self.map is not None:
+                with _Clock(self.timer, "mapping_finalize"):
+                    self.map.update_poses(self.keyframe_poses)
+                    self.map.finalize()
+                    self.map.save(self.out)
+            if self.graph is not None and hasattr(self.graph, "save_g2o"):
+                self.graph.save_g2o(os.path.join(self.out, "pose_graph.g2o"))
+            if self.map is not None:
+                summary["map"] = self.map.stats()
+            with _Clock(self.timer, "report"):
+                write_report(self, summary, metrics, plots=plots)
+        finally:
+            if plots is not None:
+                plots.cancel()  # after an error or Ctrl-C above: the child is not left behind
         # Last, so that it holds the whole finish: the stages, and the process's phases (start-up,
         # first frame, loop, finish; "before_run_sequence" = interpreter, imports, command line).
         self.process_marks["finish"] = process_clock()

@@ -26,8 +26,9 @@ def _changed_keys(cfg: DynSlamConfig) -> list[str]:
     return out
 
 
-def write_report(pipeline, summary: dict, metrics: dict | None) -> None:
-    """Write DIR/report.md (and the plots it shows) for a finished run."""
+def write_report(pipeline, summary: dict, metrics: dict | None, plots: "PlotJob | None" = None) -> None:
+    """Write DIR/report.md (and the plots it shows) for a finished run. ``plots``: the plots
+    being drawn by start_plots (waited for here; drawn here if it failed or is None)."""
     out = pipeline.out
     cfg = pipeline.cfg
     lines = [
@@ -76,7 +77,8 @@ def write_report(pipeline, summary: dict, metrics: dict | None) -> None:
     pictures = []
     if pipeline.ate_result is not None:
         try:
-            pictures = _plots(pipeline, out)
+            # The child's plots, else drawn here (the same figures; an error is then reported below).
+            pictures = _PICTURES if plots is not None and plots.wait() else _plots(pipeline, out)
         except Exception as exc:  # a plot must never lose the run's results
             lines += ["", f"(plots not drawn: {exc.__class__.__name__}: {exc})"]
     if os.path.isfile(os.path.join(out, "map.png")):
@@ -90,10 +92,77 @@ def write_report(pipeline, summary: dict, metrics: dict | None) -> None:
     write_text(os.path.join(out, "report.md"), "\n".join(lines) + "\n")
 
 
+_PICTURES = [("Trajectory over ground truth (SE(3)-aligned)", "trajectory.png"), ("ATE over time", "errors.png")]
+
+
 def _plots(pipeline, out: str) -> list[tuple[str, str]]:
     from dynslam.evaluation.plots import plot_errors, plot_trajectories
 
     result = pipeline.ate_result
     plot_trajectories(pipeline.seq.groundtruth, [result.aligned], os.path.join(out, "trajectory.png"))
     plot_errors(result, os.path.join(out, "errors.png"))
-    return [("Trajectory over ground truth (SE(3)-aligned)", "trajectory.png"), ("ATE over time", "errors.png")]
+    return list(_PICTURES)
+
+
+class PlotJob:
+    """The report's plots being drawn by a forked child process (start_plots)."""
+
+    def __init__(self, pid: int):
+        self.pid = pid
+        self._ok: bool | None = None
+
+    def wait(self) -> bool:
+        """Wait for the child; True when it drew and wrote every plot."""
+        if self._ok is None:
+            try:
+                _, status = os.waitpid(self.pid, 0)
+                self._ok = os.waitstatus_to_exitcode(status) == 0
+            except ChildProcessError:
+                self._ok = False
+        return self._ok
+
+    def cancel(self) -> None:
+        """Stop the child if it still runs (the finish failed or was interrupted) and reap it."""
+        if self._ok is None:
+            import signal
+
+            try:
+                os.kill(self.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            self.wait()
+
+
+def start_plots(pipeline) -> PlotJob | None:
+    """Start drawing the report's plots (trajectory.png, errors.png) in a child process, so that
+    they take the other core while the parent writes the map: matplotlib and Open3D both hold
+    the GIL, threads would take turns. The child writes the files atomically, as _plots does,
+    and ends at once (os._exit: nothing of the parent's is flushed or torn down twice).
+
+    None (the plots are drawn inline by write_report) without ground truth, where fork is not
+    the way processes start (not Linux), or when another Python thread is running: a fork copies
+    only the calling thread, and locks the others hold would stay locked in the child.
+    """
+    import sys
+    import threading
+
+    if pipeline.ate_result is None or not sys.platform.startswith("linux") or threading.active_count() > 1:
+        return None
+    try:
+        pid = os.fork()
+    except OSError:
+        return None
+    if pid == 0:  # the child
+        code = 1
+        try:
+            import signal
+
+            signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            _plots(pipeline, pipeline.out)
+            code = 0
+        except BaseException:  # noqa: BLE001 - the parent draws them again and reports the error
+            pass
+        finally:
+            os._exit(code)
+    return PlotJob(pid)
