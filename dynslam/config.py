@@ -126,6 +126,12 @@ class MaskingConfig:
                                     "region joins the final mask only when seen again in the next frame")
     motion_pending_frames: int = _f(1, "a moving region not yet confirmed waits this many frames without new "
                                        "evidence for its second sighting (0 = the next frame only)", min=0, max=5)
+    motion_park_frames: int = _f(0, "a confirmed region's pixels that leave the image (those that moved: not the ones "
+                                    "whose depth agreed with every view) are remembered as world points for at most "
+                                    "this many frames; back in view at the current depth they are a track again "
+                                    "(people the camera looked away from and back to; 0 = off, the default: 60 "
+                                    "found synth people's re-entering people, recall +1.4 points pooled, but cost "
+                                    "precision on most seeds and ~8 % masking CPU, BENCHMARKS.md)", min=0)
     carry_frames: int = _f(10, "a tracked region with no new evidence (motion or a detection) lives at most this "
                               "many frames (and a region is carried, warped, at most this long on frames the "
                               "motion check does not see)", min=0)

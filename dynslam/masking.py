@@ -67,7 +67,12 @@ left it; four things give the whole mover (all at ``motion_scale``):
    supported, that does not move and whose depth agrees with every view, their masked places
    included, for ``release_frames`` frames is released: a false detection on a static object is
    masked from its first frame, so the views only ever saw it masked and never verified it static
-   (a person standing still is detected confidently and stays). Regions come back to full
+   (a person standing still is detected confidently and stays). With ``motion_park_frames`` (an
+   option, off by default) a confirmed region's pixels that leave the image, those whose depth did
+   not agree with every view, are parked as world points: where the camera looks back and they are
+   in view at the current depth they are a track again (where no view saw that place unmasked
+   nothing else flags a mover that no longer moves); where the place is seen empty they are
+   dropped. Regions come back to full
    resolution with their boundary re-fitted to the full-resolution depth (``motion_refine_tolerance``).
 
 Temporal carry (``combine``). After ``motion`` the confirmed regions are the final mask, and the
@@ -96,6 +101,7 @@ from dynslam.types import CameraIntrinsics, Detection, RGBDFrame
 MODES = ("none", "semantic", "motion", "semantic+motion")
 _RELEASE_SHARE = 0.9  # share of a region's pixels that must agree with every view for it to be released
 _POSES_KEPT = 1000  # camera poses remembered (to place the keyframe in the motion check)
+_PARK_KEYS = ("xyz", "age", "conf", "still", "since")  # a parked point (see Masker._track_prior)
 _STILL_VIEWS = 2  # earlier views a semantic-seed pixel must agree with to be left out (motion_semantic_still)
 _PENDING = 255  # age of a moving region not yet confirmed (seen once, supported by nothing else);
 # 254, 253, ...: the same, carried that many frames without new evidence (motion_pending_frames)
@@ -349,14 +355,19 @@ _VIEW_FIT = LazyKernel(_view_fit)
 _VIEW_ACCUMULATE = LazyKernel(_view_accumulate)
 
 
-def _splat(Q, src, fx, fy, cx, cy, w, h, age_src, conf_src, still_src, has_conf, zbuf, age, conf, still, seed):
+def _splat(Q, src, fx, fy, cx, cy, w, h, age_src, conf_src, still_src, has_conf, zbuf, age, conf, still, seed,
+           landed):
     """Kernel of ``Masker._track_prior``: the last frame's region points Q (n, 3, float64, in the
     current camera) projected (pinhole fx fy cx cy, image w x h; the float64 operations of the
     NumPy formulas they replaced) and splatted forward onto the target pixels: per target the
     nearest depth (as float32), the youngest age, any confident support and the fewest still
     frames (age_src / conf_src / still_src at the source pixels src; conf and still when
-    has_conf); seed marks the targets."""
+    has_conf); seed marks the targets; landed[k] (when landed has a place for k) whether point k
+    landed in the image."""
+    n_landed = landed.size
     for k in range(Q.shape[0]):
+        if k < n_landed:
+            landed[k] = False
         Z = Q[k, 2]
         if not Z > 0.05:
             continue
@@ -364,6 +375,8 @@ def _splat(Q, src, fx, fy, cx, cy, w, h, age_src, conf_src, still_src, has_conf,
         vf = np.rint(fy * Q[k, 1] / Z + cy)
         if not (uf >= 0 and uf < w and vf >= 0 and vf < h):
             continue
+        if k < n_landed:
+            landed[k] = True
         j = int(vf) * w + int(uf)
         zq = np.float32(Z)
         a = age_src[src[k]]
@@ -555,6 +568,9 @@ class Masker:
         self._stash: dict | None = None
         self._colour: np.ndarray | None = None  # the movers' colour histogram (see _colour_gate)
         self._colour_before: tuple | None = None  # (frame index, the histogram before its motion check)
+        self._parked: dict | None = None  # region points that left the view (see _track_prior)
+        self._parkable: np.ndarray | None = None  # the last frame's region pixels that may be parked
+        self._park_next: dict | None = None
 
     # ---- 1. semantic masks -----------------------------------------------------------------
 
@@ -875,7 +891,7 @@ class Masker:
         agree = np.zeros((h, w), bool)
         score = np.zeros((h, w), np.float32)  # residual / threshold, the largest over the views
         xyz = self._points(z)
-        track_seed, track_age, track_conf, track_still = self._track_prior(z, T_world_cur)
+        track_seed, track_age, track_conf, track_still = self._track_prior(z, T_world_cur, int(cur_frame.index))
         known_small = None
         if known_mask is not None:
             known_small = self._small(known_mask.view(np.uint8), nearest=True).astype(bool)
@@ -978,7 +994,8 @@ class Masker:
             final = full & _dilate(_upsample(confirmed.view(np.uint8), (W, H)).view(bool), cfg.margin_px, window)
         # For combine (the final mask, the frame as a later view, the tracks).
         self._stash = {"index": int(cur_frame.index), "z": z, "gray": g, "region": region, "age": age,
-                       "confirmed": confirmed, "final": final, "conf": conf_out, "still": still_out}
+                       "confirmed": confirmed, "final": final, "conf": conf_out, "still": still_out,
+                       "parked": self._park_next, "parkable": region & ~still}
         return full & ~known_mask if known_mask is not None else full.copy()
 
     def _confident(self, dets) -> np.ndarray:
@@ -1019,39 +1036,84 @@ class Masker:
         eps = 0.5 / max(n_bg, 1)  # half a sample: colours seen in neither stay at ratio ~1
         return ((self._colour + eps) / (h_bg + eps)).astype(np.float32)[idx]
 
-    def _track_prior(self, z: np.ndarray, T_world_cur: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    def _track_prior(self, z: np.ndarray, T_world_cur: np.ndarray | None,
+                     index: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The last frame's regions warped into the current camera (the tracks), with their age
         (frames since motion or a detection last supported them; ``_PENDING`` = not yet confirmed).
         Only where the current depth is not clearly behind the warped region: where the wall
-        behind is visible now, the object has left."""
+        behind is visible now, the object has left.
+
+        Parked points (``motion_park_frames``, off by default): the confirmed region points that
+        left the image (or went behind the camera), but not those whose depth agreed with every
+        view, are kept as world points with their age; where one comes back into view at the
+        current depth it joins the tracks again with the age it left with, where the current depth
+        is clearly behind it the place is seen empty and it is dropped. The camera that looks away
+        and back finds the people it saw there (synth people: both re-enter at frames 210-219, where
+        on 8 of 13 seeds recall is 0.12-0.65: no view has seen their place unmasked and nothing
+        flags them). What the motion check changes is stashed for ``combine`` (frame order)."""
         h, w = self._small_shape
         seed = np.zeros((h, w), bool)
         age = np.full((h, w), _PENDING, np.uint8)
         conf = np.zeros((h, w), bool)
         still = np.zeros((h, w), np.uint8)
+        self._park_next = self._parked  # unchanged unless parked below
         last = self._last
         if last is None or T_world_cur is None:
             return seed, age, conf, still
+        park = int(self.cfg.motion_park_frames) > 0 and index is not None
         vs, us = np.nonzero(last["region"])
         zs = last["z"][vs, us]
         ok = zs > 0
         vs, us, zs = vs[ok], us[ok], zs[ok]
-        if zs.size == 0:
+        parked = self._parked if park else None
+        if zs.size == 0 and (parked is None or parked["xyz"].shape[0] == 0):
             return seed, age, conf, still
         c = self._small_cam
+        T_cur_world = np.linalg.inv(T_world_cur)
         P = np.stack([(us - c.cx) / c.fx * zs, (vs - c.cy) / c.fy * zs, zs], axis=1)
-        T = np.linalg.inv(T_world_cur) @ last["T_world_cam"]  # T_cur_last
+        T = T_cur_world @ last["T_world_cam"]  # T_cur_last
         Q = P @ T[:3, :3].T + T[:3, 3]  # (the 3x3 product stays in NumPy: BLAS rounds differently)
+        has_conf = "conf" in last
+        none_b, none_u = np.zeros(0, bool), np.zeros(0, np.uint8)
+        src = vs * w + us
+        age_src = last["age"].ravel()
+        conf_src = last["conf"].ravel() if has_conf else none_b
+        still_src = last["still"].ravel() if has_conf else none_u
+        n_last = Q.shape[0]
+        if park:
+            if not has_conf:
+                conf_src, still_src = np.zeros(age_src.size, bool), np.zeros(age_src.size, np.uint8)
+                has_conf = True
+            kept, add = self._park_in(z, T_cur_world, int(index))
+            if add is not None:
+                Qb, ab, cb, sb = add
+                k = Qb.shape[0]
+                Q, src = np.concatenate([Q, Qb]), np.concatenate([src, age_src.size + np.arange(k)])
+                age_src, conf_src, still_src = (np.concatenate([age_src, ab]), np.concatenate([conf_src, cb]),
+                                                np.concatenate([still_src, sb]))
+        landed = np.empty(n_last if park else 0, bool)
         zbuf = np.full((h, w), np.inf, np.float32)
         # Points in front of the camera, projected; several old pixels may land on one new pixel:
         # per new pixel the nearest depth, the youngest age, any confident support and the fewest
         # still frames (one compiled pass; the same values as np.minimum.at etc.).
-        has_conf = "conf" in last
-        none_b, none_u = np.zeros(0, bool), np.zeros(0, np.uint8)
-        _SPLAT(np.ascontiguousarray(Q), vs * w + us, float(c.fx), float(c.fy), float(c.cx), float(c.cy), w, h,
-               last["age"].ravel(), last["conf"].ravel() if has_conf else none_b,
-               last["still"].ravel() if has_conf else none_u, has_conf,
-               zbuf.ravel(), age.ravel(), conf.ravel(), still.ravel(), seed.ravel())
+        _SPLAT(np.ascontiguousarray(Q), src, float(c.fx), float(c.fy), float(c.cx), float(c.cy), w, h,
+               age_src, conf_src, still_src, has_conf,
+               zbuf.ravel(), age.ravel(), conf.ravel(), still.ravel(), seed.ravel(), landed)
+        if park:
+            # The last frame's confirmed points that left the view now are parked.
+            # Not the pixels whose depth agreed with every view that saw them, masked places
+            # included (a static surface a region swallowed, the desk under a person, agrees with
+            # its own masked self, as no moving part does): back in view they would seed it again.
+            out = ~landed
+            out &= age_src[src[:n_last]] < _PENDING - int(self.cfg.motion_pending_frames)
+            out &= self._parkable.ravel()[src[:n_last]] if self._parkable is not None else False
+            if out.any():
+                T_wl = last["T_world_cam"]
+                so = src[:n_last][out]
+                kept.append((P[out] @ T_wl[:3, :3].T + T_wl[:3, 3], age_src[so], conf_src[so], still_src[so],
+                             np.full(so.size, int(index), np.int64)))
+            self._park_next = None if not kept else {
+                key: np.concatenate([part[i] for part in kept]) for i, key in enumerate(_PARK_KEYS)}
         # Forward splatting leaves holes when the region comes nearer: close them.
         closed = cv2.morphologyEx(seed.view(np.uint8), cv2.MORPH_CLOSE, _disk(1)).astype(bool)
         fill = closed & ~seed
@@ -1062,6 +1124,36 @@ class Masker:
             still[fill] = cv2.dilate(still, _disk(1))[fill]
         seed = closed & (np.abs(z - zbuf) < self.cfg.depth_band)
         return seed, age, conf, still
+
+    def _park_in(self, z: np.ndarray, T_cur_world: np.ndarray, index: int) -> tuple[list, tuple | None]:
+        """``_track_prior``'s parked points in the current camera: those back in view at the current
+        depth (returned: their points in the camera, age, support, still frames) join the splat,
+        those whose place is seen empty (the depth clearly behind) are dropped, the rest (out of
+        view, hidden, no depth there) stay parked for ``motion_park_frames`` frames at most
+        (returned: the list of kept parts, in _PARK_KEYS order)."""
+        old = self._parked
+        if old is None or old["xyz"].shape[0] == 0:
+            return [], None
+        h, w = self._small_shape
+        c = self._small_cam
+        live = index - old["since"] <= int(self.cfg.motion_park_frames)
+        parts = [old[k][live] for k in _PARK_KEYS]
+        Qp = parts[0] @ T_cur_world[:3, :3].T + T_cur_world[:3, 3]
+        Zp = Qp[:, 2]
+        front = Zp > 0.05
+        Zs = np.where(front, Zp, 1.0)
+        u = np.where(front, np.rint(c.fx * Qp[:, 0] / Zs + c.cx), -1.0)
+        v = np.where(front, np.rint(c.fy * Qp[:, 1] / Zs + c.cy), -1.0)
+        inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        zc = np.zeros(Zp.shape, np.float32)
+        zc[inside] = z[v[inside].astype(np.int64), u[inside].astype(np.int64)]
+        band = self.cfg.depth_band
+        seen = inside & (zc > 0)
+        back = seen & (np.abs(zc - Zp) < band)  # in view again, at its depth
+        stay = ~(back | (seen & (zc > Zp + band)))  # not: back, or its place seen empty
+        kept = [tuple(p[stay] for p in parts)]
+        add = (Qp[back], parts[1][back], parts[2][back], parts[3][back]) if back.any() else None
+        return kept, add
 
     def _grow(self, z: np.ndarray, seed: np.ndarray, d_obj: float, passable: np.ndarray,
               edges: np.ndarray) -> np.ndarray:
@@ -1248,6 +1340,8 @@ class Masker:
             # motion() ran on this frame: its confirmed regions (semantic seeds, tracks, moving
             # regions, all re-fitted to this frame's depth) are the final mask.
             final = stash["final"]
+            if self.cfg.motion_park_frames > 0:
+                self._parked, self._parkable = stash["parked"], stash["parkable"]
             self._remember(int(frame_index), stash["z"], stash["gray"], stash["region"], stash["age"], T_world_cam,
                            stash["conf"], stash["still"])
             # Its tracks are only needed when a later frame is not motion-checked (_carry) or
@@ -1256,6 +1350,7 @@ class Masker:
             return final
         z_small = self._small(depth, nearest=True) if depth is not None else None
         out = self._carry(sem, mot, gap, T_world_cam, z_small)
+        self._parkable = None  # (no motion check: nothing known to have moved)
         if z_small is not None:
             region = self._small(out.view(np.uint8), nearest=True).astype(bool)
             self._remember(int(frame_index), z_small, None, region, np.zeros(region.shape, np.uint8), T_world_cam,
@@ -1399,6 +1494,8 @@ class Masker:
             "poses": {int(k): v.copy() for k, v in self._poses.items()},
             "last": None if self._last is None else {k: v.copy() for k, v in self._last.items()},
             "colour": None if self._colour is None else self._colour.copy(),
+            "parked": None if self._parked is None else {k: v.copy() for k, v in self._parked.items()},
+            "parkable": None if self._parkable is None else self._parkable.copy(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -1426,5 +1523,16 @@ class Masker:
         self._tracks = tracks
         self._history, self._poses, self._last, self._stash = history, poses, last_regions, None
         self._colour_before = None
+        pk = state.get("parked")
+        try:
+            self._parked = None if pk is None else {
+                "xyz": np.asarray(pk["xyz"], np.float64).reshape(-1, 3), "age": np.asarray(pk["age"], np.uint8),
+                "conf": np.asarray(pk["conf"], bool), "still": np.asarray(pk["still"], np.uint8),
+                "since": np.asarray(pk["since"], np.int64)}
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError("masker state", f"not a Masker.state_dict() ({exc})") from None
+        self._park_next = None
+        pb = state.get("parkable")
+        self._parkable = None if pb is None else np.asarray(pb, bool)
         colour = state.get("colour")
         self._colour = None if colour is None else np.asarray(colour, np.float64)

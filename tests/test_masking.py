@@ -686,3 +686,44 @@ def test_semantic_seed_leaves_out_static_coloured_pixels(box_texture):
     (r0, p0), (r1, p1) = (_desk_spill_scores(frames, "motion_semantic_colour", gate) for gate in (0.0, 0.5))
     assert p0 < 0.87 and p1 > 0.95 and p1 - p0 > 0.1, (p0, p1)  # measured 0.850 -> 0.967
     assert r1 > 0.95 and r1 > r0 - 0.02, (r0, r1)
+
+
+def _look_away_frames(box_texture, speed: float, box_stays: bool = True):
+    """48 frames: the box moves ``speed`` m per frame for 18 frames, then stands; it is seen for 16
+    frames, the camera then pans 1.3 m right (the box leaves the view at frames 17-20) and back (it
+    re-enters at 28-31). With ``box_stays`` False the box is gone when the camera comes back."""
+    def cam_x(i):
+        return 0.005 * i if i < 12 else 0.06 + 0.11 * min(i - 12, 36 - i) if i < 36 else 0.06 + 0.005 * (i - 36)
+
+    frames = []
+    for i in range(48):
+        x0 = -0.3 + speed * min(i, 18) if box_stays or i < 24 else -3.0
+        f, box, T, cam = render_box_scene(1, box_texture, box_x0=x0, speed=0.0, cam_speed=cam_x(i))
+        frames.append((RGBDFrame(i, i / 30.0, f.rgb, f.depth), box, T, cam))
+    return frames
+
+
+def test_region_that_left_the_view_is_found_where_it_comes_back(box_texture):
+    # Detected for 16 frames, out of view for 7: where it comes back no view has seen its place
+    # unmasked and it no longer moves, so nothing flags it; its parked points seed it again (until
+    # the track dies for want of evidence at 39). Without them it is missed until frame 41; where it
+    # is gone, nothing is masked; a box that never moved (a static surface a detection swallowed:
+    # its depth agrees with every view) is not parked.
+    rendered = {}
+    for speed, stays, park, found in ((0.01, True, 60, True), (0.01, True, 0, False), (0.01, False, 60, False),
+                                      (0.0, True, 60, False)):
+        if (speed, stays) not in rendered:
+            rendered[(speed, stays)] = _look_away_frames(box_texture, speed, stays)
+        frames = rendered[(speed, stays)]
+        cfg = DynSlamConfig()
+        cfg.masking.mode = "motion"
+        cfg.masking.motion_park_frames = park
+        out = run_masker(Masker(cfg, frames[0][3]), frames, semantic=lambda i, f: frames[i][1] if i < 16 else None)
+        if not stays:
+            assert max(o.mean() for o in out[24:]) < 0.005, [round(float(o.mean()), 4) for o in out]
+            continue
+        scores = [recall_precision(out[i], frames[i][1]) for i in range(28, 39)]
+        if found:
+            assert min(r for r, _ in scores) > 0.95 and min(p for _, p in scores) > 0.9, scores
+        else:
+            assert max(r for r, _ in scores) < 0.05, (speed, park, scores)
