@@ -231,8 +231,9 @@ class KeyframeConfig:
                                              "least this (IROS 2013 Sec. IV-B)", min=0.0)
     symmetric_edges: bool = _f(False, "each keyframe edge and local constraint is also aligned the other way (the "
                                       "older keyframe against the newer) and the back end gets the midpoint of the "
-                                      "two directions (their errors partly cancel: loops-on ATE 0.68-0.99x on the "
-                                      "one-lap rooms, but the loops-off runs gain as much; BENCHMARKS.md issue 6)")
+                                      "two directions (their errors partly cancel: loops-on ATE 0.68-1.03x on the "
+                                      "one-lap rooms, but the loops-off runs gain as much, and people s1 is 1.9x "
+                                      "worse; BENCHMARKS.md issue 6)")
     symmetric_max_m: float = _f(0.1, "... unless the two directions disagree by more than this (m)", min=0.0)
     symmetric_max_deg: float = _f(5.0, "... or by more than this (deg)", min=0.0)
     poor_fit_frames: int = _f(2, "an ok estimate that fits poorly (residual above max_residual) and corrects the "

@@ -113,7 +113,7 @@ class KeyframePolicy:
         reference's depth, into the other image, so the reference's depth noise and the pixels
         only one side sees (occlusions, the edges of a mask) pull it one way, and the reverse
         alignment the other. On synth room one-lap seeds 1-3 the two directions' errors against
-        the truth partly cancel: the midpoint's translation error is 0.66-0.80x the forward
+        the truth partly cancel: the midpoint's translation error is 0.66-0.77x the forward
         one's on average (odometry edges and local constraints; BENCHMARKS.md issue 6). The
         information stays the forward estimate's: both see the same pixels, so averaging them
         does not make the constraint much more certain. A reverse alignment that failed its
