@@ -211,7 +211,8 @@ def process_markdown(seed: int, r: dict, steady: float) -> list[str]:
         p = ph.get(name)
         if p is not None:
             out.append(f"| {name} | {what} | {p['wall_s']:.3f} | {p['cpu_s']:.3f} |")
-    out.append(f"| exit | after the run: summary, interpreter shutdown (wall - phases) | {r['wall_s'] - total:.3f} | "
+    # rusage of the process includes its reaped children: the report's plot child (dynslam.report.start_plots).
+    out.append(f"| exit | after the run (wall - phases); CPU: the rest, with the forked plot child's | {r['wall_s'] - total:.3f} | "
                f"{r['cpu_s'] - ph.get('total', {}).get('cpu_s', float('nan')):.3f} |")
     st = r["stages"]
     parts = ", ".join(f"{k} {st[k]['mean_ms'] * st[k]['count'] / 1000.0:.3f}" for k in FINISH_STAGES if k in st)
