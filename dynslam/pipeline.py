@@ -613,9 +613,14 @@ class Pipeline:
 
         import shutil
 
+        class _Bar(tqdm):
+            # No monitor thread (tqdm's refresher of stalled bars: this one moves every frame): it
+            # would outlive the bar, and the finish forks its plots only without other threads.
+            monitor_interval = 0
+
         # A terminal that reports no width (some ptys) would get an empty bar: assume 100 columns.
         width = shutil.get_terminal_size((100, 24)).columns or 100
-        return tqdm(total=n, initial=self.next_index, unit="frame", ncols=width, desc="dynslam", mininterval=0.5)
+        return _Bar(total=n, initial=self.next_index, unit="frame", ncols=width, desc="dynslam", mininterval=0.5)
 
     def _skip(self, index: int, error: DynSlamError) -> None:
         if self.cfg.input.on_bad_frame == "stop":

@@ -563,3 +563,19 @@ def test_cli_ends_at_once_with_its_output_flushed(capsys):
     p = subprocess.run([sys.executable, "-m", "dynslam", "eval", "ate", "/nonexistent/gt.txt", "/nonexistent/est.txt"],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 1 and p.stderr.startswith("dynslam: error:")
+
+
+def test_progress_bar_leaves_no_thread_behind():
+    """The progress bar starts no tqdm monitor thread: one that outlives the bar would keep the
+    finish from forking the report's plots (dynslam.report.start_plots runs only single-threaded)."""
+    import threading
+    from types import SimpleNamespace
+
+    from dynslam.pipeline import Pipeline
+
+    before = threading.active_count()
+    bar = Pipeline._progress_bar(SimpleNamespace(progress=True, next_index=0), 10)
+    bar.update(3)
+    assert threading.active_count() == before
+    bar.close()
+    assert threading.active_count() == before
