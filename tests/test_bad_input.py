@@ -985,6 +985,17 @@ def test_associations_that_give_a_frame_another_timestamp_than_rgb_txt_are_refus
         TumSequence(str(folder))
     check_message(err.value, folder / "associations.txt", f"gives {rgb[0][1]} the timestamp 1100.000000",
                   "rgb.txt line 3 gives it 1000.000000", "expected the same timestamps", "delete it", line=1)
+    # A sequence that replays its frames (the same files under later timestamps, as tools/bench_long.py's
+    # ping-pong) is consistent: every row's timestamp is one its list gives the file.
+    t_end = rgb[-1][0] + 1.0 / 30
+    replay_rgb = rgb + [(t_end + k / 30, a[1]) for k, a in enumerate(rgb[::-1])]
+    replay_depth = depth + [(t_end + k / 30 + 0.004, b[1]) for k, b in enumerate(depth[::-1])]
+    write_file_list(str(folder / "rgb.txt"), replay_rgb, "color images")
+    write_file_list(str(folder / "depth.txt"), replay_depth, "depth maps")
+    write_associations(str(folder / "associations.txt"),
+                       [(a[0], a[1], b[0], b[1]) for a, b in zip(replay_rgb, replay_depth)])
+    seq = TumSequence(str(folder))
+    assert len(seq) == 8 and seq.association_notes == []
 
 
 def test_associations_that_leave_out_frames_or_pair_far_apart_are_warned_about(tmp_path):

@@ -687,11 +687,15 @@ class TumSequence:
                 entries, list_numbers = _read_list(list_path)
             except InputError:
                 continue  # the run uses associations.txt; a broken list beside it is not read
-            listed = {name: (t, n) for (t, name), n in zip(entries, list_numbers)}
+            # A file may be listed under several timestamps (a sequence that replays its frames):
+            # a row is wrong only when its timestamp is none of them.
+            listed: dict[str, list[tuple[float, int]]] = {}
+            for (t, name), n in zip(entries, list_numbers):
+                listed.setdefault(name, []).append((t, n))
             for row, number in zip(rows, numbers):
                 t, name = row[column], row[column + 1]
-                if name in listed and abs(listed[name][0] - t) > 1e-5:
-                    t_list, n_list = listed[name]
+                if name in listed and all(abs(t_list - t) > 1e-5 for t_list, _ in listed[name]):
+                    t_list, n_list = min(listed[name], key=lambda e: abs(e[0] - t))
                     raise InputError(path, f"gives {name} the timestamp {t:.6f}, but {list_name} line {n_list} "
                                            f"gives it {t_list:.6f} (expected the same timestamps: associations.txt "
                                            "was made for other lists; make it again from rgb.txt and depth.txt, "
