@@ -43,7 +43,6 @@ import math
 import os
 import sys
 import time
-import types
 import zlib
 from dataclasses import dataclass
 
@@ -57,6 +56,7 @@ except ImportError:  # pragma: no cover - deflate is a dependency
 
 from dynslam.cache import SpillStore
 from dynslam.config import MappingConfig
+from dynslam.deferred_import import import_deferring
 from dynslam.errors import DynSlamError, OutputError
 from dynslam.geometry import inverse, rotation_angle
 from dynslam.io.files import atomic_open, write_png
@@ -119,77 +119,6 @@ def _o3d():
 OPEN3D_DEFERRED = {"open3d.ml": (), "open3d.visualization.draw_plotly": ("draw_plotly", "draw_plotly_server")}
 
 
-class _DeferredModule(types.ModuleType):
-    """A module whose code runs at the first use of an attribute it does not have yet (the
-    import statement itself only finds it in sys.modules). Unlike importlib.util.LazyLoader,
-    the import machinery's own look-ups (__spec__, __path__, ...) do not load it."""
-
-    def __getattr__(self, name):
-        if name.startswith("__") and name.endswith("__"):
-            raise AttributeError(name)
-        loader = self.__dict__.pop("_deferred_loader", None)
-        if loader is None:
-            raise AttributeError(f"module {self.__name__!r} has no attribute {name!r}")
-        loader.exec_module(self)  # the real module's code, into this same module object
-        return getattr(self, name)
-
-
-def _deferred_function(module: _DeferredModule, name: str):
-    """A stand-in for ``module.name`` (a function) that loads the module at its first call."""
-    def call(*args, **kwargs):
-        loader = module.__dict__.pop("_deferred_loader", None)
-        if loader is not None:
-            loader.exec_module(module)
-        return getattr(module, name)(*args, **kwargs)
-
-    call.__name__ = call.__qualname__ = name
-    call.__doc__ = f"{module.__name__}.{name}, loaded at the first call."
-    return call
-
-
-def import_deferring(package: str, deferred: dict[str, tuple[str, ...]]):
-    """Import ``package`` with its submodules ``deferred`` (name -> the function names the package
-    takes from it) loaded only when first used. A submodule that cannot be found that way (another
-    layout, another version) is imported as usual. Returns the package."""
-    import importlib
-    import importlib.machinery
-
-    if package in sys.modules:
-        return sys.modules[package]
-    spec = importlib.machinery.PathFinder.find_spec(package)
-    placed = []
-    if spec is not None and spec.submodule_search_locations:
-        for name, functions in deferred.items():
-            locations = list(spec.submodule_search_locations)
-            for part in name.split(".")[1:-1]:
-                locations = [os.path.join(loc, part) for loc in locations]
-            sub = importlib.machinery.PathFinder.find_spec(name, locations)
-            if sub is None or sub.loader is None or name in sys.modules:
-                continue
-            module = _DeferredModule(name)
-            module.__spec__, module.__loader__, module.__file__ = sub, sub.loader, sub.origin
-            module.__package__ = name if sub.submodule_search_locations is not None else name.rpartition(".")[0]
-            if sub.submodule_search_locations is not None:
-                module.__path__ = sub.submodule_search_locations
-            module._deferred_loader = sub.loader
-            for fn in functions:
-                setattr(module, fn, _deferred_function(module, fn))
-            sys.modules[name] = module
-            placed.append(name)
-    try:
-        top = importlib.import_module(package)
-    except BaseException:
-        for name in placed:
-            if isinstance(sys.modules.get(name), _DeferredModule):
-                del sys.modules[name]
-        raise
-    for name in placed:  # as the import system binds a loaded submodule to its parent
-        parent, _, child = name.rpartition(".")
-        if parent in sys.modules and not hasattr(sys.modules[parent], child):
-            setattr(sys.modules[parent], child, sys.modules[name])
-    return top
-
-
 def pose_moved(T_a: np.ndarray, T_b: np.ndarray, max_translation: float, max_rotation_deg: float) -> bool:
     """True when the two poses differ by more than the translation (m) or rotation (deg) given."""
     D = inverse(T_a) @ T_b
@@ -238,12 +167,16 @@ class _KeyframeStore(SpillStore):
     def __init__(self, budget_bytes: float):
         super().__init__(budget_bytes, prefix="dynslam_map_")
 
-    def put_images(self, kf_id: int, depth_u16: np.ndarray, rgb: np.ndarray) -> None:
+    def put_images(self, kf_id: int, depth_u16: np.ndarray, rgb: np.ndarray) -> np.ndarray:
+        """Store one keyframe's images; returns the colour as stored (decoded from its JPEG), so
+        that the first fusion paints the map with the same colours as a re-fusion or a resumed
+        run's replay, which read it back from the store."""
         d = _zlib_compress(np.ascontiguousarray(depth_u16).tobytes())
         ok, c = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, _JPEG_QUALITY])
         if not ok:
             raise MappingError(f"keyframe {kf_id}: colour image could not be encoded")
         self.put_encoded(kf_id, d, c.tobytes())
+        return _decode_colour(c)
 
     def put_encoded(self, kf_id: int, d, c) -> None:
         try:
@@ -254,8 +187,12 @@ class _KeyframeStore(SpillStore):
     def images(self, kf_id: int, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
         d, c = self.get(kf_id)
         depth = np.frombuffer(_zlib_decompress(d, shape[0] * shape[1] * 2), dtype=np.uint16).reshape(shape)
-        rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(c, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-        return depth, rgb
+        return depth, _decode_colour(c)
+
+
+def _decode_colour(jpeg) -> np.ndarray:
+    """RGB image from a stored keyframe colour JPEG."""
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
 class StaticMap:
@@ -320,7 +257,7 @@ class StaticMap:
             raise MappingError(f"keyframe {keyframe.id}: T_world_cam must be a finite 4x4 matrix")
         depth_u16, rgb, masked = self._clean(frame.depth, frame.rgb, keyframe.mask)
         replaced = keyframe.id in self._poses
-        self._store.put_images(keyframe.id, depth_u16, rgb)
+        rgb = self._store.put_images(keyframe.id, depth_u16, rgb)
         self._poses[keyframe.id] = T.copy()
         self._masked_fraction[keyframe.id] = masked
         self._cache = None

@@ -117,6 +117,10 @@ def test_interrupted_run_resumes_to_the_same_trajectory(room, tmp_path, monkeypa
     assert len(a) == len(b) == 48
     np.testing.assert_allclose(b.poses, a.poses, atol=1e-9, rtol=0)
     assert open(os.path.join(full, "keyframes.txt")).read() == open(os.path.join(part, "keyframes.txt")).read()
+    # The same map, colours included: the first fusion paints with the stored (JPEG) colour that
+    # the resumed run's replay reads back (the raw colour gave other map colours after a resume).
+    for name in ("map_points.ply", "map_mesh.ply"):
+        assert open(os.path.join(full, name), "rb").read() == open(os.path.join(part, name), "rb").read(), name
 
 
 def test_ctrl_c_in_the_end_of_run_work_leaves_a_resumable_interrupted_run(room, tmp_path, monkeypatch):
