@@ -111,12 +111,26 @@ class PlotJob:
         self.pid = pid
         self._ok: bool | None = None
 
+    # Two plots take ~1 s; a child still drawing after this long is stuck (e.g. on a lock a
+    # thread of a library held at the fork): it is killed and the plots are drawn inline.
+    TIMEOUT_S = 120.0
+
     def wait(self) -> bool:
         """Wait for the child; True when it drew and wrote every plot."""
         if self._ok is None:
+            import time
+
+            deadline = time.monotonic() + self.TIMEOUT_S
             try:
-                _, status = os.waitpid(self.pid, 0)
-                self._ok = os.waitstatus_to_exitcode(status) == 0
+                while True:
+                    pid, status = os.waitpid(self.pid, os.WNOHANG)
+                    if pid:
+                        self._ok = os.waitstatus_to_exitcode(status) == 0
+                        break
+                    if time.monotonic() > deadline:
+                        self.cancel()
+                        break
+                    time.sleep(0.005)
             except ChildProcessError:
                 self._ok = False
         return self._ok
@@ -130,7 +144,11 @@ class PlotJob:
                 os.kill(self.pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
-            self.wait()
+            try:
+                os.waitpid(self.pid, 0)
+            except ChildProcessError:
+                pass
+            self._ok = False
 
 
 def start_plots(pipeline) -> PlotJob | None:

@@ -65,3 +65,16 @@ def test_no_fork_without_ground_truth_or_beside_another_thread(tmp_path):
         stop.set()
         other.join()
     assert os.listdir(tmp_path) == []
+
+
+def test_a_stuck_child_is_killed_after_the_timeout(tmp_path, monkeypatch):
+    """A child that never ends (a lock held at the fork) must not hang the run: after
+    PlotJob.TIMEOUT_S it is killed and wait() says False, so the parent draws the plots inline."""
+    monkeypatch.setattr(report, "_plots", lambda pipeline, out: time.sleep(60))  # the child inherits it
+    monkeypatch.setattr(report.PlotJob, "TIMEOUT_S", 0.5)
+    job = report.start_plots(_fake_pipeline(str(tmp_path)))
+    t0 = time.perf_counter()
+    assert job.wait() is False
+    assert 0.5 <= time.perf_counter() - t0 < 5.0
+    with pytest.raises(ChildProcessError):
+        os.waitpid(job.pid, os.WNOHANG)  # killed and reaped: no zombie left
