@@ -1,10 +1,10 @@
-"""Open3D imported without the parts dynslam never uses (dynslam.mapping.import_deferring)."""
+"""Open3D imported without the parts dynslam never uses (dynslam.deferred_import.import_deferring)."""
 
 import subprocess
 import sys
 import textwrap
 
-from dynslam.mapping import import_deferring
+from dynslam.deferred_import import import_deferring
 
 
 def _fake_package(root, name):
