@@ -478,8 +478,12 @@ class DynSlamConfig:
 # ---- loading, overriding, dumping ------------------------------------------------------------
 
 def _closest(name: str, options) -> str:
-    match = difflib.get_close_matches(name, list(options), n=1, cutoff=0.0)
-    return f"; did you mean {match[0]!r}?" if match else ""
+    """'; did you mean X?' with the option spelled closest to ``name``, ignoring case."""
+    by_lower: dict[str, str] = {}
+    for option in options:
+        by_lower.setdefault(str(option).lower(), str(option))
+    match = difflib.get_close_matches(name.lower(), list(by_lower), n=1, cutoff=0.0)
+    return f"; did you mean {by_lower[match[0]]!r}?" if match else ""
 
 
 def _sections(cfg=None) -> dict:
@@ -491,13 +495,13 @@ def _suggest(dotted: str) -> str:
     """'; did you mean X?' for an unknown dotted key: the same key name in another section
     first (a key put in the wrong section), else the closest spelling among all keys."""
     keys = all_keys()
-    leaf = dotted.rsplit(".", 1)[-1]
+    leaf = dotted.rsplit(".", 1)[-1].lower()
     same_leaf = [k for k in keys if k.rsplit(".", 1)[-1] == leaf]
     if same_leaf:
         return _closest(dotted, same_leaf)
     if "." not in dotted:
         return _closest(dotted, list(_sections()) + keys)
-    section = dotted.split(".", 1)[0]
+    section = dotted.split(".", 1)[0].lower()
     in_section = [k for k in keys if k.startswith(section + ".")]
     return _closest(dotted, in_section or keys)
 

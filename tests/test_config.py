@@ -59,6 +59,9 @@ def test_unknown_keys_name_the_dotted_path_and_the_closest_key(tmp_path, text, e
 @pytest.mark.parametrize("override, expected", [
     ("odometry.metod=dvo", "did you mean 'odometry.method'"),
     ("camera=auto", "did you mean 'input.camera'"),
+    ("ODOMETRY.LEVELS=3", "did you mean 'odometry.levels'"),  # keys are lower case: the suggestion ignores case
+    ("Masking.Mode=motion", "did you mean 'masking.mode'"),
+    ("masking.mode=Motion", "did you mean 'motion'"),
     ("input.camera.x=1", "SECTION.KEY=VALUE"),
     ("input.camera", "expected KEY=VALUE"),
     ("=3", "SECTION.KEY=VALUE"),
