@@ -689,6 +689,10 @@ class PoseGraph:
         the information translation first, so the rotation-first blocks are swapped. Loop edges
         are preceded by a '# dynslam loop' comment; loops removed as outliers are written as
         comments only, so g2o tools do not see them.
+
+        The vertices are iSAM2's incremental estimate, not a fixed point of a fresh batch solve
+        of the written graph: re-optimising the reloaded file (here or in g2o) moves keyframes by
+        a few millimetres (0.4 mm on fr1_rpy, 5.4 mm on a people sequence, measured 2026-12-18).
         """
         from dynslam.io.files import atomic_open
 
