@@ -129,6 +129,19 @@ def rotation_angle(R: np.ndarray) -> float:
     return float(np.arctan2(0.5 * np.linalg.norm(v), 0.5 * (np.trace(R) - 1.0)))
 
 
+def pose_difference(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """(metres, degrees) between two poses: the translation length and rotation angle of
+    T_a^-1 T_b (T_b seen from T_a)."""
+    D = inverse(np.asarray(T_a, dtype=np.float64)) @ T_b
+    return float(np.linalg.norm(D[:3, 3])), float(np.degrees(rotation_angle(D[:3, :3])))
+
+
+def pose_moved(T_a: np.ndarray, T_b: np.ndarray, max_translation: float, max_rotation_deg: float) -> bool:
+    """True when the two poses differ by more than the translation (m) or rotation (deg) given."""
+    metres, degrees = pose_difference(T_a, T_b)
+    return metres > max_translation or degrees > max_rotation_deg
+
+
 def orthonormalize(R: np.ndarray) -> np.ndarray:
     """Closest rotation matrix (in the Frobenius sense) to a nearly orthonormal matrix."""
     U, _, Vt = np.linalg.svd(R)

@@ -38,7 +38,7 @@ import numpy as np
 from dynslam.cache import BoundedCache, SpillStore
 from dynslam.config import LoopConfig
 from dynslam.errors import DynSlamError
-from dynslam.geometry import hat, inverse, make_transform, rotation_angle, se3_log
+from dynslam.geometry import hat, inverse, make_transform, pose_difference, se3_log
 from dynslam.jit import LazyKernel
 from dynslam.types import CameraIntrinsics, Keyframe, LoopConstraint, OdometryEstimate, RGBDFrame
 
@@ -857,9 +857,8 @@ class LoopDetector:
         T_i_ip = inverse(P[a["i"]]) @ P[b["i"]]
         T_jp_j = inverse(P[b["j"]]) @ P[a["j"]]
         pred = T_i_ip @ b["T"] @ T_jp_j
-        err = inverse(a["T"]) @ pred
-        return (np.linalg.norm(err[:3, 3]) <= self.cfg.consistency_translation
-                and np.degrees(rotation_angle(err[:3, :3])) <= self.cfg.consistency_rotation_deg)
+        dt, dr = pose_difference(a["T"], pred)
+        return dt <= self.cfg.consistency_translation and dr <= self.cfg.consistency_rotation_deg
 
     def _candidates(self, kid: int) -> list[tuple[int, float]]:
         """Older keyframes (outside the recent window) whose normalised score is high enough."""
@@ -962,10 +961,9 @@ class LoopDetector:
                 why = getattr(est, "reason", "") or "not ok"
                 return None, f"dense refinement failed ({why})"
             delta = inverse(T) @ est.T_ref_cur
-            if (np.linalg.norm(delta[:3, 3]) > cfg.refine_max_translation
-                    or np.degrees(rotation_angle(delta[:3, :3])) > cfg.refine_max_rotation_deg):
-                return None, (f"dense refinement moved the pose {np.linalg.norm(delta[:3, 3]):.3f} m / "
-                              f"{np.degrees(rotation_angle(delta[:3, :3])):.1f} deg from the RANSAC pose")
+            dt, dr = pose_difference(T, est.T_ref_cur)
+            if dt > cfg.refine_max_translation or dr > cfg.refine_max_rotation_deg:
+                return None, f"dense refinement moved the pose {dt:.3f} m / {dr:.1f} deg from the RANSAC pose"
             # The two estimates are independent (ORB points vs pixels), the dense one the finer, so
             # what refinement changes must lie within the RANSAC pose's own uncertainty (its 3D-3D
             # information). A dense alignment that slid into another minimum moves it further: on
@@ -977,7 +975,6 @@ class LoopDetector:
             chi2 = float(e @ info @ e)
             self._last_refine_chi2 = chi2
             if cfg.refine_max_chi2 > 0.0 and chi2 > cfg.refine_max_chi2:
-                dt, dr = np.linalg.norm(delta[:3, 3]), np.degrees(rotation_angle(delta[:3, :3]))
                 return None, (f"dense refinement disagrees with RANSAC: chi2 {chi2:.1f} > {cfg.refine_max_chi2:g} "
                               f"({dt:.3f} m / {dr:.2f} deg)")
             T, info = est.T_ref_cur, est.information
@@ -1039,9 +1036,7 @@ class LoopDetector:
         """
         cfg = self.cfg
         path = abs(self._path[j] - self._path[i])
-        err = inverse(inverse(self._poses[i]) @ self._poses[j]) @ T_i_j
-        dt = float(np.linalg.norm(err[:3, 3]))
-        dr = float(np.degrees(rotation_angle(err[:3, :3])))
+        dt, dr = pose_difference(inverse(self._poses[i]) @ self._poses[j], T_i_j)
         max_t = cfg.max_drift_ratio * path + cfg.max_drift_offset
         max_r = cfg.max_drift_rotation_deg_per_m * path + cfg.max_drift_rotation_offset_deg
         if dt > max_t or dr > max_r:

@@ -58,7 +58,7 @@ from dynslam.cache import SpillStore
 from dynslam.config import MappingConfig
 from dynslam.deferred_import import import_deferring
 from dynslam.errors import DynSlamError, OutputError
-from dynslam.geometry import inverse, rotation_angle
+from dynslam.geometry import inverse, pose_moved
 from dynslam.io.files import atomic_open, write_png
 from dynslam.types import CameraIntrinsics, Keyframe
 
@@ -117,13 +117,6 @@ def _o3d():
 # draw_plotly Dash and Plotly: 1.7 of the 2.2 s of CPU that `import open3d` took here (0.19,
 # loaded machine), and 0.6 s more at the interpreter's exit. They load on first use instead.
 OPEN3D_DEFERRED = {"open3d.ml": (), "open3d.visualization.draw_plotly": ("draw_plotly", "draw_plotly_server")}
-
-
-def pose_moved(T_a: np.ndarray, T_b: np.ndarray, max_translation: float, max_rotation_deg: float) -> bool:
-    """True when the two poses differ by more than the translation (m) or rotation (deg) given."""
-    D = inverse(T_a) @ T_b
-    return bool(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]) > max_translation
-                or math.degrees(rotation_angle(D[:3, :3])) > max_rotation_deg)
 
 
 def auto_integration_scale(intrinsics: CameraIntrinsics, voxel_size: float, max_depth: float) -> float:

@@ -41,7 +41,7 @@ import numpy as np
 from dynslam.cache import BoundedCache, SpillStore
 from dynslam.config import DynSlamConfig, keyframe_reuse
 from dynslam.errors import OutputError, TrackingError
-from dynslam.geometry import adjoint, inverse, rotation_angle, se3_exp, se3_log
+from dynslam.geometry import adjoint, inverse, pose_difference, pose_moved, se3_exp, se3_log
 from dynslam.keyframes import KeyframeEdge, KeyframePolicy
 from dynslam.masking import _dilate
 from dynslam.odometry import CameraMotion, Prepared, _rigid, make_odometry
@@ -410,9 +410,8 @@ class Tracker:
             return False
         if self._lost_count > 0:  # after lost frames there is no velocity: the "prediction" is the last pose
             return False
-        moved = inverse(prediction) @ _rigid(estimate.T_ref_cur)
-        return bool(np.linalg.norm(moved[:3, 3]) > cfg.poor_fit_max_correction
-                    or np.degrees(rotation_angle(moved[:3, :3])) > cfg.poor_fit_max_correction_deg)
+        return pose_moved(prediction, _rigid(estimate.T_ref_cur), cfg.poor_fit_max_correction,
+                          cfg.poor_fit_max_correction_deg)
 
     def _hold_prediction(self, frame: RGBDFrame, estimate: OdometryEstimate, prediction: np.ndarray) -> TrackStep:
         """Give a poor-fit frame (``_poor_fit``) the constant-velocity prediction, unmeasured.
@@ -676,9 +675,7 @@ class Tracker:
             slot, changed = self._change_masked(self._kept_slot(kf_id), frame, mask, prediction)
             est = self.odometry.track(slot.prepared, cur, prediction, motion=self._motion(kf_id, None, frame, own))
             why = self.policy.reject_local(est, estimate.information)
-            moved = inverse(prediction) @ _rigid(est.T_ref_cur)
-            corr_m = float(np.linalg.norm(moved[:3, 3]))
-            corr_deg = float(np.degrees(rotation_angle(moved[:3, :3])))
+            corr_m, corr_deg = pose_difference(prediction, _rigid(est.T_ref_cur))
             if not why and est.valid_fraction < cfg.reuse_min_valid_fraction:
                 why = (f"overlap {est.valid_fraction:.2f} < keyframes.reuse_min_valid_fraction "
                        f"{cfg.reuse_min_valid_fraction}")
@@ -821,11 +818,10 @@ class Tracker:
                                   self._kf_velocity.get(int(new_id), np.zeros(6)))
             est = self.odometry.track(ref_prepared, step.prepared, T_guess, motion=motion)
             why = self.policy.reject_local(est, step.edge.information)
-            moved = inverse(T_guess) @ est.T_ref_cur
+            corr_m, corr_deg = pose_difference(T_guess, est.T_ref_cur)
             entry = {"i": int(ref_id), "j": int(new_id), "accepted": not why, "reason": why,
                      "residual": float(est.residual), "valid_fraction": float(est.valid_fraction),
-                     "correction_m": float(np.linalg.norm(moved[:3, 3])),
-                     "correction_deg": float(np.degrees(rotation_angle(moved[:3, :3])))}
+                     "correction_m": corr_m, "correction_deg": corr_deg}
             T = _rigid(est.T_ref_cur)
             if not why and self.cfg.keyframes.symmetric_edges:
                 T, entry["reverse"] = self._symmetric(step, ref_id, ref_prepared, T)

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from dynslam.config import MappingConfig
-from dynslam.geometry import make_transform, so3_exp
-from dynslam.mapping import MappingError, StaticMap, pose_moved
+from dynslam.geometry import make_transform, pose_moved, so3_exp
+from dynslam.mapping import MappingError, StaticMap
 from dynslam.types import CameraIntrinsics, Keyframe, RGBDFrame
 
 o3d = pytest.importorskip("open3d")
