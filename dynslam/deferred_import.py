@@ -20,19 +20,24 @@ class _DeferredModule(types.ModuleType):
     def __getattr__(self, name):
         if name.startswith("__") and name.endswith("__"):
             raise AttributeError(name)
-        loader = self.__dict__.pop("_deferred_loader", None)
-        if loader is None:
+        if not _load(self):
             raise AttributeError(f"module {self.__name__!r} has no attribute {name!r}")
-        loader.exec_module(self)  # the real module's code, into this same module object
         return getattr(self, name)
+
+
+def _load(module: _DeferredModule) -> bool:
+    """Run a deferred module's real code into the same module object, once; False if it ran before."""
+    loader = module.__dict__.pop("_deferred_loader", None)
+    if loader is None:
+        return False
+    loader.exec_module(module)
+    return True
 
 
 def _deferred_function(module: _DeferredModule, name: str):
     """A stand-in for ``module.name`` (a function) that loads the module at its first call."""
     def call(*args, **kwargs):
-        loader = module.__dict__.pop("_deferred_loader", None)
-        if loader is not None:
-            loader.exec_module(module)
+        _load(module)
         return getattr(module, name)(*args, **kwargs)
 
     call.__name__ = call.__qualname__ = name

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import math
 import os
-import sys
 import time
 import zlib
 from dataclasses import dataclass
@@ -104,8 +103,7 @@ class MapMesh:
 
 
 def _o3d():
-    if "open3d" not in sys.modules:
-        import_deferring("open3d", OPEN3D_DEFERRED)
+    import_deferring("open3d", OPEN3D_DEFERRED)  # at once when Open3D is already imported
     import open3d as o3d
     import open3d.core as o3c
 
